@@ -33,6 +33,7 @@ class GraspBatch:
     reason: np.ndarray  # (C,) int8 code of why a grasp was rejected, 0 if accepted
     object_name: str = ""
     realised: Optional[dict] = None  # filled by fsjax.realisation: name -> (C, ...) array
+    stats: Optional[dict] = None  # run statistics of synthesis (time per stage, evaluations)
 
     def __len__(self) -> int:
         return int(self.units.shape[0])
