@@ -1,0 +1,406 @@
+"""The robot hand: its MJCF model, actuated coordinates and fingertip kinematics (Sec. IV-B).
+
+A :class:`Hand` pairs an MJCF file with the few things the search and the reachability
+manifold need: the actuated coordinates ``q`` (A,) and their limits, the nominal map from
+``q`` to the model's joints (``qpos``), and a pure JAX forward kinematics of the fingertip
+sites (``fingertip_poses``), which is exactly MuJoCo's ``mj_kinematics`` for the same model:
+the kinematic tree is read from the compiled ``MjModel`` (body offsets, hinge axes and
+anchors, site frames) and replayed in JAX, so the two cannot drift apart.
+
+Conventions: metres, radians; poses in the hand base frame; ``normals`` are the z-axes of
+the sites ``fingertip_k``, i.e. the outward pad normals = the direction a pad pushes = the
+INWARD contact normal of a grasp (docs/INTERFACES.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from functools import cached_property
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from fsjax._cache import cache_dir
+
+__all__ = ["Hand", "barrett", "synthetic_hand", "BARRETT_MJCF"]
+
+BARRETT_MJCF = Path(__file__).resolve().parent / "assets" / "barrett.xml"
+
+# Slack on the joint limits when validating q: float32 rounding of a limit itself.
+LIMIT_TOL = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class _Kinematics:
+    """The static kinematic tree of an MjModel, as numpy tables (host side, never traced).
+
+    Bodies are listed in model order (parents first); body 0 (the world) is implicit.
+    """
+
+    parent: tuple[int, ...]  # (B,) parent body id, 0 = world
+    body_rot: np.ndarray  # (B, 3, 3) rotation of the body frame in its parent frame
+    body_pos: np.ndarray  # (B, 3)
+    joints: tuple[tuple[tuple[int, np.ndarray, np.ndarray, float], ...], ...]
+    # per body: (qpos address, hinge axis (3,), anchor in body frame (3,), qpos0)
+    site_body: tuple[int, ...]  # (K,) body id of site fingertip_k
+    site_rot: np.ndarray  # (K, 3, 3)
+    site_pos: np.ndarray  # (K, 3)
+
+    @staticmethod
+    def from_model(model: mujoco.MjModel, site_names: tuple[str, ...]) -> "_Kinematics":
+        nb = model.nbody
+        rot = np.zeros((nb, 3, 3))
+        for b in range(nb):
+            mujoco.mju_quat2Mat(rot[b].reshape(9), model.body_quat[b])
+        joints = []
+        for b in range(nb):
+            js = []
+            for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+                if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                    raise ValueError(
+                        f"hand model joint {model.joint(j).name!r} is not a hinge; "
+                        "fsjax hands must be fixed-base trees of hinge joints")
+                adr = int(model.jnt_qposadr[j])
+                js.append((adr, np.array(model.jnt_axis[j], float), np.array(model.jnt_pos[j], float),
+                           float(model.qpos0[adr])))
+            joints.append(tuple(js))
+        sids = []
+        for name in site_names:
+            sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+            if sid < 0:
+                raise ValueError(f"hand model has no site {name!r}")
+            sids.append(sid)
+        srot = np.zeros((len(sids), 3, 3))
+        for k, s in enumerate(sids):
+            mujoco.mju_quat2Mat(srot[k].reshape(9), model.site_quat[s])
+        return _Kinematics(
+            parent=tuple(int(p) for p in model.body_parentid),
+            body_rot=rot,
+            body_pos=np.array(model.body_pos, float),
+            joints=tuple(joints),
+            site_body=tuple(int(model.site_bodyid[s]) for s in sids),
+            site_rot=srot,
+            site_pos=np.array([model.site_pos[s] for s in sids], float),
+        )
+
+
+def _axis_rotation(axis: np.ndarray, angle: jax.Array) -> jax.Array:
+    """Rotation matrix about a fixed unit axis (Rodrigues), angle traced."""
+    dtype = angle.dtype
+    kx = jnp.asarray(np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                               [-axis[1], axis[0], 0.0]]), dtype)
+    s, c = jnp.sin(angle), jnp.cos(angle)
+    return jnp.eye(3, dtype=dtype) + s * kx + (1.0 - c) * (kx @ kx)
+
+
+def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """MuJoCo's mj_kinematics for one qpos (J,): fingertip site positions and z-axes (K,3)."""
+    dtype = qpos.dtype
+    rots = [jnp.eye(3, dtype=dtype)]
+    poss = [jnp.zeros(3, dtype)]
+    for b in range(1, len(kin.parent)):
+        rp, pp = rots[kin.parent[b]], poss[kin.parent[b]]
+        r = rp @ jnp.asarray(kin.body_rot[b], dtype)
+        p = pp + rp @ jnp.asarray(kin.body_pos[b], dtype)
+        for adr, axis, anchor, q0 in kin.joints[b]:
+            anchor_j = jnp.asarray(anchor, dtype)
+            world_anchor = r @ anchor_j + p
+            r = r @ _axis_rotation(axis, qpos[adr] - q0)
+            p = world_anchor - r @ anchor_j
+        rots.append(r)
+        poss.append(p)
+    positions, normals = [], []
+    for k, b in enumerate(kin.site_body):
+        positions.append(poss[b] + rots[b] @ jnp.asarray(kin.site_pos[k], dtype))
+        normals.append(rots[b] @ jnp.asarray(kin.site_rot[k][:, 2], dtype))
+    return jnp.stack(positions), jnp.stack(normals)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Hand:
+    """A fixed-base multi-fingered hand (one MJCF) and its actuated coordinates.
+
+    ``eq=False``: a Hand hashes by identity, so it can be a static argument of ``jax.jit``.
+    """
+
+    name: str
+    mjcf_path: str  # the hand alone, base fixed at the origin
+    num_fingers: int  # K
+    actuated: tuple[str, ...]  # (A,) names of the actuated coordinates q
+    lower: np.ndarray  # (A,) radians
+    upper: np.ndarray  # (A,) radians
+    joint_names: tuple[str, ...]  # (J,) model joint order (= qpos order)
+    pad_size: tuple[float, float]  # (length, width) of a distal pad, metres
+    coupling: np.ndarray  # (J, A) nominal qpos = coupling @ q + coupling_offset
+    coupling_offset: np.ndarray  # (J,)
+    actuator_names: tuple[str, ...]  # (U,) model actuator order
+    actuator_coupling: np.ndarray  # (U, A) nominal ctrl = actuator_coupling @ q
+    site_names: tuple[str, ...]  # (K,) "fingertip_0", ...
+
+    @cached_property
+    def model(self) -> mujoco.MjModel:
+        """The compiled MjModel of ``mjcf_path`` (host side)."""
+        return mujoco.MjModel.from_xml_path(str(self.mjcf_path))
+
+    @cached_property
+    def _kin(self) -> _Kinematics:
+        return _Kinematics.from_model(self.model, self.site_names)
+
+    @property
+    def num_actuated(self) -> int:
+        return len(self.actuated)
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    # -- validation (host side, at the API boundary) ---------------------------------------
+    def check_q(self, q, *, name: str = "q") -> np.ndarray:
+        """Raise ValueError unless ``q`` (..., A) is finite and within [lower, upper]."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim == 0 or q.shape[-1] != self.num_actuated:
+            raise ValueError(
+                f"{name} must have shape (..., {self.num_actuated}) for hand {self.name!r} "
+                f"({', '.join(self.actuated)}), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"{name} contains NaN or inf")
+        low = q < self.lower - LIMIT_TOL
+        high = q > self.upper + LIMIT_TOL
+        if low.any() or high.any():
+            idx = np.argwhere(low | high)[0]
+            a = int(idx[-1])
+            raise ValueError(
+                f"{name} outside the joint limits of hand {self.name!r}: {self.actuated[a]} = "
+                f"{q[tuple(idx)]:.6g} not in [{self.lower[a]:.6g}, {self.upper[a]:.6g}]")
+        return q
+
+    # -- kinematics (jittable) ---------------------------------------------------------------
+    def qpos(self, q) -> jax.Array:
+        """Nominal joint positions (..., J) of actuated coordinates q (..., A).
+
+        The Barrett distal joint follows the proximal at 1/3 here (the TorqueSwitch coupling
+        before breakaway); the MJCF itself has no equality between them.
+        """
+        if _is_concrete(q):
+            self.check_q(q)
+        q = jnp.asarray(q)
+        if not jnp.issubdtype(q.dtype, jnp.floating):
+            q = q.astype(jnp.float32)
+        c = jnp.asarray(self.coupling, q.dtype)
+        return q @ c.T + jnp.asarray(self.coupling_offset, q.dtype)
+
+    def ctrl(self, q) -> jax.Array:
+        """Nominal position-actuator targets (..., U) for actuated coordinates q (..., A)."""
+        if _is_concrete(q):
+            self.check_q(q)
+        q = jnp.asarray(q)
+        if not jnp.issubdtype(q.dtype, jnp.floating):
+            q = q.astype(jnp.float32)
+        return q @ jnp.asarray(self.actuator_coupling, q.dtype).T
+
+    def fingertip_poses_qpos(self, qpos) -> tuple[jax.Array, jax.Array]:
+        """Fingertip site positions (K,3) and normals (K,3) for model joints qpos (J,).
+
+        Pure and jittable (vmap for batches); equals mj_kinematics' site_xpos / site_xmat z.
+        """
+        if _is_concrete(qpos):
+            a = np.asarray(qpos)
+            if a.shape != (self.num_joints,):
+                raise ValueError(f"qpos must have shape ({self.num_joints},), got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError("qpos contains NaN or inf")
+        qpos = jnp.asarray(qpos)
+        if not jnp.issubdtype(qpos.dtype, jnp.floating):
+            qpos = qpos.astype(jnp.float32)
+        return _site_poses(self._kin, qpos)
+
+    def fingertip_poses(self, q) -> tuple[jax.Array, jax.Array]:
+        """Fingertip positions (K,3) and push normals (K,3) in the hand frame for q (A,).
+
+        Pure and jittable; vmap for batches. With the nominal coupling ``qpos(q)``.
+        """
+        if _is_concrete(q):
+            qa = self.check_q(q)
+            if qa.shape != (self.num_actuated,):
+                raise ValueError(
+                    f"fingertip_poses takes one configuration q of shape ({self.num_actuated},), "
+                    f"got {qa.shape}; vmap it for batches")
+        return self.fingertip_poses_qpos(self.qpos(q))
+
+    def sample_q(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n configurations drawn uniformly within the limits, (n, A) float64 (host)."""
+        return rng.uniform(self.lower, self.upper, size=(n, self.num_actuated))
+
+
+def _joint_index(names: tuple[str, ...], name: str) -> int:
+    return names.index(name)
+
+
+def _hand_from_model(name: str, path: Path, num_fingers: int, actuated: tuple[str, ...],
+                     lower, upper, pad_size, joint_rules: dict[str, tuple[str, float]],
+                     actuator_rules: dict[str, tuple[str, float]]) -> Hand:
+    """Build a Hand from an MJCF path and {joint: (actuated coord, ratio)} coupling rules."""
+    model = mujoco.MjModel.from_xml_path(str(path))
+    joint_names = tuple(model.joint(j).name for j in range(model.njnt))
+    if model.nq != model.njnt:
+        raise ValueError(f"{path}: only hinge joints are supported (nq = {model.nq} != njnt)")
+    coupling = np.zeros((model.njnt, len(actuated)))
+    for jname, (aname, ratio) in joint_rules.items():
+        coupling[_joint_index(joint_names, jname), actuated.index(aname)] = ratio
+    missing = [j for j in joint_names if j not in joint_rules]
+    if missing:
+        raise ValueError(f"{path}: joints {missing} have no coupling rule")
+    act_names = tuple(model.actuator(u).name for u in range(model.nu))
+    act = np.zeros((model.nu, len(actuated)))
+    for uname, (aname, ratio) in actuator_rules.items():
+        act[act_names.index(uname), actuated.index(aname)] = ratio
+    return Hand(
+        name=name,
+        mjcf_path=str(path),
+        num_fingers=num_fingers,
+        actuated=actuated,
+        lower=np.asarray(lower, float),
+        upper=np.asarray(upper, float),
+        joint_names=joint_names,
+        pad_size=pad_size,
+        coupling=coupling,
+        coupling_offset=np.zeros(model.njnt),
+        actuator_names=act_names,
+        actuator_coupling=act,
+        site_names=tuple(f"fingertip_{k}" for k in range(num_fingers)),
+    )
+
+
+_HANDS: dict = {}
+
+# Barrett BH8-280 numbers (see the comment block of assets/barrett.xml for the sources).
+BARRETT_DISTAL_RATIO = 1.0 / 3.0  # distal / proximal flexion before breakaway
+BARRETT_FLEX_MAX = np.deg2rad(140.0)
+BARRETT_PAD = (0.052, 0.023)  # distal inner pad, length x width (jhu-lcsr primitive model)
+
+
+def barrett() -> Hand:
+    """The Barrett BH8-280: A = 4 actuated coordinates (spread, f0/f1/f2 flexion), K = 3.
+
+    q = (spread in [0, pi], flex_0, flex_1, flex_2 in [0, 140 deg]); qpos maps spread to both
+    spread joints (mirrored by their axes) and each flexion to its proximal joint and, at
+    1/3, to its distal joint.
+    """
+    if "barrett" not in _HANDS:
+        r = BARRETT_DISTAL_RATIO
+        _HANDS["barrett"] = _hand_from_model(
+            "barrett", BARRETT_MJCF, 3,
+            ("spread", "flex_0", "flex_1", "flex_2"),
+            lower=[0.0, 0.0, 0.0, 0.0],
+            upper=[np.pi, BARRETT_FLEX_MAX, BARRETT_FLEX_MAX, BARRETT_FLEX_MAX],
+            pad_size=BARRETT_PAD,
+            joint_rules={
+                "f0_spread": ("spread", 1.0), "f1_spread": ("spread", 1.0),
+                "f0_prox": ("flex_0", 1.0), "f0_dist": ("flex_0", r),
+                "f1_prox": ("flex_1", 1.0), "f1_dist": ("flex_1", r),
+                "f2_prox": ("flex_2", 1.0), "f2_dist": ("flex_2", r),
+            },
+            actuator_rules={
+                "spread": ("spread", 1.0),
+                "f0_prox": ("flex_0", 1.0), "f1_prox": ("flex_1", 1.0), "f2_prox": ("flex_2", 1.0),
+                "f0_dist": ("flex_0", r), "f1_dist": ("flex_1", r), "f2_dist": ("flex_2", r),
+            },
+        )
+    return _HANDS["barrett"]
+
+
+# The synthetic hand: K identical two-link planar fingers evenly spaced round a disc palm,
+# each closing towards the palm axis; one actuated flexion per finger, distal at 1/2.
+SYNTH_BASE_RADIUS = 0.04
+SYNTH_LINKS = (0.06, 0.045)
+SYNTH_FLEX_MAX = 1.9
+SYNTH_DIST_MAX = 1.0
+SYNTH_DIST_RATIO = 0.5
+SYNTH_PAD = (0.03, 0.02)
+
+
+def _synthetic_mjcf(num_fingers: int) -> str:
+    l1, l2 = SYNTH_LINKS
+    fingers = []
+    for k in range(num_fingers):
+        phi = 2.0 * np.pi * k / num_fingers
+        qw, qz = np.cos(phi / 2), np.sin(phi / 2)
+        bx, by = SYNTH_BASE_RADIUS * np.cos(phi), SYNTH_BASE_RADIUS * np.sin(phi)
+        fingers.append(f"""
+      <body name="f{k}_prox" pos="{bx:.9f} {by:.9f} 0.02" quat="{qw:.9f} 0 0 {qz:.9f}">
+        <inertial pos="{l1 / 2} 0 0" mass="0.05" diaginertia="2e-6 2e-5 2e-5"/>
+        <joint name="f{k}_prox" type="hinge" axis="0 -1 0" range="0 {SYNTH_FLEX_MAX}"/>
+        <geom name="f{k}_prox_link" pos="{l1 / 2} 0 0" size="{l1 / 2} 0.008 0.005"/>
+        <body name="f{k}_dist" pos="{l1} 0 0" quat="0.96592583 0 -0.25881905 0">
+          <inertial pos="{l2 / 2} 0 0" mass="0.03" diaginertia="1e-6 1e-5 1e-5"/>
+          <joint name="f{k}_dist" type="hinge" axis="0 -1 0" range="0 {SYNTH_DIST_MAX}"/>
+          <geom name="f{k}_dist_link" pos="{l2 / 2} 0 -0.001" size="{l2 / 2} 0.008 0.004"/>
+          <geom name="pad_{k}" class="pad" pos="{l2 / 2} 0 0.004" size="{SYNTH_PAD[0] / 2} {SYNTH_PAD[1] / 2} 0.001"/>
+          <site name="fingertip_{k}" pos="{l2 / 2} 0 0.005"/>
+        </body>
+      </body>""")
+    acts = "\n".join(
+        f'    <position name="f{k}_prox" joint="f{k}_prox" kp="2.0" ctrlrange="0 {SYNTH_FLEX_MAX}"/>\n'
+        f'    <position name="f{k}_dist" joint="f{k}_dist" kp="1.0" ctrlrange="0 {SYNTH_DIST_MAX}"/>'
+        for k in range(num_fingers))
+    excludes = "\n".join(f'    <exclude body1="palm" body2="f{k}_prox"/>' for k in range(num_fingers))
+    return f"""<!-- fsjax synthetic {num_fingers}-finger test hand (generated by fsjax.hand.synthetic_hand) -->
+<mujoco model="synthetic_{num_fingers}">
+  <compiler angle="radian" autolimits="true"/>
+  <default>
+    <joint damping="0.05" armature="0.001"/>
+    <geom type="box" condim="3"/>
+    <default class="pad"><geom condim="4"/></default>
+    <site type="sphere" size="0.002"/>
+  </default>
+  <worldbody>
+    <body name="palm">
+      <inertial pos="0 0 0.01" mass="0.3" diaginertia="1e-4 1e-4 1e-4"/>
+      <geom name="palm_disc" pos="0 0 0.01" size="0.03 0.03 0.01"/>{"".join(fingers)}
+    </body>
+  </worldbody>
+  <contact>
+{excludes}
+  </contact>
+  <actuator>
+{acts}
+  </actuator>
+</mujoco>
+"""
+
+
+def synthetic_hand(num_fingers: int) -> Hand:
+    """A simple K-finger hand for testing generic code (K != 3): A = K flexions, J = 2K.
+
+    Its MJCF is generated and written once to ``cache_dir("hands")``.
+    """
+    if not isinstance(num_fingers, (int, np.integer)) or num_fingers < 2:
+        raise ValueError(f"synthetic_hand needs an integer num_fingers >= 2, got {num_fingers!r}")
+    num_fingers = int(num_fingers)
+    key = f"synthetic_{num_fingers}"
+    if key not in _HANDS:
+        text = _synthetic_mjcf(num_fingers)
+        path = cache_dir("hands") / f"{key}.xml"
+        if not path.exists() or path.read_text() != text:
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(text)
+            os.replace(tmp, path)
+        rules, arules = {}, {}
+        for k in range(num_fingers):
+            rules[f"f{k}_prox"] = (f"flex_{k}", 1.0)
+            rules[f"f{k}_dist"] = (f"flex_{k}", SYNTH_DIST_RATIO)
+            arules[f"f{k}_prox"] = (f"flex_{k}", 1.0)
+            arules[f"f{k}_dist"] = (f"flex_{k}", SYNTH_DIST_RATIO)
+        _HANDS[key] = _hand_from_model(
+            key, path, num_fingers, tuple(f"flex_{k}" for k in range(num_fingers)),
+            lower=np.zeros(num_fingers), upper=np.full(num_fingers, SYNTH_FLEX_MAX),
+            pad_size=SYNTH_PAD, joint_rules=rules, actuator_rules=arules)
+    return _HANDS[key]
