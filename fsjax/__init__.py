@@ -8,12 +8,42 @@ The pipeline, one module per stage (the paper's Fig. 1):
 __version__ = "0.1.0"
 
 from fsjax._cache import enable_compilation_cache
+from fsjax.pointcloud import OBJECTS
+from fsjax.pointcloud import PointCloud
+from fsjax.pointcloud import estimate_normals
+from fsjax.pointcloud import load_mesh
+from fsjax.pointcloud import load_object
+from fsjax.pointcloud import subsample
+from fsjax.fingertip import FINGERTIP_RADII
+from fsjax.fingertip import FingertipSettings
+from fsjax.fingertip import FingertipSpace
+from fsjax.fingertip import fingertip_space
+from fsjax.fingertip import resolve_radius
+from fsjax.hierarchy import FingertipHierarchy
+from fsjax.hierarchy import PackedHierarchy
+from fsjax.hierarchy import build_hierarchy
+from fsjax.hierarchy import level_sizes
 from fsjax.hand import Hand
 from fsjax.hand import barrett
 from fsjax.hand import synthetic_hand
 
 __all__ = [
     "enable_compilation_cache",
+    "OBJECTS",
+    "PointCloud",
+    "estimate_normals",
+    "load_mesh",
+    "load_object",
+    "subsample",
+    "FINGERTIP_RADII",
+    "FingertipSettings",
+    "FingertipSpace",
+    "fingertip_space",
+    "resolve_radius",
+    "FingertipHierarchy",
+    "PackedHierarchy",
+    "build_hierarchy",
+    "level_sizes",
     "Hand",
     "barrett",
     "synthetic_hand",

@@ -1,0 +1,380 @@
+"""Objects and point clouds: the input ``P = {(p_i, n_i)}`` of the paper's Sec. III-A.
+
+Host-side numpy only.  A :class:`PointCloud` holds points and OUTWARD unit normals in metres.
+:func:`load_object` samples one from a bundled object (by name) or from a file; :func:`load_mesh`
+gives the mesh in the same frame and scale, so that a grasp found on the cloud can be realised on
+the mesh without any further transform (the cloud is NOT recentred).
+
+Bundled objects and their scales (see ``fsjax/data/objects/README.md`` for the reasons):
+
+======== ============================ ======================================================
+name     file                         scale applied to the file's coordinates
+======== ============================ ======================================================
+bunny    ``bunny.ply`` (Stanford)     1 (file is in metres)
+plane    ``plane.off`` (Princeton 61) ``PLANE_SPAN / 1.964948``: wingspan 0.20 m
+waschm.  ``waschmittel.obj`` (KIT)    1 (metres, but Dex-Net's rescale: median extent 45 mm)
+cup      ``cup.obj`` (YCB 025 mug)    1
+spoon    ``spoon.obj`` (YCB 031)      1
+milk_box ``milk_box.stl`` (robosuite) 1
+======== ============================ ======================================================
+
+Normals of a cloud that comes without them are estimated by local PCA and oriented by
+propagation over a minimum spanning tree of the k-NN graph (Hoppe et al., SIGGRAPH 1992), the
+sign of each connected component fixed by its point farthest from the cloud's centroid, whose
+outward normal must point away from the centroid.  This works for open scans (the bunny's open
+bottom) as well as for closed surfaces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "OBJECTS",
+    "OBJECT_SCALES",
+    "PLANE_SPAN",
+    "PointCloud",
+    "estimate_normals",
+    "load_mesh",
+    "load_object",
+    "object_path",
+    "sample_surface",
+    "subsample",
+]
+
+DATA_DIR = Path(__file__).parent / "data" / "objects"
+
+OBJECTS = ("bunny", "plane", "waschmittel", "cup", "spoon", "milk_box")
+
+_FILES = {
+    "bunny": "bunny.ply",
+    "plane": "plane.off",
+    "waschmittel": "waschmittel.obj",
+    "cup": "cup.obj",
+    "spoon": "spoon.obj",
+    "milk_box": "milk_box.stl",
+}
+
+# The Princeton benchmark normalises every model to a maximum extent of about 2 (no unit).  A
+# 0.20 m wingspan makes the plane a hand-sized toy that the Barrett hand (about 0.3 m span when
+# open) can hold, and it gives unit counts of the paper's order (Fig. 6: 579 at r1, 96 at r2).
+PLANE_SPAN = 0.20  # metres, wingspan (the file's y extent, 1.964948)
+_PLANE_FILE_SPAN = 1.964948
+
+OBJECT_SCALES = {
+    "bunny": 1.0,
+    "plane": PLANE_SPAN / _PLANE_FILE_SPAN,
+    "waschmittel": 1.0,
+    "cup": 1.0,
+    "spoon": 1.0,
+    "milk_box": 1.0,
+}
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+DEFAULT_NUM_POINTS = 100_000
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PointCloud:
+    """Points with outward unit normals, in metres.
+
+    Validated on build: points and normals must be finite ``(N, 3)`` arrays with ``N >= 1`` and
+    every normal non-zero; normals are rescaled to unit length.
+
+    Attributes:
+      points: ``(N, 3)`` float64 positions ``p_i``.
+      normals: ``(N, 3)`` float64 outward unit normals ``n_i``.
+      name: a label (object name or file stem).
+    """
+
+    points: np.ndarray  # (N, 3)
+    normals: np.ndarray  # (N, 3)
+    name: str = ""
+
+    def __post_init__(self):
+        points = _as_points(self.points, "points")
+        if self.normals is None:
+            raise ValueError(
+                "PointCloud needs normals; use PointCloud.from_points(points) to estimate them")
+        normals = _as_points(self.normals, "normals")
+        if normals.shape != points.shape:
+            raise ValueError(
+                f"points and normals shapes differ: {points.shape} vs {normals.shape}")
+        norm = np.linalg.norm(normals, axis=1)
+        bad = norm < 1e-12
+        if bad.any():
+            raise ValueError(
+                f"{int(bad.sum())} zero-length normals (first at index {int(np.argmax(bad))})")
+        points.setflags(write=False)
+        normals = normals / norm[:, None]
+        normals.setflags(write=False)
+        object.__setattr__(self, "points", points)
+        object.__setattr__(self, "normals", normals)
+        object.__setattr__(self, "name", str(self.name))
+
+    @classmethod
+    def from_points(cls, points, *, k: int = 16, name: str = "") -> "PointCloud":
+        """Builds a cloud from points alone, estimating normals (see :func:`estimate_normals`)."""
+        points = _as_points(points, "points")
+        return cls(points, estimate_normals(points, k=k), name=name)
+
+    def __len__(self) -> int:
+        return self.points.shape[0]
+
+    @property
+    def centroid(self) -> np.ndarray:
+        """``(3,)`` mean of the points (the paper's centre of mass, Sec. I)."""
+        return self.points.mean(axis=0)
+
+    @property
+    def radius(self) -> float:
+        """Largest distance of a point from the centroid."""
+        return float(np.linalg.norm(self.points - self.centroid, axis=1).max())
+
+    def select(self, index) -> "PointCloud":
+        """The cloud of the points ``index`` (an index array or boolean mask)."""
+        return PointCloud(self.points[index], self.normals[index], name=self.name)
+
+
+def _as_points(array, what: str) -> np.ndarray:
+    if array is None:
+        raise ValueError(f"{what} missing")
+    array = np.array(array, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{what} must have shape (N, 3), got {array.shape}")
+    if array.shape[0] == 0:
+        raise ValueError(f"{what} is empty (N = 0)")
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        raise ValueError(
+            f"{what} has {int((~finite).sum())} rows with NaN or inf "
+            f"(first at index {int(np.argmin(finite))})")
+    return array
+
+
+def object_path(name_or_path) -> Path:
+    """The file of a bundled object name, or the given path (which must exist)."""
+    if isinstance(name_or_path, str) and name_or_path in _FILES:
+        return DATA_DIR / _FILES[name_or_path]
+    path = Path(name_or_path)
+    if not path.exists():
+        raise ValueError(
+            f"unknown object {str(name_or_path)!r}: not one of {OBJECTS} and no such file")
+    return path
+
+
+def _scale_of(name_or_path) -> float:
+    if isinstance(name_or_path, str) and name_or_path in _FILES:
+        return OBJECT_SCALES[name_or_path]
+    return 1.0
+
+
+def _load_geometry(path: Path):
+    import trimesh
+
+    try:
+        geometry = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as error:  # trimesh raises a variety of types for unreadable files
+        raise ValueError(f"cannot read {path}: {error}") from error
+    return geometry
+
+
+def load_mesh(name_or_path, *, scale: float | None = None):
+    """The object's triangle mesh (a ``trimesh.Trimesh``) in the same frame and scale as
+    :func:`load_object`.
+
+    Args:
+      name_or_path: one of :data:`OBJECTS` or a path to a ``.ply .obj .stl .off`` mesh.
+      scale: overrides the documented scale (bundled objects) or 1 (files).
+    """
+    path = object_path(name_or_path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise ValueError(f"{path}: not a mesh file (expected one of {MESH_SUFFIXES})")
+    mesh = _load_geometry(path)
+    if len(mesh.faces) == 0:
+        raise ValueError(f"{path} holds no faces (a point cloud, not a mesh)")
+    s = _scale_of(name_or_path) if scale is None else float(scale)
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"scale must be a positive number, got {scale}")
+    if s != 1.0:
+        mesh.apply_scale(s)
+    return mesh
+
+
+def sample_surface(mesh, num_points: int, seed: int = 0):
+    """Area-weighted uniform samples of a mesh surface with the face normals.
+
+    Returns:
+      ``points (N, 3)``, ``normals (N, 3)``: the normals follow the mesh's winding (outward
+      for the bundled meshes, whose winding is consistent and outward).
+    """
+    if num_points < 1:
+        raise ValueError(f"num_points must be >= 1, got {num_points}")
+    triangles = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
+    edge1 = triangles[:, 1] - triangles[:, 0]
+    edge2 = triangles[:, 2] - triangles[:, 0]
+    cross = np.cross(edge1, edge2)
+    double_area = np.linalg.norm(cross, axis=1)
+    keep = double_area > 0
+    if not keep.any():
+        raise ValueError("mesh has zero surface area")
+    triangles, edge1, edge2 = triangles[keep], edge1[keep], edge2[keep]
+    cross, double_area = cross[keep], double_area[keep]
+    rng = np.random.default_rng(seed)
+    cumulative = np.cumsum(double_area)
+    face = np.searchsorted(cumulative, rng.random(num_points) * cumulative[-1], side="right")
+    face = np.minimum(face, len(cumulative) - 1)
+    u, v = rng.random((2, num_points))
+    flip = u + v > 1.0  # reflect into the triangle: uniform barycentric samples
+    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+    points = triangles[face, 0] + u[:, None] * edge1[face] + v[:, None] * edge2[face]
+    normals = cross[face] / double_area[face, None]
+    return points, normals
+
+
+def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
+                scale: float | None = None, k_normals: int = 16) -> PointCloud:
+    """A dense point cloud of an object, in the mesh's file frame times its documented scale.
+
+    Args:
+      name_or_path: one of :data:`OBJECTS`, a mesh file (``.ply .obj .stl .off``), a point-cloud
+        ``.ply`` without faces, or an ``.npz`` with ``points (N,3)`` and optional ``normals (N,3)``.
+      num_points: surface samples drawn from a mesh (area-weighted, seeded); ignored for clouds.
+      seed: the sampling seed (same seed, same cloud).
+      scale: overrides the documented scale.
+      k_normals: neighbours for normal estimation when a cloud file has no normals.
+
+    Returns:
+      A :class:`PointCloud` with outward unit normals.
+    """
+    path = object_path(name_or_path)
+    name = name_or_path if isinstance(name_or_path, str) and name_or_path in _FILES else path.stem
+    s = _scale_of(name_or_path) if scale is None else float(scale)
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"scale must be a positive number, got {scale}")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        with np.load(path) as data:
+            if "points" not in data:
+                raise ValueError(f"{path}: .npz must hold an array 'points' (N, 3)")
+            points = _as_points(data["points"], f"{path.name}: points") * s
+            normals = data["normals"] if "normals" in data else None
+        if normals is None:
+            return PointCloud(points, estimate_normals(points, k=k_normals), name=name)
+        return PointCloud(points, normals, name=name)
+    if suffix not in MESH_SUFFIXES:
+        raise ValueError(f"{path}: unsupported file type {suffix!r} "
+                         f"(meshes {MESH_SUFFIXES}, clouds .ply/.npz)")
+    if suffix == ".ply":
+        import trimesh
+
+        geometry = trimesh.load(str(path), process=False)
+        if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
+            points = _as_points(np.asarray(geometry.vertices), f"{path.name}: vertices") * s
+            normals = _ply_normals(geometry)
+            if normals is None:
+                return PointCloud(points, estimate_normals(points, k=k_normals), name=name)
+            return PointCloud(points, normals, name=name)
+    mesh = load_mesh(path, scale=s)
+    points, normals = sample_surface(mesh, num_points, seed)
+    return PointCloud(points, normals, name=name)
+
+
+def _ply_normals(geometry):
+    """Normals stored as vertex properties nx, ny, nz in a point-cloud PLY, if any."""
+    meta = getattr(geometry, "metadata", {}) or {}
+    ply = meta.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if ply is None or not all(key in ply.dtype.names for key in ("nx", "ny", "nz")):
+        return None
+    return np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
+
+
+def subsample(cloud: PointCloud, spacing: float) -> PointCloud:
+    """Uniform subsampling on a voxel grid of side ``spacing`` (Sec. V-A).
+
+    Keeps, in every occupied voxel, the point closest to the voxel's centre (as PCL's
+    ``UniformSampling`` does), so the result is deterministic and holds at most one point per
+    ``spacing``-sized cube.  The kept points are returned in increasing input order.
+    """
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"subsample spacing must be > 0, got {spacing}")
+    return cloud.select(subsample_indices(cloud.points, spacing))
+
+
+def subsample_indices(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices (sorted) of the voxel-grid subsample of :func:`subsample`."""
+    origin = points.min(axis=0)
+    scaled = (points - origin) / spacing
+    cell = np.floor(scaled).astype(np.int64)
+    offset = scaled - cell - 0.5
+    dist = np.einsum("ij,ij->i", offset, offset)
+    dims = cell.max(axis=0) + 1
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.lexsort((dist, key))  # by voxel, then by distance to its centre
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return np.sort(order[first])
+
+
+def estimate_normals(points, *, k: int = 16) -> np.ndarray:
+    """Outward unit normals of a cloud by local PCA, consistently oriented.
+
+    1. The normal of each point is the eigenvector of least eigenvalue of the covariance of its
+       ``k`` nearest neighbours (itself included).
+    2. Orientation: a minimum spanning tree of the symmetric k-NN graph with edge weights
+       ``1 - |n_i . n_j|`` (so propagation prefers nearly parallel neighbours), walked
+       breadth-first; each point's sign is chosen to agree with its tree parent (Hoppe 1992).
+    3. Global sign, per connected component: the component's point farthest from the cloud's
+       centroid lies where the surface touches the enclosing sphere, so its outward normal points
+       away from the centroid; the component is flipped if it does not.
+
+    Args:
+      points: ``(N, 3)`` positions, ``N >= 3``.
+      k: neighbours for PCA and the graph (clipped to ``N``).
+
+    Returns:
+      ``(N, 3)`` unit normals.
+    """
+    points = _as_points(points, "points")
+    n = points.shape[0]
+    if n < 3:
+        raise ValueError(f"estimating normals needs at least 3 points, got {n}")
+    if k < 3:
+        raise ValueError(f"k must be >= 3 for normal estimation, got {k}")
+    k = min(k, n)
+    tree = cKDTree(points)
+    _, nbr = tree.query(points, k=k)  # (N, k)
+    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
+    cov = np.einsum("nki,nkj->nij", local, local)
+    _, vectors = np.linalg.eigh(cov)
+    normals = vectors[:, :, 0]  # (N, 3), eigenvalues ascending
+
+    rows = np.repeat(np.arange(n), k - 1)
+    cols = nbr[:, 1:].ravel()
+    weight = 1.0 - np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols])) + 1e-9
+    graph = scipy.sparse.coo_matrix((weight, (rows, cols)), shape=(n, n)).tocsr()
+    graph = graph.maximum(graph.T)
+    tree_graph = scipy.sparse.csgraph.minimum_spanning_tree(graph)
+    tree_graph = tree_graph.maximum(tree_graph.T)
+    num_comp, comp = scipy.sparse.csgraph.connected_components(tree_graph, directed=False)
+    centroid = points.mean(axis=0)
+    far = np.linalg.norm(points - centroid, axis=1)
+    sign = [0.0] * n
+    for c in range(num_comp):
+        members = np.flatnonzero(comp == c)
+        root = members[np.argmax(far[members])]
+        order, pred = scipy.sparse.csgraph.breadth_first_order(
+            tree_graph, root, directed=False, return_predecessors=True)
+        sign[root] = 1.0 if normals[root] @ (points[root] - centroid) >= 0 else -1.0
+        agree = np.where(np.einsum("ij,ij->i", normals[order[1:]],
+                                   normals[pred[order[1:]]]) >= 0, 1.0, -1.0)
+        # A node's sign is its parent's times the agreement of the two: walk in BFS order.
+        for node, parent, a in zip(order[1:].tolist(), pred[order[1:]].tolist(), agree.tolist()):
+            sign[node] = sign[parent] * a
+    return normals * np.asarray(sign)[:, None]
