@@ -217,3 +217,24 @@ def test_bad_input(monkeypatch):
     monkeypatch.setattr(hierarchy_module, "MAX_UNITS", 40)
     with pytest.raises(ValueError, match="MAX_UNITS"):
         hierarchy_from_units(positions, normals)
+
+
+def test_cli_units_and_demo(tmp_path, capsys):
+    import trimesh
+
+    from fsjax.cli import main
+
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    path = tmp_path / "ball.stl"
+    mesh.export(path)
+    assert main(["units", "--object", str(path), "--radius", "0.01", "--num-points", "20000",
+                 "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "units" in printed and "level sizes" in printed
+    assert (tmp_path / "units_ball_0.01.png").stat().st_size > 10_000
+    assert main(["demo", "--object", str(path), "--radius", "0.01", "--num-points", "20000",
+                 "--out", str(tmp_path / "demo")]) == 0
+    assert (tmp_path / "demo" / "fingertip_space_ball.png").exists()
+    assert main(["units", "--object", str(path), "--radius", "-1", "--out",
+                 str(tmp_path)]) == 2
+    assert "radius must be > 0" in capsys.readouterr().err

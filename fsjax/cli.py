@@ -1,0 +1,149 @@
+"""The ``fsjax`` command line.
+
+Every subcommand is a pair of functions: ``_add_<name>(subparsers)`` declares its arguments and
+sets ``func`` to ``_run_<name>(args) -> int``.  To add one, write the pair and append the adder
+to ``SUBCOMMANDS``; argparse stays here, library code gets plain values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _common_object_args(parser):
+    parser.add_argument("--object", default="bunny",
+                        help="bundled object (bunny, plane, waschmittel, cup, spoon, milk_box) "
+                             "or a mesh/cloud file (.ply .obj .stl .off .npz)")
+    parser.add_argument("--radius", default="r1",
+                        help="fingertip radius: r1 (11.5 mm), r2 (26 mm) or metres")
+    parser.add_argument("--lam", type=float, default=None,
+                        help="λ of Eq. (2) (default: FingertipSettings().lam)")
+    parser.add_argument("--num-points", type=int, default=None,
+                        help="surface samples drawn from a mesh")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed")
+    parser.add_argument("--levels", type=int, default=4, help="hierarchy levels l")
+    parser.add_argument("--top", type=int, default=20, help="top cells z_{l-1}")
+    parser.add_argument("--eta", type=float, default=1.0, help="η of Eq. (4)")
+
+
+def _units_and_hierarchy(args, out: Path, stem: str):
+    """Loads the object, extracts the fingertip space, builds the hierarchy, draws Fig. 3."""
+    from tqdm import tqdm
+
+    from fsjax.fingertip import FingertipSettings, fingertip_space, resolve_radius
+    from fsjax.hierarchy import build_hierarchy
+    from fsjax.plotting import plot_fingertip_space
+    from fsjax.pointcloud import DEFAULT_NUM_POINTS, load_object
+
+    radius = args.radius
+    try:
+        radius = float(radius)
+    except ValueError:
+        pass
+    radius = resolve_radius(radius)
+    settings = FingertipSettings() if args.lam is None else FingertipSettings(lam=args.lam)
+    times = {}
+    with tqdm(total=4, desc=f"{args.object}", unit="stage", leave=False) as bar:
+        t = time.perf_counter()
+        bar.set_postfix_str("load")
+        cloud = load_object(args.object, num_points=args.num_points or DEFAULT_NUM_POINTS,
+                            seed=args.seed)
+        times["load"] = time.perf_counter() - t
+        bar.update()
+        t = time.perf_counter()
+        bar.set_postfix_str("fingertip space")
+        space = fingertip_space(cloud, radius, settings)
+        times["fingertip_space"] = time.perf_counter() - t
+        bar.update()
+        t = time.perf_counter()
+        bar.set_postfix_str("hierarchy")
+        hierarchy = build_hierarchy(space, levels=args.levels, top=args.top, eta=args.eta)
+        packed = hierarchy.packed()
+        times["hierarchy"] = time.perf_counter() - t
+        bar.update()
+        bar.set_postfix_str("figure")
+        figure = out / f"{stem}.png"
+        label = args.radius if isinstance(args.radius, str) else f"{radius:g}"
+        plot_fingertip_space(space, hierarchy, figure, cloud=cloud,
+                             title=f"{cloud.name}: fingertip space at r = {radius * 1e3:.1f} mm "
+                                   f"({label}), lambda = {settings.lam:g}")
+        bar.update()
+    return cloud, space, hierarchy, packed, figure, times
+
+
+def _print_summary(cloud, space, hierarchy, packed, figure, times):
+    print(f"object      {cloud.name}: {len(cloud)} points, extent "
+          f"{(cloud.points.max(0) - cloud.points.min(0)).max() * 1e3:.0f} mm")
+    print(f"radius      {space.radius * 1e3:.1f} mm, lambda {space.settings.lam:g}")
+    print(f"candidates  {len(space.cloud)} (subsampled at {space.settings.spacing:g} r)")
+    print(f"units       {len(space)} kept, {int((~space.accepted).sum())} rejected")
+    print(f"hierarchy   level sizes {hierarchy.level_sizes}, eta {hierarchy.eta:g}")
+    print(f"packed      L={packed.num_levels}, Z={packed.positions.shape[1]}")
+    print("time        " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+    print(f"figure      {figure}")
+
+
+def _add_units(subparsers):
+    parser = subparsers.add_parser(
+        "units", help="fingertip units of an object (Eq. 2), with a figure like Fig. 3/5")
+    _common_object_args(parser)
+    parser.add_argument("--out", default="out", help="folder for the figure")
+    parser.set_defaults(func=_run_units)
+
+
+def _run_units(args) -> int:
+    out = Path(args.out)
+    name = Path(args.object).stem
+    stem = f"units_{name}_{args.radius}"
+    results = _units_and_hierarchy(args, out, stem)
+    _print_summary(*results)
+    return 0
+
+
+def _add_demo(subparsers):
+    parser = subparsers.add_parser(
+        "demo", help="the main job on a bundled object: fingertip space and hierarchy")
+    _common_object_args(parser)
+    parser.add_argument("--out", default="out/demo", help="folder for the outputs")
+    parser.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    out = Path(args.out)
+    results = _units_and_hierarchy(args, out, f"fingertip_space_{Path(args.object).stem}")
+    _print_summary(*results)
+    return 0
+
+
+SUBCOMMANDS = [_add_units, _add_demo]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fsjax", description="Hierarchical Fingertip Space precision grasp synthesis")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``fsjax`` script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    from fsjax._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as error:
+        print(f"fsjax {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
