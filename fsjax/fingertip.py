@@ -29,7 +29,7 @@ edge (nearer, more than 30 % of the neighbourhood lies on the other face).  It w
 paper's objects (``experiments/results/units_counts.md``): the bunny is the one object that we
 have in the paper's own mesh and metric scale, and the ratio of its unit counts at r1 and r2 is
 scale-free (it does not depend on how densely the candidates were sampled); lambda = 0.4 gives
-10.6 where Fig. 6 has 3276 / 293 = 11.2 (0.3 gives 16, 0.5 gives 9.1).  Fig. 6's counts imply a
+10.4 where Fig. 6 has 3276 / 293 = 11.2 (0.3 gives 16, 0.5 gives 9.0).  Fig. 6's counts imply a
 lenient filter: nearly every bunny candidate passes at r1.
 
 Neighbourhood statistics are computed on a copy of the input cloud thinned to a voxel grid of
@@ -103,9 +103,12 @@ class FingertipSettings:
       support_spacing: voxel spacing, as a fraction of ``r``, of the cloud that neighbourhood
         statistics are computed on (0 uses the input cloud as it is).
       sectors: angular sectors of the coverage test.
-      ignore_far_side: leave out of ``N`` the neighbours that lie behind the tangent plane and
-        face away from ``n_i`` (the far side of a wall thinner than ``r``, such as a spoon's bowl
-        or a cup's rim), which do not touch the pad.
+      ignore_far_side: leave out of ``N`` the neighbours whose normals face away from ``n_i``
+        (``m_j . n_i < 0``): the far side of a wall thinner than ``r``, such as a spoon's bowl
+        or a mug's wall, which the pad does not touch.  On a curved thin wall the far side can
+        even lie in front of the tangent plane (a 1.3 mm mug wall of radius 40 mm does so from
+        10 mm on), so only the normals decide.  On a closed surface an obstacle facing away from
+        the pad is always shielded by a surface facing it, which is counted.
       min_neighbours: a candidate with fewer neighbours than this is unsupported.
       max_spacing: the input cloud's median nearest-neighbour distance may be at most this
         fraction of ``r``, else the statistics would be meaningless and a ValueError says so.
@@ -197,7 +200,7 @@ def neighbourhood_variance(centres: np.ndarray, centre_normals: np.ndarray,
     height = np.einsum("ij,ij->i", delta, n_i)
     cos = np.einsum("ij,ij->i", support_normals[j], n_i)
     if ignore_far_side:
-        keep = ~((height < 0) & (cos < 0))
+        keep = cos >= 0
         i, delta, n_i, height, cos = i[keep], delta[keep], n_i[keep], height[keep], cos[keep]
     count = np.bincount(i, minlength=m)
     safe = np.maximum(count, 1)

@@ -21,7 +21,7 @@ def reference_variance(centres, centre_normals, support, support_normals, radius
         h = (q - p) @ n
         cos = m @ n
         if ignore_far_side:
-            keep = ~((h < 0) & (cos < 0))
+            keep = cos >= 0
             q, m, h = q[keep], m[keep], h[keep]
         variance.append(np.mean(h**2) / radius**2 + np.mean(np.sum((m - n) ** 2, axis=1)))
         a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
@@ -187,3 +187,16 @@ def test_bad_input():
         FingertipSettings(lam=0.0)
     with pytest.raises(ValueError, match="spacing"):
         FingertipSettings(spacing=-1.0)
+
+
+def test_thin_wall_far_side_is_ignored():
+    # a hollow ball with a 1.3 mm wall: the far side of the wall is in every neighbourhood
+    outer, inner = sphere(0.04, num=12000, seed=1), sphere(0.0387, num=12000, seed=2)
+    points = np.concatenate([outer.points, inner.points])
+    normals = np.concatenate([outer.normals, -inner.normals])  # the inner face looks inward
+    cloud = PointCloud(points, normals)
+    space = fingertip_space(cloud, 0.0115)
+    assert space.accepted.mean() > 0.95
+    # the inner face's far side curves in front of its tangent plane beyond sqrt(2 R t) = 10 mm
+    with pytest.raises(ValueError, match="no fingertip unit"):
+        fingertip_space(cloud, 0.0115, FingertipSettings(ignore_far_side=False))
