@@ -1,0 +1,194 @@
+"""Benchmark of the first stage: mesh -> point cloud -> fingertip space (Eq. 2) -> packed
+hierarchy (Eqs. 3-4), and the unit counts of the six paper objects (Fig. 6).
+
+    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results [--quick]
+
+Writes ``hierarchy_bench_<platform>.json`` (timings) and, unless ``--quick``,
+``units_counts.json`` and ``units_counts.md`` (counts beside the paper's) to ``--out``.
+The stage is host-side numpy/scipy; the only device work is the transfer of the packed arrays
+(``to_jax``), timed with ``block_until_ready``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from fsjax.fingertip import FINGERTIP_RADII, FingertipSettings, fingertip_space
+from fsjax.hierarchy import build_hierarchy, hierarchy_from_units
+from fsjax.pointcloud import OBJECTS, PointCloud, estimate_normals, load_object
+
+PAPER_COUNTS = {  # Fig. 6 of the paper: units at r1 / r2
+    "bunny": (3276, 293), "plane": (579, 96), "waschmittel": (4236, 644),
+    "cup": (3068, 730), "spoon": (91, 49), "milk_box": (3936, 842),
+}
+
+
+def timed(fn, repeats):
+    """Best wall time of ``repeats`` calls and the last result."""
+    best, result = np.inf, None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, result
+
+
+def bunny_pipeline(num_points, radius):
+    stages = {}
+    t = time.perf_counter()
+    cloud = load_object("bunny", num_points=num_points)
+    stages["load_object"] = time.perf_counter() - t
+    t = time.perf_counter()
+    space = fingertip_space(cloud, radius)
+    stages["fingertip_space"] = time.perf_counter() - t
+    t = time.perf_counter()
+    hierarchy = build_hierarchy(space)
+    packed = hierarchy.packed()
+    stages["hierarchy+packed"] = time.perf_counter() - t
+    return stages, space, hierarchy, packed
+
+
+def raw_cloud_pipeline(points, radius):
+    stages = {}
+    t = time.perf_counter()
+    cloud = PointCloud(points, estimate_normals(points))
+    stages["estimate_normals"] = time.perf_counter() - t
+    t = time.perf_counter()
+    space = fingertip_space(cloud, radius)
+    stages["fingertip_space"] = time.perf_counter() - t
+    t = time.perf_counter()
+    hierarchy = build_hierarchy(space)
+    hierarchy.packed()
+    stages["hierarchy+packed"] = time.perf_counter() - t
+    return stages, space, hierarchy
+
+
+def unit_counts():
+    rows = []
+    for name in tqdm(OBJECTS, desc="unit counts", unit="object"):
+        cloud = load_object(name)
+        row = {"object": name, "extent_mm": float(np.ptp(cloud.points, axis=0).max() * 1e3)}
+        for key, radius in FINGERTIP_RADII.items():
+            try:
+                space = fingertip_space(cloud, radius)
+                row[key] = {"units": len(space), "candidates": len(space.cloud)}
+            except ValueError as error:
+                row[key] = {"units": 0, "candidates": None, "error": str(error)}
+        rows.append(row)
+    return rows
+
+
+def git_commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="experiments/results", help="folder for the results")
+    parser.add_argument("--quick", action="store_true", help="small sizes, no count table")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    repeats = 1 if args.quick else 3
+    device = jax.devices()[0]
+    meta = {
+        "platform": device.platform, "device": device.device_kind,
+        "host": platform.processor() or platform.machine(), "cpu_count": _cpu_count(),
+        "python": sys.version.split()[0], "jax": jax.__version__, "commit": git_commit(),
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
+    }
+    results = {"meta": meta, "cases": []}
+
+    # 1. bunny, mesh to packed hierarchy, at r1 and r2
+    num_points = 20_000 if args.quick else 100_000
+    for key in ("r1", "r2"):
+        total, (stages, space, hierarchy, packed) = timed(
+            lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), repeats)
+        jax.block_until_ready(packed.to_jax())  # warm-up
+        transfer, _ = timed(lambda: jax.block_until_ready(packed.to_jax()), repeats)
+        results["cases"].append({
+            "case": f"bunny mesh -> packed, {key}", "points": num_points,
+            "candidates": len(space.cloud), "units": len(space),
+            "level_sizes": list(hierarchy.level_sizes), "seconds": total, "stages": stages,
+            "to_jax_seconds": transfer})
+
+    # 2. a raw cloud without normals (normal estimation included)
+    raw_points = 20_000 if args.quick else 200_000
+    points = load_object("bunny", num_points=raw_points, seed=1).points
+    for key in ("r1", "r2"):
+        total, (stages, space, hierarchy) = timed(
+            lambda: raw_cloud_pipeline(points, FINGERTIP_RADII[key]), 1)
+        results["cases"].append({
+            "case": f"raw bunny cloud (no normals) -> packed, {key}", "points": raw_points,
+            "candidates": len(space.cloud), "units": len(space),
+            "level_sizes": list(hierarchy.level_sizes), "seconds": total, "stages": stages})
+
+    # 3. clustering alone at 20,000 units (memory: Ward keeps 4 U^2 bytes)
+    num_units = 2_000 if args.quick else 20_000
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=(num_units, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    positions = 0.1 * normals + rng.normal(scale=0.002, size=(num_units, 3))
+    rss_before = _max_rss_gb()
+    total, hierarchy = timed(lambda: hierarchy_from_units(positions, normals), 1)
+    hierarchy.packed()
+    results["cases"].append({
+        "case": "hierarchy_from_units (Ward) + packed", "units": num_units,
+        "level_sizes": list(hierarchy.level_sizes), "seconds": total,
+        "peak_rss_gb": _max_rss_gb(), "peak_rss_before_gb": rss_before})
+
+    name = f"hierarchy_bench_{device.platform}{'_quick' if args.quick else ''}.json"
+    (out / name).write_text(json.dumps(results, indent=2) + "\n")
+    print(f"{'case':52s} {'points':>8s} {'units':>6s} {'seconds':>8s}")
+    for case in results["cases"]:
+        print(f"{case['case']:52s} {case.get('points', ''):>8} {case['units']:>6} "
+              f"{case['seconds']:8.2f}")
+    print(f"wrote {out / name} ({meta['platform']}, {meta['device']}, commit {meta['commit']})")
+
+    if not args.quick:
+        rows = unit_counts()
+        (out / "units_counts.json").write_text(
+            json.dumps({"meta": meta, "lam": FingertipSettings().lam, "rows": rows},
+                       indent=2) + "\n")
+        print(f"{'object':12s} {'r1 units/cand':>14s} {'paper':>6s} {'r2 units/cand':>14s} "
+              f"{'paper':>6s}")
+        for row in rows:
+            p1, p2 = PAPER_COUNTS[row["object"]]
+            print(f"{row['object']:12s} {_cell(row['r1']):>14s} {p1:6d} {_cell(row['r2']):>14s} "
+                  f"{p2:6d}")
+        print(f"wrote {out / 'units_counts.json'} (the table in units_counts.md is written "
+              "by hand from it)")
+
+
+def _cell(entry):
+    return f"{entry['units']}/{entry['candidates']}" if entry["candidates"] else "0"
+
+
+def _max_rss_gb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
+
+
+def _cpu_count():
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+if __name__ == "__main__":
+    main()
