@@ -294,8 +294,13 @@ def hierarchy_from_units(positions, normals, *, levels: int = 4, top: int = 20,
     sizes = level_sizes(n, levels, top)
     l = len(sizes) - 1
 
+    from tqdm import tqdm
+
+    bar = tqdm(total=2, desc=f"clustering {n} units", unit="stage", leave=False,
+               disable=n < 5_000)  # Ward is quadratic: seconds from about 5,000 units on
     embedded = positions + eta * normals  # Eq. (4) is Euclidean in x = p + eta n
     linkage = scipy.cluster.hierarchy.linkage(embedded, method="ward")
+    bar.update()
     left = linkage[:, 0].astype(np.int64)
     right = linkage[:, 1].astype(np.int64)
     count = np.concatenate([np.ones(n, np.int64), linkage[:, 3].astype(np.int64)])
@@ -339,6 +344,8 @@ def hierarchy_from_units(positions, normals, *, levels: int = 4, top: int = 20,
             pos, nrm = _representatives(sorted_pos, sorted_nrm, starts, counts)
             level_pos.append(pos)
             level_nrm.append(nrm)
+    bar.update()
+    bar.close()
     parents = []
     for i in range(l):
         parents.append(np.searchsorted(cell_start[i + 1], cell_start[i], side="right") - 1)

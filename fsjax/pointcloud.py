@@ -290,9 +290,13 @@ def _ply_normals(geometry):
     """Normals stored as vertex properties nx, ny, nz in a point-cloud PLY, if any."""
     meta = getattr(geometry, "metadata", {}) or {}
     ply = meta.get("_ply_raw", {}).get("vertex", {}).get("data")
-    if ply is None or not all(key in ply.dtype.names for key in ("nx", "ny", "nz")):
+    if ply is None:
         return None
-    return np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float64)
+    names = ply.dtype.names if hasattr(ply, "dtype") else tuple(ply)  # array or dict of columns
+    if not names or not all(key in names for key in ("nx", "ny", "nz")):
+        return None
+    return np.stack([np.asarray(ply[key]).ravel() for key in ("nx", "ny", "nz")],
+                    axis=1).astype(np.float64)
 
 
 def subsample(cloud: PointCloud, spacing: float) -> PointCloud:
@@ -348,12 +352,17 @@ def estimate_normals(points, *, k: int = 16) -> np.ndarray:
     if k < 3:
         raise ValueError(f"k must be >= 3 for normal estimation, got {k}")
     k = min(k, n)
+    from tqdm import tqdm
+
+    bar = tqdm(total=3, desc="estimating normals", unit="stage", leave=False,
+               disable=n < 50_000)  # a few seconds from about 100k points on
     tree = cKDTree(points)
     _, nbr = tree.query(points, k=k)  # (N, k)
     local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
     cov = np.einsum("nki,nkj->nij", local, local)
     _, vectors = np.linalg.eigh(cov)
     normals = vectors[:, :, 0]  # (N, 3), eigenvalues ascending
+    bar.update()
 
     rows = np.repeat(np.arange(n), k - 1)
     cols = nbr[:, 1:].ravel()
@@ -363,6 +372,7 @@ def estimate_normals(points, *, k: int = 16) -> np.ndarray:
     tree_graph = scipy.sparse.csgraph.minimum_spanning_tree(graph)
     tree_graph = tree_graph.maximum(tree_graph.T)
     num_comp, comp = scipy.sparse.csgraph.connected_components(tree_graph, directed=False)
+    bar.update()
     centroid = points.mean(axis=0)
     far = np.linalg.norm(points - centroid, axis=1)
     sign = [0.0] * n
@@ -377,4 +387,6 @@ def estimate_normals(points, *, k: int = 16) -> np.ndarray:
         # A node's sign is its parent's times the agreement of the two: walk in BFS order.
         for node, parent, a in zip(order[1:].tolist(), pred[order[1:]].tolist(), agree.tolist()):
             sign[node] = sign[parent] * a
+    bar.update()
+    bar.close()
     return normals * np.asarray(sign)[:, None]

@@ -173,6 +173,14 @@ def test_load_paths(tmp_path):
     trimesh.PointCloud(0.05 * v).export(tmp_path / "cloud.ply")
     cloud = load_object(tmp_path / "cloud.ply")
     assert len(cloud) == 1500 and (np.einsum("ij,ij->i", cloud.normals, v) > 0.95).all()
+    with open(tmp_path / "oriented.ply", "w") as f:  # a cloud PLY with stored normals
+        f.write("ply\nformat ascii 1.0\nelement vertex 1500\n"
+                + "".join(f"property float {c}\n" for c in ("x", "y", "z", "nx", "ny", "nz"))
+                + "end_header\n")
+        for q, m in zip(0.05 * v, -v):  # deliberately inward: stored normals are kept
+            f.write(" ".join(f"{x:.6f}" for x in (*q, *m)) + "\n")
+    stored = load_object(tmp_path / "oriented.ply").normals
+    np.testing.assert_allclose(stored, -v, atol=1e-5)
     np.savez(tmp_path / "bad.npz", pts=v)
     with pytest.raises(ValueError, match="'points'"):
         load_object(tmp_path / "bad.npz")
