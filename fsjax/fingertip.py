@@ -36,14 +36,15 @@ Neighbourhood statistics are computed on a copy of the input cloud thinned to a 
 ``support_spacing * r`` (about 130 points per disc), which bounds the cost for dense clouds;
 candidates ``p_i`` are the cloud subsampled at half the fingertip radius (Sec. V-A: "half of the
 fingertip unit size"; we read "size" as the radius ``r`` because that reproduces the paper's unit
-counts: on the metre-scale bunny, spacing ``r/2`` gives about 2,600 candidates at r1 where the
-paper reports 3,276 units, spacing ``r`` (half the diameter) only about 650).
+counts: on the metre-scale bunny, spacing ``r/2`` gives 2,323 candidates at r1 where the
+paper reports 3,276 units, spacing ``r`` (half the diameter) only 582).
 
-Barrett hand pad: the inner face of the BH8-280 distal link is about 52 mm long and 23 mm wide
-(the distal link STL of the public Barrett models, e.g. ``barrett_hand_description`` of the
-BarrettTechnology ROS packages and OpenRAVE's ``barretthand.robot.xml``, and the hand-model
-module of this package); ``r1`` is its centre-to-long-edge distance (half the width) and ``r2``
-its centre-to-short-edge distance (half the length), as in Sec. V-B.
+Barrett hand pad: the inner face of the BH8-280 distal link is 52 mm long and 23 mm wide.  The
+numbers come from the "inner" collision box of the distal link, ``0.052 x 0.011 x 0.023`` m, in
+``models/hand.urdf.xacro`` of the public ROS model ``jhu-lcsr/barrett_model`` (commit 119ed74),
+the source that ``fsjax.hand.BARRETT_PAD`` and ``assets/barrett.xml`` use too.  ``r1`` is the
+pad's centre-to-long-edge distance (half the width) and ``r2`` its centre-to-short-edge distance
+(half the length), as in Sec. V-B.
 """
 
 from __future__ import annotations

@@ -72,6 +72,9 @@ def test_pad_radii():
     assert FINGERTIP_RADII["r2"] == pytest.approx(0.026)
     assert FINGERTIP_RADII["r1"] == BARRETT_PAD_WIDTH / 2
     assert FINGERTIP_RADII["r2"] == BARRETT_PAD_LENGTH / 2
+    from fsjax.hand import BARRETT_PAD  # the hand model's pad (length, width) agrees
+
+    assert (BARRETT_PAD_LENGTH, BARRETT_PAD_WIDTH) == pytest.approx(BARRETT_PAD)
     assert resolve_radius("r2") == FINGERTIP_RADII["r2"]
     assert resolve_radius(0.02) == 0.02
 
