@@ -148,6 +148,20 @@ def test_packed_equals_unpacked():
     check_packed(h, h.packed())
 
 
+def test_ties_and_duplicates():
+    # a lattice (equal merge heights everywhere) with 30 exact duplicates still nests
+    g = np.arange(20) * 0.005
+    x, y = np.meshgrid(g, g)
+    positions = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    positions = np.concatenate([positions, positions[:30]])
+    normals = np.tile([0.0, 0.0, 1.0], (len(positions), 1))
+    h = hierarchy_from_units(positions, normals)
+    assert h.level_sizes == level_sizes(430, 4, 20)
+    check_packed(h, h.packed())
+    for i in range(h.num_levels):
+        assert np.bincount(h.parent[i]).min() >= 1
+
+
 def test_packed_is_a_pytree():
     positions, normals = random_units(100, seed=4)
     packed = hierarchy_from_units(positions, normals, levels=3, top=10).packed()
