@@ -36,12 +36,14 @@ PAPER_COUNTS = {  # Fig. 6 of the paper: units at r1 / r2
 
 
 def timed(fn, repeats):
-    """Best wall time of ``repeats`` calls and the last result."""
+    """Best wall time of ``repeats`` calls and the result of that call."""
     best, result = np.inf, None
     for _ in range(repeats):
         t = time.perf_counter()
-        result = fn()
-        best = min(best, time.perf_counter() - t)
+        value = fn()
+        elapsed = time.perf_counter() - t
+        if elapsed < best:
+            best, result = elapsed, value
     return best, result
 
 

@@ -350,11 +350,11 @@ def hierarchy_from_units(positions, normals, *, levels: int = 4, top: int = 20,
     for i in range(l):
         parents.append(np.searchsorted(cell_start[i + 1], cell_start[i], side="right") - 1)
 
-    frozen = lambda arrays: tuple(_readonly(a) for a in arrays)  # noqa: E731
     return FingertipHierarchy(
-        level_sizes=sizes, positions=frozen(level_pos), normals=frozen(level_nrm),
-        parent=frozen(parents), cell_start=frozen(cell_start), cell_count=frozen(cell_count),
-        unit_index=_readonly(unit_index), eta=eta, linkage=_readonly(linkage), space=space)
+        level_sizes=sizes, positions=_frozen(level_pos), normals=_frozen(level_nrm),
+        parent=_frozen(parents), cell_start=_frozen(cell_start),
+        cell_count=_frozen(cell_count), unit_index=_readonly(unit_index), eta=eta,
+        linkage=_readonly(linkage), space=space)
 
 
 def _representatives(sorted_pos, sorted_nrm, starts, counts):
@@ -371,6 +371,10 @@ def _representatives(sorted_pos, sorted_nrm, starts, counts):
         nearest = np.argmin(np.linalg.norm(sorted_pos[s:s + c] - pos[k], axis=1))
         nrm[k] = sorted_nrm[s + nearest]
     return pos, nrm
+
+
+def _frozen(arrays) -> tuple:
+    return tuple(_readonly(a) for a in arrays)
 
 
 def _readonly(array):
