@@ -28,6 +28,7 @@ bottom) as well as for closed surfaces.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -176,12 +177,31 @@ def _scale_of(name_or_path) -> float:
 
 
 def _load_geometry(path: Path):
+    """The processed mesh of a file, kept as positions and faces in the user cache folder (the
+    bunny's ASCII PLY takes half a second to parse; the cached arrays a few milliseconds)."""
     import trimesh
 
+    from fsjax._cache import cache_dir, cache_key
+
+    stat = path.stat()
+    key = cache_key(path=str(path.resolve()), size=stat.st_size, mtime=stat.st_mtime_ns,
+                    trimesh=trimesh.__version__)
+    cached = cache_dir("meshes") / f"{path.stem}-{key}.npz"
+    if cached.exists():
+        try:
+            with np.load(cached) as data:
+                return trimesh.Trimesh(data["vertices"], data["faces"], process=False)
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged cache entry: parse the file again
     try:
         geometry = trimesh.load(str(path), force="mesh", process=True)
     except Exception as error:  # trimesh raises a variety of types for unreadable files
         raise ValueError(f"cannot read {path}: {error}") from error
+    if len(geometry.faces):
+        partial = cached.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(partial, vertices=np.asarray(geometry.vertices),
+                 faces=np.asarray(geometry.faces))
+        os.replace(partial, cached)  # atomic: concurrent runs never read half a file
     return geometry
 
 
@@ -271,16 +291,23 @@ def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int
     if suffix not in MESH_SUFFIXES:
         raise ValueError(f"{path}: unsupported file type {suffix!r} "
                          f"(meshes {MESH_SUFFIXES}, clouds .ply/.npz)")
-    if suffix == ".ply":
+    bundled = isinstance(name_or_path, str) and name_or_path in _FILES
+    if suffix == ".ply" and not bundled:  # a PLY file may hold a mesh or a bare cloud
         import trimesh
 
-        geometry = trimesh.load(str(path), process=False)
+        try:
+            geometry = trimesh.load(str(path), process=False)
+        except Exception as error:  # trimesh raises a variety of types for unreadable files
+            raise ValueError(f"cannot read {path}: {error}") from error
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
             points = _as_points(np.asarray(geometry.vertices), f"{path.name}: vertices") * s
             normals = _ply_normals(geometry)
             if normals is None:
                 return PointCloud(points, estimate_normals(points, k=k_normals), name=name)
             return PointCloud(points, normals, name=name)
+        geometry.apply_scale(s)
+        points, normals = sample_surface(geometry, num_points, seed)
+        return PointCloud(points, normals, name=name)
     mesh = load_mesh(path, scale=s)
     points, normals = sample_surface(mesh, num_points, seed)
     return PointCloud(points, normals, name=name)

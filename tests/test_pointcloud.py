@@ -193,3 +193,19 @@ def test_load_paths(tmp_path):
         load_mesh(tmp_path / "with.npz")
     with pytest.raises(ValueError, match="scale"):
         load_object("bunny", scale=-1.0)
+
+
+def test_mesh_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("FSJAX_CACHE_DIR", str(tmp_path / "cache"))
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    path = tmp_path / "ball.off"
+    mesh.export(path)
+    first = load_mesh(path)
+    entries = list((tmp_path / "cache" / "meshes").glob("ball-*.npz"))
+    assert len(entries) == 1
+    second = load_mesh(path)  # from the cache
+    np.testing.assert_array_equal(first.vertices, second.vertices)
+    np.testing.assert_array_equal(first.faces, second.faces)
+    entries[0].write_bytes(b"damaged")
+    third = load_mesh(path)  # a damaged entry is parsed again
+    np.testing.assert_array_equal(first.faces, third.faces)
