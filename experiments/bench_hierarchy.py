@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -114,12 +116,23 @@ def main(argv=None):
         "host": platform.processor() or platform.machine(), "cpu_count": _cpu_count(),
         "python": sys.version.split()[0], "jax": jax.__version__, "commit": git_commit(),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
+        "load_average_1min_at_start": os.getloadavg()[0],
     }
     results = {"meta": meta, "cases": []}
 
     # 1. bunny, mesh to packed hierarchy, at r1 and r2
     num_points = 20_000 if args.quick else 100_000
     for key in ("r1", "r2"):
+        with tempfile.TemporaryDirectory() as empty:  # first call: no parsed-mesh cache
+            previous = os.environ.get("FSJAX_CACHE_DIR")
+            os.environ["FSJAX_CACHE_DIR"] = empty
+            cold, (cold_stages, *_) = timed(
+                lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), 1)
+            if previous is None:
+                del os.environ["FSJAX_CACHE_DIR"]
+            else:
+                os.environ["FSJAX_CACHE_DIR"] = previous
+        bunny_pipeline(num_points, FINGERTIP_RADII[key])  # fills the user cache
         total, (stages, space, hierarchy, packed) = timed(
             lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), repeats)
         jax.block_until_ready(packed.to_jax())  # warm-up
@@ -128,7 +141,7 @@ def main(argv=None):
             "case": f"bunny mesh -> packed, {key}", "points": num_points,
             "candidates": len(space.cloud), "units": len(space),
             "level_sizes": list(hierarchy.level_sizes), "seconds": total, "stages": stages,
-            "to_jax_seconds": transfer})
+            "seconds_cold": cold, "stages_cold": cold_stages, "to_jax_seconds": transfer})
 
     # 2. a raw cloud without normals (normal estimation included)
     raw_points = 20_000 if args.quick else 200_000
@@ -157,10 +170,11 @@ def main(argv=None):
 
     name = f"hierarchy_bench_{device.platform}{'_quick' if args.quick else ''}.json"
     (out / name).write_text(json.dumps(results, indent=2) + "\n")
-    print(f"{'case':52s} {'points':>8s} {'units':>6s} {'seconds':>8s}")
+    print(f"{'case':52s} {'points':>8s} {'units':>6s} {'seconds':>8s} {'cold':>6s}")
     for case in results["cases"]:
+        cold = f"{case['seconds_cold']:6.2f}" if "seconds_cold" in case else ""
         print(f"{case['case']:52s} {case.get('points', ''):>8} {case['units']:>6} "
-              f"{case['seconds']:8.2f}")
+              f"{case['seconds']:8.2f} {cold:>6s}")
     print(f"wrote {out / name} ({meta['platform']}, {meta['device']}, commit {meta['commit']})")
 
     if not args.quick:
