@@ -234,7 +234,7 @@ def _typical_spacing(points: np.ndarray, sample: int = 2000) -> float:
     if points.shape[0] < 2:
         return np.inf
     probe = points[:: max(1, points.shape[0] // sample)]
-    dist, _ = cKDTree(points).query(probe, k=2)
+    dist, _ = cKDTree(points).query(probe, k=2, workers=-1)
     return float(np.median(dist[:, 1]))
 
 

@@ -384,8 +384,9 @@ def estimate_normals(points, *, k: int = 16) -> np.ndarray:
     bar = tqdm(total=3, desc="estimating normals", unit="stage", leave=False,
                disable=n < 50_000)  # a few seconds from about 100k points on
     tree = cKDTree(points)
-    _, nbr = tree.query(points, k=k)  # (N, k)
-    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)  # (N, k, 3)
+    _, nbr = tree.query(points, k=k, workers=-1)  # (N, k)
+    local = points[nbr]  # (N, k, 3)
+    local -= local.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", local, local)
     _, vectors = np.linalg.eigh(cov)
     normals = vectors[:, :, 0]  # (N, 3), eigenvalues ascending
