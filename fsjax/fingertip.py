@@ -260,6 +260,9 @@ def fingertip_space(cloud: PointCloud, radius, settings: FingertipSettings = Fin
         raise ValueError(f"settings must be FingertipSettings, got {type(settings).__name__}")
     r = resolve_radius(radius)
     points, normals = cloud.points, cloud.normals
+    if points.shape[0] < settings.min_neighbours:
+        raise ValueError(f"cloud has {points.shape[0]} points: a neighbourhood of Eq. (2) "
+                         f"needs at least {settings.min_neighbours}")
     if settings.subsample:
         source_index = subsample_indices(points, settings.spacing * r)
     else:

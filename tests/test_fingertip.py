@@ -186,6 +186,8 @@ def test_bad_input():
         fingertip_space(good, 0.5)  # the pad is far larger than the square
     with pytest.raises(ValueError, match="too sparse"):
         fingertip_space(good, 0.003)  # 2 mm spacing, 3 mm radius
+    with pytest.raises(ValueError, match="cloud has 3 points"):
+        fingertip_space(good.select(np.arange(3)), 0.01)
     with pytest.raises(ValueError, match="lam"):
         FingertipSettings(lam=0.0)
     with pytest.raises(ValueError, match="spacing"):
