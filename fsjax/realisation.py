@@ -1,0 +1,907 @@
+"""Grasp realisation (Sec. IV-D) and validation (Sec. V-A, V-C), batched and jitted.
+
+For each synthesised grasp (planned contacts C_g* with inward normals, the nearest manifold
+sample's fingertips and joints Joint_g^):
+
+1. ``align``: the rigid transform that best maps the sample's fingertips onto C_g* in the least
+   squares sense (Kabsch), the paper's "affine transform" of Fig. 4.
+2. ``close``: open the fingers that collide with the object by proportional joint increments,
+   then close every finger until contact, with the Barrett breakaway (a proximal link that meets
+   the object stops, its distal link keeps closing).  This is done KINEMATICALLY: per finger the
+   first-contact flexion is found by a fixed sweep plus bisection of the hand's forward
+   kinematics (``mjx.kinematics``) and the signed distance between the hand's geoms and the
+   object's sphere union (:mod:`fsjax.scene`).  No dynamics is integrated here; the simulated
+   contacts C_g+ are the points where the links first touch.
+3. ``optimise``: gradient descent (optax Adam) on Pose_g and the non-flexion joints (the
+   Barrett spread) to minimise rho = ||C_g+ - C_g*||, the gradient taken numerically (central
+   differences, batched on the device), as in the paper (see ``experiments/results/realisation.md``
+   for the comparison with forward-mode autodiff).
+4. ``verdict``: reject if the hand touches the object anywhere but at the fingertip pads (the
+   collision check of Sec. V-A), or if a finger misses the object; the paper's verdict is the
+   exact L1 quality Q_mu of the realised contacts (positions and normals from the simulation).
+
+All stages are pure functions of one grasp in the functional style ``s = stage(model, s)``,
+vmapped once over the batch; the host API :func:`realise` validates input, chunks, and turns
+every failure into a reason code (never an exception in the middle of a batch).
+
+The dynamic test (:func:`dynamic_test`) and the positioning-error tolerance of Fig. 9
+(:func:`positioning_tolerance`) are separate verdicts.
+
+Shapes: C grasps, K fingers, A actuated coordinates, J joints, U actuators, G hand geoms,
+S object spheres.  Frames: the object frame (that of the point cloud) unless said otherwise;
+the hand frame is the frame of the hand's MJCF world (its base fixed at the origin).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import optax
+from mujoco import mjx
+
+from fsjax.scene import ObjectModel
+
+__all__ = [
+    "RealisationSettings",
+    "Realiser",
+    "REASONS",
+    "kabsch",
+    "make_collision_check",
+    "realise",
+]
+
+# Reason codes of a realised grasp (int8); the first failing check wins, in this order.
+REASONS = {
+    0: "ok",
+    1: "contact not on the object",
+    2: "alignment failed",
+    3: "object too large or too small for the hand",
+    4: "palm or knuckle collides with the object",
+    5: "a finger collides even fully open",
+    6: "a finger closed without touching the object",
+    7: "contact other than at the fingertip pads",
+    8: "realised contacts not force closed (Q <= 0)",
+    9: "dynamically unstable",
+}
+OK, OFF_OBJECT, ALIGN_FAILED, SIZE, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, UNSTABLE = range(10)
+
+# geom roles in the hand
+_PAD, _DISTAL, _PROXIMAL, _PALM = 0, 1, 2, 3
+
+
+@dataclasses.dataclass(frozen=True)
+class RealisationSettings:
+    """Constants of realisation (Sec. IV-D); lengths in metres, angles in radians."""
+
+    open_steps: int = 8  # proportional opening increments of a colliding finger
+    close_steps: int = 12  # samples per multisection round of the first-contact search
+    close_iters: int = 3  # multisection rounds: resolution = range / (close_steps + 1)^iters
+    align_tol: float = 0.03  # rms Kabsch residual above which the alignment failed
+    surface_tol: float = 0.005  # a planned contact farther than this from the surface is off it
+    contact_tol: float = 0.001  # a distal link within this of the object touches it
+    opt_steps: int = 12  # optax steps of the contact optimisation (0 switches it off)
+    opt_lr: float = 0.05  # Adam learning rate, in the scaled variables below
+    pos_scale: float = 0.01  # m per unit of the translation variables
+    rot_scale: float = 0.1  # rad per unit of the rotation variables
+    joint_scale: float = 0.1  # rad per unit of the non-flexion joint variables
+    fd_step: float = 0.1  # central-difference step, scaled units (1 mm, 0.01 rad)
+    mu: float = 0.5  # Coulomb friction coefficient of the paper's Q verdict
+
+
+# ----------------------------------------------------------------------------------------
+# Small geometry kernels (pure JAX, one grasp)
+# ----------------------------------------------------------------------------------------
+
+
+def kabsch(src: jax.Array, dst: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Least-squares rigid transform R src + t ~ dst (Kabsch), for (K, 3) correspondences.
+
+    Returns:
+        R (3, 3), t (3,), rms residual (), and the ratio of the second to the first singular
+        value of the centred source (near 0: the source points are collinear, R is undefined).
+    """
+    cs = src.mean(axis=0)
+    cd = dst.mean(axis=0)
+    h = (src - cs).T @ (dst - cd)
+    u, s, vt = jnp.linalg.svd(h)
+    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    d = jnp.where(d == 0, 1.0, d)
+    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)) @ u.T
+    t = cd - r @ cs
+    rms = jnp.sqrt(jnp.mean(jnp.sum((src @ r.T + t - dst) ** 2, axis=-1)))
+    sv = jnp.linalg.svd(src - cs, compute_uv=False)
+    return r, t, rms, sv[1] / jnp.maximum(sv[0], 1e-12)
+
+
+def _rotvec(w: jax.Array) -> jax.Array:
+    """Rotation matrix of a rotation vector (Rodrigues), smooth at 0."""
+    th2 = jnp.sum(w * w)
+    th = jnp.sqrt(th2 + 1e-24)
+    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], w.dtype)
+    small = th2 < 1e-8
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-24))
+    return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+def _box_sdf(local: jax.Array, half: jax.Array) -> jax.Array:
+    """Signed distance of points (..., 3) in a box's frame to the box of half sizes (3,)."""
+    q = jnp.abs(local) - half
+    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
+    inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    return outside + inside
+
+
+def _capsule_sdf(local, size):
+    z = jnp.clip(local[..., 2], -size[1], size[1])
+    d = local - jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], axis=-1)
+    return jnp.linalg.norm(d, axis=-1) - size[0]
+
+
+def _sphere_sdf(local, size):
+    return jnp.linalg.norm(local, axis=-1) - size[0]
+
+
+def _cylinder_sdf(local, size):
+    dxy = jnp.linalg.norm(local[..., :2], axis=-1) - size[0]
+    dz = jnp.abs(local[..., 2]) - size[1]
+    d = jnp.stack([dxy, dz], axis=-1)
+    return jnp.minimum(jnp.max(d, axis=-1), 0.0) + jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
+
+
+_SDF = {
+    int(mujoco.mjtGeom.mjGEOM_BOX): _box_sdf,
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE): _capsule_sdf,
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): _sphere_sdf,
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER): _cylinder_sdf,
+}
+
+
+# ----------------------------------------------------------------------------------------
+# The static structure of hand + object (host side, built once)
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Tree:
+    """A fixed-base tree of hinge joints read from an MjModel (numpy, static)."""
+
+    parent: tuple  # (B,) parent body of each body, body 0 = world
+    body_rot: np.ndarray  # (B, 3, 3) body frame in its parent
+    body_pos: np.ndarray  # (B, 3)
+    joints: tuple  # per body: ((qpos address, axis (3,), anchor (3,)), ...)
+    qpos0: np.ndarray  # (J,)
+    geom_body: np.ndarray  # (G,)
+    geom_rot: np.ndarray  # (G, 3, 3)
+    geom_pos: np.ndarray  # (G, 3)
+    site_body: np.ndarray  # (K,)
+    site_pos: np.ndarray  # (K, 3)
+
+    @staticmethod
+    def from_model(model: mujoco.MjModel, site_ids: np.ndarray) -> "_Tree":
+        def mat(q):
+            out = np.zeros(9)
+            mujoco.mju_quat2Mat(out, q)
+            return out.reshape(3, 3)
+
+        joints = []
+        for b in range(model.nbody):
+            js = []
+            for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+                if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                    raise ValueError(f"hand joint {model.joint(j).name!r} is not a hinge")
+                js.append((int(model.jnt_qposadr[j]), np.array(model.jnt_axis[j], float),
+                           np.array(model.jnt_pos[j], float)))
+            joints.append(tuple(js))
+        return _Tree(
+            parent=tuple(int(p) for p in model.body_parentid),
+            body_rot=np.stack([mat(model.body_quat[b]) for b in range(model.nbody)]),
+            body_pos=np.array(model.body_pos, float),
+            joints=tuple(joints),
+            qpos0=np.array(model.qpos0, float),
+            geom_body=np.array(model.geom_bodyid),
+            geom_rot=np.stack([mat(model.geom_quat[g]) for g in range(model.ngeom)]),
+            geom_pos=np.array(model.geom_pos, float),
+            site_body=np.array(model.site_bodyid[site_ids]),
+            site_pos=np.array(model.site_pos[site_ids], float),
+        )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Realiser:
+    """Hand and object prepared for realisation: numpy tables (static) and device arrays.
+
+    Build with :meth:`Realiser.build`; hashes by identity so it can be closed over by jit.
+    """
+
+    hand: object  # fsjax.hand.Hand
+    obj: ObjectModel
+    settings: RealisationSettings
+    tree: _Tree  # the hand's kinematic tree
+    geom_type: np.ndarray  # (G,) mjtGeom
+    geom_size: np.ndarray  # (G, 3)
+    geom_role: np.ndarray  # (G,) _PAD/_DISTAL/_PROXIMAL/_PALM
+    geom_finger: np.ndarray  # (G,) finger index, -1 for the palm
+    pad_geom: np.ndarray  # (K,) the pad geom of each finger
+    site_id: np.ndarray  # (K,) site fingertip_k
+    flex_coord: np.ndarray  # (K,) actuated index of each finger's flexion
+    shape_coords: np.ndarray  # (n,) actuated indices that are not flexions (Barrett: spread)
+    prox_joint: np.ndarray  # (K,) qpos index of the proximal joint
+    dist_joint: np.ndarray  # (K,) qpos index of the distal joint
+    prox_ratio: np.ndarray  # (K,) d prox / d flexion of the nominal coupling
+    dist_ratio: np.ndarray  # (K,) d dist / d flexion
+    dist_upper: np.ndarray  # (K,) distal joint upper limit
+    act_joint: np.ndarray  # (U,) qpos index driven by each actuator
+    centres: jax.Array  # (S, 3) float32
+    radii: jax.Array  # (S,) float32
+    span: float  # largest fingertip distance the hand reaches, m
+
+    @staticmethod
+    def build(hand, obj: ObjectModel, settings: RealisationSettings = RealisationSettings()) -> "Realiser":
+        """Read the finger structure from the hand's MJCF and put both on the device."""
+        model = hand.model
+        K = hand.num_fingers
+        site_id = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in hand.site_names])
+        if np.any(site_id < 0):
+            raise ValueError(f"hand {hand.name!r} lacks fingertip sites {hand.site_names}")
+        pad_geom = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"pad_{k}") for k in range(K)])
+        if np.any(pad_geom < 0):
+            raise ValueError(f"hand {hand.name!r} needs geoms pad_0..pad_{K - 1}")
+        dist_body = model.site_bodyid[site_id]
+        if np.any(model.geom_bodyid[pad_geom] != dist_body):
+            raise ValueError("each pad_k must belong to the body of site fingertip_k")
+        prox_body = model.body_parentid[dist_body]
+
+        def body_joint(b):
+            if model.body_jntnum[b] != 1:
+                raise ValueError(f"body {model.body(b).name!r} must have exactly one joint")
+            return int(model.jnt_qposadr[model.body_jntadr[b]])
+
+        dist_joint = np.array([body_joint(b) for b in dist_body])
+        prox_joint = np.array([body_joint(b) for b in prox_body])
+        coupling = np.asarray(hand.coupling)
+        flex_coord = np.array([int(np.argmax(np.abs(coupling[j]))) for j in prox_joint])
+        for k in range(K):
+            drives = np.nonzero(np.abs(coupling[:, flex_coord[k]]) > 0)[0]
+            if not set(drives) <= {prox_joint[k], dist_joint[k]}:
+                raise ValueError(f"flexion coordinate of finger {k} drives joints of other fingers")
+        shape_coords = np.array([a for a in range(hand.num_actuated) if a not in set(flex_coord)], dtype=np.int64)
+        prox_ratio = coupling[prox_joint, flex_coord]
+        dist_ratio = coupling[dist_joint, flex_coord]
+        if np.any(prox_ratio <= 0):
+            raise ValueError("flexion must close the proximal joint with a positive ratio")
+        jnt_of_qpos = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
+        dist_upper = np.array([model.jnt_range[jnt_of_qpos[j], 1] for j in dist_joint])
+
+        G = model.ngeom
+        role = np.full(G, _PALM)
+        finger = np.full(G, -1)
+        for k in range(K):
+            role[model.geom_bodyid == prox_body[k]] = _PROXIMAL
+            finger[model.geom_bodyid == prox_body[k]] = k
+            role[model.geom_bodyid == dist_body[k]] = _DISTAL
+            finger[model.geom_bodyid == dist_body[k]] = k
+            role[pad_geom[k]] = _PAD
+        gtype = np.asarray(model.geom_type)
+        for g in range(G):
+            if int(gtype[g]) not in _SDF:
+                raise ValueError(f"hand geom {model.geom(g).name!r}: type {gtype[g]} not supported "
+                                 "(use boxes, capsules, spheres or cylinders)")
+        act_joint = np.array([int(model.jnt_qposadr[model.actuator_trnid[u, 0]]) for u in range(model.nu)])
+
+        # The largest fingertip spread, from random configurations (host, once).
+        rng = np.random.default_rng(0)
+        qs = hand.sample_q(rng, 256)
+        tips = np.asarray(jax.vmap(lambda q: hand.fingertip_poses(q)[0])(jnp.asarray(qs, jnp.float32)))
+        span = float(np.max(np.linalg.norm(tips[:, :, None] - tips[:, None], axis=-1)))
+
+        return Realiser(
+            hand=hand, obj=obj, settings=settings, tree=_Tree.from_model(model, site_id),
+            geom_type=gtype, geom_size=np.asarray(model.geom_size, np.float64), geom_role=role,
+            geom_finger=finger, pad_geom=pad_geom, site_id=site_id, flex_coord=flex_coord,
+            shape_coords=shape_coords, prox_joint=prox_joint, dist_joint=dist_joint,
+            prox_ratio=prox_ratio, dist_ratio=dist_ratio, dist_upper=dist_upper, act_joint=act_joint,
+            centres=jnp.asarray(obj.centres, jnp.float32), radii=jnp.asarray(obj.radii, jnp.float32),
+            span=span,
+        )
+
+    # -- masks -----------------------------------------------------------------------------
+    @property
+    def num_fingers(self) -> int:
+        return int(self.pad_geom.shape[0])
+
+    def _mask(self, roles) -> np.ndarray:
+        """(K, G) bool: geoms of finger k with one of the given roles."""
+        K = self.num_fingers
+        return np.stack([(self.geom_finger == k) & np.isin(self.geom_role, roles) for k in range(K)])
+
+
+# ----------------------------------------------------------------------------------------
+# Kinematics and distances (one configuration)
+# ----------------------------------------------------------------------------------------
+
+
+def _axis_rot(axis: np.ndarray, angle: jax.Array) -> jax.Array:
+    """Rotation about a fixed unit axis by a traced angle (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    k = jnp.asarray(k, angle.dtype)
+    return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def _kinematics(rz: Realiser, qpos: jax.Array):
+    """Forward kinematics of the hand for one qpos (J,): geom frames (G,3), (G,3,3), sites (K,3).
+
+    The same computation as ``mj_kinematics`` / ``mjx.kinematics`` for a fixed-base tree of
+    hinges (tested against MuJoCo), written out over the static tree: a much smaller graph
+    than ``mjx.kinematics`` (which also fills every other Data field), so the many closing
+    evaluations compile in seconds instead of minutes.
+    """
+    t = rz.tree
+    dtype = qpos.dtype
+    rots = [jnp.eye(3, dtype=dtype)]
+    poss = [jnp.zeros(3, dtype)]
+    for b in range(1, len(t.parent)):
+        rp, pp = rots[t.parent[b]], poss[t.parent[b]]
+        r = rp @ jnp.asarray(t.body_rot[b], dtype)
+        p = pp + rp @ jnp.asarray(t.body_pos[b], dtype)
+        for adr, axis, anchor in t.joints[b]:
+            anchor_j = jnp.asarray(anchor, dtype)
+            world_anchor = r @ anchor_j + p
+            r = r @ _axis_rot(axis, qpos[adr] - t.qpos0[adr])
+            p = world_anchor - r @ anchor_j
+        rots.append(r)
+        poss.append(p)
+    rot_b = jnp.stack(rots)
+    pos_b = jnp.stack(poss)
+    gb = t.geom_body
+    geom_xmat = rot_b[gb] @ jnp.asarray(t.geom_rot, dtype)
+    geom_xpos = pos_b[gb] + jnp.einsum("gij,gj->gi", rot_b[gb], jnp.asarray(t.geom_pos, dtype))
+    sb = t.site_body
+    site_xpos = pos_b[sb] + jnp.einsum("kij,kj->ki", rot_b[sb], jnp.asarray(t.site_pos, dtype))
+    return geom_xpos, geom_xmat, site_xpos
+
+
+def _geom_phi(rz: Realiser, geom_xpos, geom_xmat, centres_h, geoms=None) -> tuple[jax.Array, jax.Array]:
+    """Signed distance (G',) of hand geoms to the sphere union, and each one's nearest sphere.
+
+    ``geoms``: static indices of the geoms to evaluate (default all G); the others get +inf.
+    """
+    G = rz.geom_type.shape[0]
+    geoms = np.arange(G) if geoms is None else np.asarray(geoms)
+    size = jnp.asarray(rz.geom_size, centres_h.dtype)
+    phi = jnp.full((G, centres_h.shape[0]), jnp.inf, centres_h.dtype)
+    for gtype in np.unique(rz.geom_type[geoms]):
+        idx = geoms[rz.geom_type[geoms] == gtype]
+        local = jnp.einsum("gji,gsj->gsi", geom_xmat[idx], centres_h[None] - geom_xpos[idx][:, None])
+        phi = phi.at[idx].set(jax.vmap(_SDF[int(gtype)])(local, size[idx]) - rz.radii[None])
+    return jnp.min(phi, axis=1), jnp.argmin(phi, axis=1)
+
+
+def _masked_min(phi: jax.Array, mask: np.ndarray) -> jax.Array:
+    """(K,) minimum of phi (G,) over each finger's masked geoms."""
+    return jnp.min(jnp.where(jnp.asarray(mask), phi[None], jnp.inf), axis=1)
+
+
+def _box_contact(local: jax.Array, half: jax.Array) -> jax.Array:
+    """Unit direction (3,), in the box frame, from the box towards a point ``local``."""
+    cl = jnp.clip(local, -half, half)
+    diff = local - cl
+    dn = jnp.linalg.norm(diff)
+    q = jnp.abs(local) - half
+    axis = jnp.argmax(q)
+    inside_dir = jnp.zeros(3, local.dtype).at[axis].set(jnp.sign(local[axis]) + (local[axis] == 0))
+    return jnp.where(dn > 1e-9, diff / jnp.maximum(dn, 1e-12), inside_dir)
+
+
+def _generic_contact(rz: Realiser, g: int, local: jax.Array) -> jax.Array:
+    """Direction from geom g (its frame) to the point ``local``: the SDF gradient."""
+    if int(rz.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX):
+        return _box_contact(local, jnp.asarray(rz.geom_size[g], local.dtype))
+    grad = jax.grad(lambda x: _SDF[int(rz.geom_type[g])](x, jnp.asarray(rz.geom_size[g], x.dtype)))(local)
+    return grad / jnp.maximum(jnp.linalg.norm(grad), 1e-12)
+
+
+# ----------------------------------------------------------------------------------------
+# The pipeline state and its stages
+# ----------------------------------------------------------------------------------------
+
+
+class Closure(NamedTuple):
+    """The hand after open-and-close (hand frame), for one grasp."""
+
+    qpos: jax.Array  # (J,) joint positions
+    phi: jax.Array  # (G,) signed distance of every hand geom to the object
+    sphere: jax.Array  # (G,) nearest object sphere of every geom
+    geom_xpos: jax.Array  # (G, 3)
+    geom_xmat: jax.Array  # (G, 3, 3)
+    site: jax.Array  # (K, 3) fingertip site positions
+    blocked: jax.Array  # (K,) finger collides even fully open
+    missed: jax.Array  # (K,) finger closed to its limit without a distal contact
+    breakaway: jax.Array  # (K,) proximal link stopped on the object, distal closed on
+    palm_phi: jax.Array  # () distance of the palm/knuckle geoms to the object
+
+
+def _pose_apply(rot, trans, centre, z, rz: Realiser):
+    """Perturbed hand pose: rotation about the contact centroid, then translation."""
+    s = rz.settings
+    dr = _rotvec(z[:3] * s.rot_scale)
+    r = dr @ rot
+    t = dr @ (trans - centre) + centre + z[3:6] * s.pos_scale
+    return r, t
+
+
+def _close(rz: Realiser, q0: jax.Array, centres_h: jax.Array) -> Closure:
+    """Open colliding fingers, then close all until contact, with breakaway (Sec. IV-D).
+
+    Opening: a finger that collides at q0 is opened by proportional increments
+    a0 - i/T (a0 - lower), i = 0..T (``open_steps``), to the first collision-free one.
+    Closing, in two phases run by one scan: (1) every finger's flexion closes along the nominal
+    coupling from its opened value until any of its links touches; (2) a finger whose
+    proximal link touched first (and not its distal link) keeps its proximal joint and closes
+    its distal joint alone until the distal link touches (breakaway).  Each phase finds the
+    first contact by multisection: ``close_iters`` rounds of ``close_steps`` samples of the
+    bracket, so the flexion resolution is range / (close_steps + 1)^close_iters.
+
+    Args:
+        q0: (A,) actuated coordinates to start from (Joint_g).
+        centres_h: (S, 3) object sphere centres in the hand frame.
+    """
+    s = rz.settings
+    hand = rz.hand
+    dtype = centres_h.dtype
+    K = rz.num_fingers
+    m_fin = jnp.asarray(rz._mask([_PAD, _DISTAL, _PROXIMAL]))
+    m_dist = jnp.asarray(rz._mask([_PAD, _DISTAL]))
+    m_prox = jnp.asarray(rz._mask([_PROXIMAL]))
+    palm = jnp.asarray(rz.geom_role == _PALM)
+    lower = jnp.asarray(hand.lower[rz.flex_coord], dtype)
+    upper = jnp.asarray(hand.upper[rz.flex_coord], dtype)
+    prox_r = jnp.asarray(rz.prox_ratio, dtype)
+    dist_r = jnp.asarray(rz.dist_ratio, dtype)
+    dist_up = jnp.asarray(rz.dist_upper, dtype)
+    base = hand.qpos(q0)  # (J,) spread etc. from q0
+    pj, dj = rz.prox_joint, rz.dist_joint
+
+    def qpos_of(prox, dist):
+        return base.at[pj].set(prox).at[dj].set(jnp.minimum(dist, dist_up))
+
+    finger_geoms = np.nonzero(rz.geom_finger >= 0)[0]  # the palm does not move while closing
+
+    def phis(prox, dist, geoms=finger_geoms):
+        xpos, xmat, _ = _kinematics(rz, qpos_of(prox, dist))
+        return _geom_phi(rz, xpos, xmat, centres_h, geoms)[0]
+
+    def masked(phi, mask):  # (G,), (K,G) -> (K,)
+        return jnp.min(jnp.where(mask, phi[None], jnp.inf), axis=1)
+
+    a0 = jnp.clip(q0[rz.flex_coord], lower, upper)
+
+    # Opening: the first collision-free proportional increment per finger.
+    frac = jnp.linspace(0.0, 1.0, s.open_steps + 1, dtype=dtype)
+    a_cand = a0[None] - frac[:, None] * (a0 - lower)[None]  # (T_o+1, K)
+    phi_open = jax.vmap(lambda a: phis(prox_r * a, dist_r * a))(a_cand)  # (T_o+1, G)
+    free = jax.vmap(lambda p: masked(p, m_fin))(phi_open) >= 0.0  # (T_o+1, K)
+    blocked = ~jnp.any(free, axis=0)
+    a_open = jnp.take_along_axis(a_cand, jnp.argmax(free, axis=0)[None], axis=0)[0]
+    a_open = jnp.where(blocked, lower, a_open)
+
+    # Closing: per phase, joints are affine in the searched parameter x (K,):
+    # prox = p0 + p1 x, dist = d0 + d1 x; contact = min phi over the phase's geoms <= 0.
+    steps = s.close_steps
+    fr = jnp.linspace(0.0, 1.0, steps + 1, dtype=dtype)[1:]
+
+    def first_contact(p0, p1, d0, d1, mask, lo, hi):
+        def rnd(carry, _):
+            lo, hi, found = carry
+            xs = lo[None] + fr[:, None] * (hi - lo)[None]  # (T, K)
+            hit = jax.vmap(lambda x: masked(phis(p0 + p1 * x, d0 + d1 * x), mask))(xs) <= 0.0
+            anyh = jnp.any(hit, axis=0)
+            j = jnp.argmax(hit, axis=0)
+            new_hi = jnp.take_along_axis(xs, j[None], axis=0)[0]
+            new_lo = jnp.where(j == 0, lo, jnp.take_along_axis(xs, jnp.maximum(j - 1, 0)[None], axis=0)[0])
+            return (jnp.where(anyh, new_lo, lo), jnp.where(anyh, new_hi, hi), found | anyh), None
+
+        (lo, hi, found), _ = jax.lax.scan(rnd, (lo, hi, jnp.zeros(K, bool)), None, length=s.close_iters)
+        return hi, found
+
+    zeros = jnp.zeros(K, dtype)
+
+    def phase(carry, ph):
+        a_c, any_hit, brk = carry
+        first = ph == 0
+        prox_c = prox_r * a_c
+        dist_c = jnp.minimum(dist_r * a_c, dist_up)
+        p0 = jnp.where(first, zeros, prox_c)
+        p1 = jnp.where(first, prox_r, zeros)
+        d1 = jnp.where(first, dist_r, jnp.ones(K, dtype))
+        mask = jnp.where(first, m_fin, m_dist)
+        lo = jnp.where(first, a_open, dist_c)
+        hi = jnp.where(first, upper, dist_up)
+        x, found = first_contact(p0, p1, zeros, d1, mask, lo, hi)
+        return (jnp.where(first, x, a_c), jnp.where(first, found, any_hit), brk), (x, found)
+
+    init = (a_open, jnp.zeros(K, bool), jnp.zeros(K, bool))
+    # phase 0 sets a_c; phase 1 closes the distal joints from there (used only on breakaway)
+    (a_c, any_hit, _), (xs, founds) = jax.lax.scan(phase, init, jnp.arange(2))
+    a_c = jnp.where(any_hit, a_c, upper)
+    prox_c = prox_r * a_c
+    dist_c = jnp.minimum(dist_r * a_c, dist_up)
+    # which link stopped phase 0: recomputed cheaply from the final-state distances below
+    dist_b = jnp.where(founds[1], xs[1], dist_up)
+
+    # One evaluation at the end of phase 0 decides breakaway (proximal touched, distal not).
+    phi_c = phis(prox_c, dist_c)
+    breakaway = any_hit & (masked(phi_c, m_prox) <= 0.0) & (masked(phi_c, m_dist) > 0.0)
+    dist_f = jnp.where(breakaway, dist_b, dist_c)
+    missed = (~any_hit) | (breakaway & ~founds[1])
+
+    qpos = qpos_of(prox_c, dist_f)
+    xpos, xmat, site = _kinematics(rz, qpos)
+    phi, sphere = _geom_phi(rz, xpos, xmat, centres_h)
+    palm_phi = jnp.min(jnp.where(palm, phi, jnp.inf))
+    return Closure(qpos=qpos, phi=phi, sphere=sphere, geom_xpos=xpos, geom_xmat=xmat,
+                   site=site, blocked=blocked, missed=missed, breakaway=breakaway, palm_phi=palm_phi)
+
+
+class Contacts(NamedTuple):
+    """Realised contacts of one grasp, in the HAND frame."""
+
+    positions: jax.Array  # (K, 3) contact points on the object (fingertip site if none)
+    normals: jax.Array  # (K, 3) inward object normals at them
+    on_pad: jax.Array  # (K,) the finger touches the object with its pad
+    touching: jax.Array  # (K,) the finger's distal link touches the object
+    non_pad: jax.Array  # () some geom other than a pad touches the object
+
+
+def _contacts(rz: Realiser, c: Closure, centres_h: jax.Array) -> Contacts:
+    """Contact points and normals of each finger's distal link at the closed configuration.
+
+    For the geom g nearest the object and its nearest sphere (centre x, radius r): the
+    inward object normal is the unit vector u from g towards x, the contact point x - r u.
+    """
+    s = rz.settings
+    m_dist = rz._mask([_PAD, _DISTAL])
+    positions, normals = [], []
+    for k in range(rz.num_fingers):
+        idx = np.nonzero(m_dist[k])[0]
+        phis = c.phi[idx]
+        j = jnp.argmin(phis)
+        pts, nrms = [], []
+        for g in idx:
+            sph = c.sphere[g]
+            centre = centres_h[sph]
+            local = c.geom_xmat[g].T @ (centre - c.geom_xpos[g])
+            u = c.geom_xmat[g] @ _generic_contact(rz, int(g), local)
+            pts.append(centre - rz.radii[sph] * u)
+            nrms.append(u)
+        touch = phis[j] <= s.contact_tol
+        positions.append(jnp.where(touch, jnp.stack(pts)[j], c.site[k]))
+        normals.append(jnp.stack(nrms)[j])
+    touching = _masked_min(c.phi, m_dist) <= s.contact_tol
+    on_pad = c.phi[rz.pad_geom] <= s.contact_tol
+    non_pad_mask = jnp.asarray(rz.geom_role != _PAD)
+    non_pad = jnp.min(jnp.where(non_pad_mask, c.phi, jnp.inf)) <= 0.0
+    return Contacts(jnp.stack(positions), jnp.stack(normals), on_pad, touching, non_pad)
+
+
+class Problem(NamedTuple):
+    """One grasp to realise (object frame unless said)."""
+
+    targets: jax.Array  # (K, 3) planned contacts C_g*
+    tips: jax.Array  # (K, 3) the manifold sample's fingertips, hand frame
+    q0: jax.Array  # (A,) the sample's actuated coordinates Joint_g^
+
+
+class State(NamedTuple):
+    """The realisation of one grasp as it moves through the stages."""
+
+    rot: jax.Array  # (3, 3) hand base orientation in the object frame (Pose_g), aligned
+    trans: jax.Array  # (3,) hand base position, aligned
+    align_rms: jax.Array  # () Kabsch residual
+    align_ok: jax.Array  # () bool
+    z: jax.Array  # (n,) optimised variables (pose and non-flexion joints), scaled
+    rho_init: jax.Array  # () rho after the first open-and-close
+    rho: jax.Array  # () rho at z
+
+
+def align(rz: Realiser, p: Problem) -> State:
+    """Stage 1: Kabsch alignment of the sample's fingertips onto C_g* (Fig. 4)."""
+    r, t, rms, cond = kabsch(p.tips, p.targets)
+    ok = (rms <= rz.settings.align_tol) & (cond > 1e-4) & jnp.all(jnp.isfinite(r))
+    r = jnp.where(ok, r, jnp.eye(3, dtype=r.dtype))
+    t = jnp.where(ok, t, jnp.zeros(3, t.dtype))
+    zero = jnp.zeros((), p.targets.dtype)
+    return State(r, t, rms, ok, jnp.zeros(_num_vars(rz), p.targets.dtype), zero, zero)
+
+
+def _perturbed(rz: Realiser, p: Problem, st: State, z: jax.Array):
+    """Hand pose (R, t) and actuated coordinates q for scaled variables z."""
+    r, t = _pose_apply(st.rot, st.trans, p.targets.mean(axis=0), z, rz)
+    q = p.q0
+    if rz.shape_coords.size:
+        sc = rz.shape_coords
+        lo = jnp.asarray(rz.hand.lower[sc], q.dtype)
+        hi = jnp.asarray(rz.hand.upper[sc], q.dtype)
+        q = q.at[sc].set(jnp.clip(q[sc] + z[6:] * rz.settings.joint_scale, lo, hi))
+    return r, t, q
+
+
+def _closure_at(rz: Realiser, p: Problem, st: State, z: jax.Array):
+    """Open-and-close at the pose/joints given by z: rho^2 and the pieces (hand frame)."""
+    r, t, q = _perturbed(rz, p, st, z)
+    centres_h = (rz.centres - t) @ r  # R^T (c - t), row form
+    c = _close(rz, q, centres_h)
+    ct = _contacts(rz, c, centres_h)
+    realised = ct.positions @ r.T + t
+    rho2 = jnp.sum((realised - p.targets) ** 2)
+    return rho2, c, ct
+
+
+def _num_vars(rz: Realiser) -> int:
+    return 6 + int(rz.shape_coords.size)
+
+
+def _penalty(c: Closure, ct: Contacts) -> jax.Array:
+    """1 where the closure is not a clean pad grasp (used to rank optimisation iterates)."""
+    bad = jnp.any(c.blocked) | jnp.any(c.missed) | ct.non_pad | ~jnp.all(ct.on_pad)
+    return bad.astype(jnp.float32)
+
+
+def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Contacts]:
+    """Stages 2-3: open-and-close, then minimise rho = ||C_g+ - C_g*|| (Sec. IV-D).
+
+    Variables: the pose (rotation about the contacts' centroid, translation) and the
+    non-flexion joints (the Barrett spread); the flexions follow from closing.  The gradient
+    is numerical, as in the paper: central differences in every variable, i.e. 2n + 1
+    closures per step evaluated as one vmap (probe 0 is the current point); optax Adam.
+    The best evaluated iterate (clean pad grasps first, then lowest rho) is kept, so the
+    optimisation never returns a worse grasp than the plain alignment.  The closure is
+    traced once (one vmapped call inside one scan), which keeps the compile short.
+    """
+    s = rz.settings
+    n = _num_vars(rz)
+    dtype = p.targets.dtype
+    h = s.fd_step
+    eye = jnp.eye(n, dtype=dtype) * h
+    probes = jnp.concatenate([jnp.zeros((1, n), dtype), eye, -eye])  # (2n+1, n)
+    opt = optax.adam(s.opt_lr)
+    steps = max(s.opt_steps, 0) + 1  # the last round only evaluates
+
+    def evaluate(z):
+        if s.opt_steps > 0:
+            rho2, c, ct = jax.vmap(lambda dz: _closure_at(rz, p, st, z + dz))(probes)
+            grad = (rho2[1:n + 1] - rho2[n + 1:]) / (2.0 * h)
+            first = jax.tree_util.tree_map(lambda x: x[0], (rho2, c, ct))
+            return first, grad
+        return _closure_at(rz, p, st, z), jnp.zeros(n, dtype)
+
+    def step(carry, _):
+        z, opt_state, best = carry
+        (rho2, c, ct), grad = evaluate(z)
+        score = jnp.sqrt(rho2) + _penalty(c, ct)
+        better = score < best[0]
+        best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
+                                      (score, z, jnp.sqrt(rho2), c, ct), best)
+        upd, opt_state = opt.update(grad, opt_state, z)
+        return (optax.apply_updates(z, upd), opt_state, best), jnp.sqrt(rho2)
+
+    z0 = st.z
+    (rho2_0, c0, ct0), _ = jax.eval_shape(evaluate, z0)
+    init_best = (jnp.asarray(jnp.inf, dtype), z0, jnp.zeros((), dtype),
+                 jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), c0),
+                 jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), ct0))
+    (_, _, best), trace = jax.lax.scan(step, (z0, opt.init(z0), init_best), None, length=steps)
+    _, z_best, rho_best, c, ct = best
+    return st._replace(z=z_best, rho_init=trace[0], rho=rho_best), c, ct
+
+
+class Outcome(NamedTuple):
+    """Everything realisation reports for one grasp (object frame)."""
+
+    rot: jax.Array  # (3, 3) hand base orientation
+    trans: jax.Array  # (3,) hand base position
+    q: jax.Array  # (A,) actuated coordinates (non-flexion ones optimised)
+    qpos: jax.Array  # (J,) hand joints
+    positions: jax.Array  # (K, 3) realised contacts C_g+
+    normals: jax.Array  # (K, 3) inward normals at C_g+
+    on_pad: jax.Array  # (K,) bool
+    rho_init: jax.Array  # () ||C_g+ - C_g*|| after alignment and closing
+    rho: jax.Array  # () after contact optimisation
+    align_rms: jax.Array  # ()
+    surface_dist: jax.Array  # (K,) |signed distance| of the planned contacts to the object
+    reason: jax.Array  # () int32, geometric reason code (0..7)
+    breakaway: jax.Array  # (K,)
+
+
+def verdict(rz: Realiser, p: Problem, st: State, c: Closure, ct: Contacts) -> Outcome:
+    """Stage 4: the geometric verdict of Sec. V-A at the optimised configuration."""
+    r, t, q = _perturbed(rz, p, st, st.z)
+    sd = jnp.min(jnp.linalg.norm(p.targets[:, None] - rz.centres[None], axis=-1) - rz.radii[None], axis=1)
+    off = jnp.any(jnp.abs(sd) > rz.settings.surface_tol) | ~jnp.all(jnp.isfinite(p.targets))
+    reason = jnp.select(
+        [off, ~st.align_ok, c.palm_phi < 0.0, jnp.any(c.blocked), jnp.any(c.missed) | ~jnp.all(ct.touching),
+         ct.non_pad | ~jnp.all(ct.on_pad)],
+        [OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD], OK)
+    return Outcome(
+        rot=r, trans=t, q=q, qpos=c.qpos, positions=ct.positions @ r.T + t, normals=ct.normals @ r.T,
+        on_pad=ct.on_pad, rho_init=st.rho_init, rho=st.rho, align_rms=st.align_rms,
+        surface_dist=jnp.abs(sd), reason=reason.astype(jnp.int32), breakaway=c.breakaway)
+
+
+def realise_one(rz: Realiser, p: Problem) -> Outcome:
+    """The whole realisation of one grasp: ``align -> optimise (open, close) -> verdict``."""
+    st = align(rz, p)
+    st, c, ct = optimise(rz, p, st)
+    return verdict(rz, p, st, c, ct)
+
+
+def make_realise_kernel(rz: Realiser):
+    """A jitted, vmapped ``(targets (C,K,3), tips (C,K,3), q0 (C,A)) -> Outcome`` (leading C)."""
+    return jax.jit(jax.vmap(lambda a, b, c: realise_one(rz, Problem(a, b, c))))
+
+
+def make_collision_check(rz: Realiser):
+    """Restart rule (c) of Sec. V-A as a pure, jittable function for the search.
+
+    Returns ``check(targets (..., K, 3), tips (..., K, 3), q (..., A)) -> (...,) bool``: True
+    when the hand, aligned by Kabsch (sample fingertips ``tips`` in the hand frame onto the
+    contacts ``targets`` in the object frame) with the sample's joints ``q`` (nominal coupling),
+    touches the object nowhere but at its fingertip pads.  "Touches" is a signed distance
+    <= -``settings.contact_tol`` (a pad sitting exactly on the surface puts its own distal
+    link within that tolerance).  Cost: one kinematics and G x S box distances per grasp.
+    """
+    tol = rz.settings.contact_tol
+    non_pad = jnp.asarray(rz.geom_role != _PAD)
+
+    def one(targets, tips, q):
+        r, t, rms, cond = kabsch(tips, targets)
+        ok = (rms <= rz.settings.align_tol) & (cond > 1e-4)
+        centres_h = (rz.centres - t) @ r
+        xpos, xmat, _ = _kinematics(rz, rz.hand.qpos(q))
+        phi, _ = _geom_phi(rz, xpos, xmat, centres_h)
+        return ok & (jnp.min(jnp.where(non_pad, phi, jnp.inf)) > -tol)
+
+    def check(targets, tips, q):
+        batch = targets.shape[:-2]
+        f = one
+        for _ in batch:
+            f = jax.vmap(f)
+        return f(targets, tips, q)
+
+    return check
+
+
+# ----------------------------------------------------------------------------------------
+# Host API
+# ----------------------------------------------------------------------------------------
+
+
+def _mat_to_quat(r: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions, wxyz (MuJoCo's order)."""
+    flat = r.reshape(-1, 3, 3)
+    out = np.zeros((flat.shape[0], 4))
+    for i, m in enumerate(flat):
+        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(m, np.float64).reshape(9))
+    return out.reshape(r.shape[:-2] + (4,))
+
+
+def size_problem(rz: Realiser) -> str:
+    """A non-empty message when the object cannot be grasped by this hand at all.
+
+    Too large: its smallest bounding-box side exceeds the largest fingertip spread the hand
+    reaches.  Too small: its largest side is shorter than a pad's width (no three pads fit).
+    """
+    ext = np.asarray(rz.obj.extent)
+    if ext.min() > rz.span:
+        return f"object too large: smallest extent {ext.min():.3f} m > hand span {rz.span:.3f} m"
+    if ext.max() < rz.hand.pad_size[1]:
+        return f"object too small: largest extent {ext.max():.4f} m < pad width {rz.hand.pad_size[1]} m"
+    return ""
+
+
+def realise(batch, rz: Realiser, manifold_positions: np.ndarray, *, chunk: int = 256,
+            kernel=None, exact_quality: bool = True):
+    """Realise a :class:`~fsjax.grasps.GraspBatch` (Sec. IV-D) and give the paper's verdict.
+
+    Args:
+        batch: grasps from the search: ``positions`` (C,K,3) planned contacts, ``sample`` (C,)
+            manifold indices, ``joints`` (C,A) their actuated values.
+        rz: the prepared hand + object (:meth:`Realiser.build`).
+        manifold_positions: (M, K, 3) fingertip positions of the manifold samples, hand frame.
+        chunk: grasps per device call (the last chunk is padded, so one compile serves all).
+        kernel: a kernel from :func:`make_realise_kernel` to reuse (built if None).
+        exact_quality: the verdict's Q by :func:`fsjax.quality.l1_quality_exact` (host, exact);
+            False uses the batched JAX :func:`fsjax.quality.l1_quality` (an upper bound).
+
+    Returns:
+        a copy of ``batch`` whose ``realised`` dict holds (C, ...) arrays: ``hand_pos``,
+        ``hand_quat`` (wxyz), ``hand_rot``, ``hand_q`` (C,A), ``hand_qpos`` (C,J), ``contacts``,
+        ``contact_normals``, ``on_pad``, ``breakaway``, ``rho_init``, ``rho``, ``align_rms``,
+        ``surface_dist``, ``quality`` (realised Q, NaN where not all fingers touch at pads),
+        ``collision_free``, ``force_closed`` and ``reason`` (int8, :data:`REASONS`).
+
+    Bad rows (non-finite contacts, sample index out of range) get a reason code, not an error;
+    inconsistent shapes raise ValueError.
+    """
+    import dataclasses as _dc
+
+    from fsjax import quality as _quality
+
+    hand = rz.hand
+    pos = np.asarray(batch.positions, np.float64)
+    C = pos.shape[0]
+    K, A = rz.num_fingers, hand.num_actuated
+    if pos.shape != (C, K, 3):
+        raise ValueError(f"batch.positions must be (C, {K}, 3) for hand {hand.name!r}, got {pos.shape}")
+    joints = np.asarray(batch.joints, np.float64)
+    sample = np.asarray(batch.sample)
+    mp = np.asarray(manifold_positions, np.float64)
+    if joints.shape != (C, A) or sample.shape != (C,):
+        raise ValueError(f"batch.joints must be (C, {A}) and batch.sample (C,), got {joints.shape}, {sample.shape}")
+    if mp.ndim != 3 or mp.shape[1:] != (K, 3):
+        raise ValueError(f"manifold_positions must be (M, {K}, 3), got {mp.shape}")
+    bad_row = ~np.all(np.isfinite(pos).reshape(C, -1), axis=1) | ~np.all(np.isfinite(joints), axis=1)
+    bad_sample = (sample < 0) | (sample >= mp.shape[0])
+    tips = mp[np.clip(sample, 0, mp.shape[0] - 1)]
+    pos_in = np.where(bad_row[:, None, None], rz.obj.com, pos)
+    q_in = np.clip(np.where(bad_row[:, None], hand.lower, joints), hand.lower, hand.upper)
+    if kernel is None:
+        kernel = make_realise_kernel(rz)
+    outs = []
+    for s in range(0, max(C, 1), chunk):
+        n = min(chunk, C - s)
+        if n <= 0:
+            break
+        pad = chunk - n if C > chunk else 0
+
+        def padded(x):
+            x = x[s:s + n]
+            return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
+
+        o = kernel(jnp.asarray(padded(pos_in), jnp.float32), jnp.asarray(padded(tips), jnp.float32),
+                   jnp.asarray(padded(q_in), jnp.float32))
+        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], o))
+    o = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+    reason = o.reason.astype(np.int8)
+    reason = np.where(bad_row, OFF_OBJECT, np.where(bad_sample & (reason == OK), ALIGN_FAILED, reason))
+    problem = size_problem(rz)
+    if problem:
+        reason = np.where(reason == OK, SIZE, reason)
+    reason = reason.astype(np.int8)
+    realised_ok = reason == OK
+    quality = np.full(C, np.nan)
+    if realised_ok.any():
+        args = dict(center=rz.obj.com, mu=rz.settings.mu, radius=rz.obj.radius)
+        p_ok, n_ok = o.positions[realised_ok].astype(np.float64), o.normals[realised_ok].astype(np.float64)
+        n_ok = n_ok / np.linalg.norm(n_ok, axis=-1, keepdims=True)
+        if exact_quality:
+            quality[realised_ok] = _quality.l1_quality_exact(p_ok, n_ok, **args)
+        else:
+            quality[realised_ok] = np.asarray(_quality.l1_quality(p_ok, n_ok, **args))
+    force_closed = realised_ok & (quality > 0)
+    reason = np.where(realised_ok & ~force_closed, NOT_FC, reason).astype(np.int8)
+    realised = dict(
+        hand_pos=o.trans.astype(np.float64),
+        hand_quat=_mat_to_quat(o.rot.astype(np.float64)),
+        hand_rot=o.rot.astype(np.float64),
+        hand_q=o.q.astype(np.float64),
+        hand_qpos=o.qpos.astype(np.float64),
+        contacts=o.positions.astype(np.float64),
+        contact_normals=o.normals.astype(np.float64),
+        on_pad=o.on_pad.astype(bool),
+        breakaway=o.breakaway.astype(bool),
+        rho_init=o.rho_init.astype(np.float64),
+        rho=o.rho.astype(np.float64),
+        align_rms=o.align_rms.astype(np.float64),
+        surface_dist=o.surface_dist.astype(np.float64),
+        quality=quality,
+        collision_free=(reason == OK) | (reason == NOT_FC),
+        force_closed=force_closed,
+        reason=reason,
+    )
+    return _dc.replace(batch, realised=realised)
