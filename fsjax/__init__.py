@@ -26,6 +26,14 @@ from fsjax.hierarchy import level_sizes
 from fsjax.hand import Hand
 from fsjax.hand import barrett
 from fsjax.hand import synthetic_hand
+from fsjax.reachability import ReachabilityManifold
+from fsjax.reachability import ReachabilitySettings
+from fsjax.reachability import FieldSettings
+from fsjax.reachability import encode
+from fsjax.reachability import load_or_build_manifold
+from fsjax.reachability import query_exact
+from fsjax.reachability import query_fast
+from fsjax.reachability import query_grasps
 
 __all__ = [
     "enable_compilation_cache",
@@ -47,4 +55,12 @@ __all__ = [
     "Hand",
     "barrett",
     "synthetic_hand",
+    "ReachabilityManifold",
+    "ReachabilitySettings",
+    "FieldSettings",
+    "encode",
+    "load_or_build_manifold",
+    "query_exact",
+    "query_fast",
+    "query_grasps",
 ]

@@ -1,0 +1,687 @@
+"""The sampled reachability manifold and the reachability residual R of Eq. (5) (Sec. IV-B).
+
+Host side (numpy, MuJoCo): rejection-sample feasible hand configurations, encode their
+fingertip poses, cache the result on disk.  Device side (JAX): the exact nearest-neighbour
+residual ``R(C_g) = ||m_g - m_ĝ||`` (Eq. 5), chunked brute force, and a fast approximate
+residual for the search's inner loop, read from a distance field on a regular grid over the
+code space.
+
+The code (``encode``): for K fingertips with positions p_k and push (= inward contact)
+normals n_k, in pair order (0,1), (0,2), ..., (K-2,K-1):
+
+    m = ( |p_i - p_j|            for i < j,     metres
+          w * |n_i - n_j|        for i < j )    metres, w = ``normal_weight``
+
+D = K (K - 1).  Both parts are invariant to rigid motions of the grasp, which is what makes a
+free-floating hand's configurations comparable with contacts on an object (Sec. IV-B).  The
+weight w converts a normal difference (a chord on the unit sphere, 0..2) into metres: with
+the default w = 0.05 m, two normals 60 degrees apart (chord 1) weigh as much as 5 cm of
+fingertip distance; the sampled Barrett codes then spread over comparable ranges in both
+halves (distances 0.01..0.27 m, weighted chords 0..0.1 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from fsjax._cache import cache_dir, cache_key
+from fsjax.hand import Hand
+
+__all__ = [
+    "NORMAL_WEIGHT",
+    "ReachabilitySettings",
+    "FieldSettings",
+    "DistanceField",
+    "ReachabilityManifold",
+    "code_size",
+    "encode",
+    "encode_np",
+    "sample_manifold",
+    "build_manifold",
+    "build_distance_field",
+    "load_or_build_manifold",
+    "query_exact",
+    "query_fast",
+    "query_grasps",
+]
+
+NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see module doc)
+MANIFOLD_VERSION = 1  # bump when the sampler or the file layout changes (cache key)
+DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest queries x samples tile held
+SUB_BLOCK = 128  # exact query: samples per recheck group (see _nearest_kernel)
+
+
+# --------------------------------------------------------------------------------------------
+# Settings
+# --------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class ReachabilitySettings:
+    """How the manifold M̂ of Sec. IV-B is sampled (rejection sampling of feasible grasps).
+
+    A configuration q, uniform within the joint limits, is kept iff
+      * its fingertip pads face a common grasp interior: for every finger k the push normal
+        n_k makes an angle of at most arccos(min_facing_cos) with the direction from p_k to
+        the centroid of the fingertips;
+      * it is not degenerate: every pair of fingertips is at least ``min_distance`` apart;
+      * the hand does not collide with itself (MuJoCo collision of the hand model alone,
+        nominal coupling, any penetrating contact rejects).
+    """
+
+    num_samples: int = 1_048_576  # |M̂|; chosen by experiments/manifold_size.py (see report)
+    normal_weight: float = NORMAL_WEIGHT  # w of the code
+    min_facing_cos: float = 0.2  # pads face the centroid within ~78 degrees
+    min_distance: float = 0.01  # metres between any two fingertips
+    seed: int = 0
+    batch: int = 65_536  # candidates per rejection round (host memory only)
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldSettings:
+    """The fast path: a distance field over the code space on a regular grid.
+
+    Nodes: ``bins`` per axis over the bounding box of the manifold codes grown by ``margin``
+    of its extent on each side; each node stores the exact distance to the nearest manifold
+    code.  A query reads it by multilinear interpolation (``interpolate``, 2^D nodes) or at the
+    nearest node; outside the box it adds the distance to the box in quadrature.  If
+    bins^D > max_cells (e.g. K = 4, D = 12) no field is built and ``query_fast`` falls back
+    to the exact query.
+    """
+
+    bins: int = 16
+    margin: float = 0.1
+    interpolate: bool = True
+    max_cells: int = 2**25
+
+
+# --------------------------------------------------------------------------------------------
+# The code m (Eq. 5)
+# --------------------------------------------------------------------------------------------
+def code_size(num_fingers: int) -> int:
+    """D = K (K - 1): K(K-1)/2 distances and as many normal differences."""
+    return num_fingers * (num_fingers - 1)
+
+
+def _pairs(num_fingers: int) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.triu_indices(num_fingers, k=1)
+    return i, j
+
+
+def _check_poses(positions, normals, num_fingers: int | None = None) -> None:
+    p_shape, n_shape = np.shape(positions), np.shape(normals)
+    if len(p_shape) < 2 or p_shape[-1] != 3:
+        raise ValueError(f"positions must have shape (..., K, 3), got {p_shape}")
+    if p_shape != n_shape:
+        raise ValueError(f"positions {p_shape} and normals {n_shape} must have the same shape")
+    if p_shape[-2] < 2:
+        raise ValueError(f"a grasp needs at least 2 fingertips, got K = {p_shape[-2]}")
+    if num_fingers is not None and p_shape[-2] != num_fingers:
+        raise ValueError(
+            f"wrong number of fingers: the manifold is for K = {num_fingers}, "
+            f"the grasps have K = {p_shape[-2]}")
+
+
+def encode(positions, normals, normal_weight: float = NORMAL_WEIGHT) -> jax.Array:
+    """Affine-invariant code m (..., D) of fingertip poses (..., K, 3) (Eq. 5; module doc).
+
+    Jittable; ``normals`` are push / inward contact normals (unit).
+    """
+    _check_poses(positions, normals)
+    positions = jnp.asarray(positions)
+    normals = jnp.asarray(normals)
+    i, j = _pairs(positions.shape[-2])
+    dist = jnp.linalg.norm(positions[..., i, :] - positions[..., j, :], axis=-1)
+    ndiff = jnp.linalg.norm(normals[..., i, :] - normals[..., j, :], axis=-1)
+    return jnp.concatenate([dist, normal_weight * ndiff], axis=-1)
+
+
+def encode_np(positions: np.ndarray, normals: np.ndarray,
+              normal_weight: float = NORMAL_WEIGHT) -> np.ndarray:
+    """numpy float64 twin of :func:`encode` (host builds and references)."""
+    _check_poses(positions, normals)
+    positions = np.asarray(positions, np.float64)
+    normals = np.asarray(normals, np.float64)
+    i, j = _pairs(positions.shape[-2])
+    dist = np.linalg.norm(positions[..., i, :] - positions[..., j, :], axis=-1)
+    ndiff = np.linalg.norm(normals[..., i, :] - normals[..., j, :], axis=-1)
+    return np.concatenate([dist, normal_weight * ndiff], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Containers (pytrees: arrays are leaves, settings are static)
+# --------------------------------------------------------------------------------------------
+@partial(jax.tree_util.register_dataclass,
+         data_fields=["values", "lo", "step"], meta_fields=["bins", "interpolate"])
+@dataclasses.dataclass(frozen=True)
+class DistanceField:
+    """Distance to the nearest manifold code at the nodes of a regular grid (fast path)."""
+
+    values: jax.Array  # (bins,)*D float32, exact distance node -> nearest code
+    lo: jax.Array  # (D,) first node
+    step: jax.Array  # (D,) node spacing
+    bins: int
+    interpolate: bool
+
+
+@partial(jax.tree_util.register_dataclass,
+         data_fields=["codes", "joints", "positions", "normals", "field"],
+         meta_fields=["settings", "hand_name", "num_fingers", "key"])
+@dataclasses.dataclass(frozen=True)
+class ReachabilityManifold:
+    """The sampled reachability manifold M̂ = {m_ĝ} of Sec. IV-B, on the device (float32)."""
+
+    codes: jax.Array  # (M, D)
+    joints: jax.Array  # (M, A) actuated coordinates q of each sample
+    positions: jax.Array  # (M, K, 3) fingertip positions, hand frame
+    normals: jax.Array  # (M, K, 3) fingertip push normals, hand frame
+    field: DistanceField | None  # fast path; None where bins^D is too large
+    settings: ReachabilitySettings
+    hand_name: str
+    num_fingers: int
+    key: str  # cache key of the samples
+
+    @property
+    def size(self) -> int:
+        return int(self.codes.shape[0])
+
+    @property
+    def code_size(self) -> int:
+        return int(self.codes.shape[1])
+
+    def encode(self, positions, normals) -> jax.Array:
+        """The code of grasps (..., K, 3) with this manifold's weighting."""
+        _check_poses(positions, normals, self.num_fingers)
+        return encode(positions, normals, self.settings.normal_weight)
+
+
+# --------------------------------------------------------------------------------------------
+# Host side: rejection sampling
+# --------------------------------------------------------------------------------------------
+def _geometric_ok(pos: np.ndarray, nrm: np.ndarray, s: ReachabilitySettings) -> np.ndarray:
+    """Pads face the fingertip centroid, fingertips apart: (n,) bool for (n, K, 3) poses."""
+    centroid = pos.mean(axis=1, keepdims=True)
+    to_c = centroid - pos
+    dist_c = np.linalg.norm(to_c, axis=-1)
+    cos = np.einsum("nkd,nkd->nk", to_c, nrm) / np.maximum(dist_c, 1e-12)
+    i, j = _pairs(pos.shape[1])
+    pair_d = np.linalg.norm(pos[:, i] - pos[:, j], axis=-1)
+    return (cos.min(axis=1) >= s.min_facing_cos) & (pair_d.min(axis=1) >= s.min_distance)
+
+
+def _self_collision(hand: Hand, qpos: np.ndarray) -> np.ndarray:
+    """(n,) bool: the hand model has a penetrating contact at joint positions qpos (n, J)."""
+    m = hand.model
+    d = mujoco.MjData(m)
+    out = np.zeros(len(qpos), bool)
+    for n, qp in enumerate(qpos):
+        d.qpos[:] = qp
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        if d.ncon:
+            out[n] = bool(np.any(d.contact.dist[: d.ncon] < 0.0))
+    return out
+
+
+def _fk_batch(hand: Hand):
+    return jax.jit(jax.vmap(hand.fingertip_poses))
+
+
+def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
+                    *, verbose: bool = False) -> dict[str, np.ndarray]:
+    """Rejection-sample ``settings.num_samples`` feasible configurations (host, float64).
+
+    Returns named arrays: ``joints (M,A)``, ``positions (M,K,3)``, ``normals (M,K,3)``,
+    ``codes (M,D)``, and ``acceptance`` (the fraction of candidates kept).
+    """
+    if settings.num_samples < 1:
+        raise ValueError(f"an empty manifold: num_samples = {settings.num_samples} must be >= 1")
+    rng = np.random.default_rng(settings.seed)
+    fk = _fk_batch(hand)
+    kept_q, kept_p, kept_n = [], [], []
+    total, tried = 0, 0
+    t0 = time.perf_counter()
+    with jax.enable_x64(True):
+        while total < settings.num_samples:
+            q = hand.sample_q(rng, settings.batch)
+            pos, nrm = (np.asarray(a) for a in fk(jnp.asarray(q)))
+            tried += len(q)
+            ok = _geometric_ok(pos, nrm, settings)
+            idx = np.flatnonzero(ok)
+            idx = idx[~_self_collision(hand, q[idx] @ hand.coupling.T + hand.coupling_offset)]
+            kept_q.append(q[idx])
+            kept_p.append(pos[idx])
+            kept_n.append(nrm[idx])
+            total += len(idx)
+            if verbose:
+                print(f"  sampled {total}/{settings.num_samples} "
+                      f"({time.perf_counter() - t0:.1f} s)", flush=True)
+            if tried >= 200 * settings.batch and total == 0:
+                raise ValueError(f"hand {hand.name!r}: no feasible configuration in {tried} tries")
+    m = settings.num_samples
+    joints = np.concatenate(kept_q)[:m]
+    positions = np.concatenate(kept_p)[:m]
+    normals = np.concatenate(kept_n)[:m]
+    return {
+        "joints": joints,
+        "positions": positions,
+        "normals": normals,
+        "codes": encode_np(positions, normals, settings.normal_weight),
+        "acceptance": np.float64(total / tried),
+    }
+
+
+def _mjcf_digest(hand: Hand) -> str:
+    return hashlib.sha256(Path(hand.mjcf_path).read_bytes()).hexdigest()[:16]
+
+
+def _manifold_key(hand: Hand, settings: ReachabilitySettings) -> str:
+    s = dataclasses.asdict(settings)  # batch included: it sets the order of the draws
+    return cache_key(hand=hand.name, mjcf=_mjcf_digest(hand), coupling=hand.coupling.tolist(),
+                     lower=hand.lower.tolist(), upper=hand.upper.tolist(), settings=s,
+                     version=MANIFOLD_VERSION)
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _field_grid(codes: np.ndarray, settings: FieldSettings) -> tuple[np.ndarray, np.ndarray]:
+    cmin, cmax = codes.min(axis=0), codes.max(axis=0)
+    extent = np.maximum(cmax - cmin, 1e-6)
+    lo = cmin - settings.margin * extent
+    step = (cmax + settings.margin * extent - lo) / (settings.bins - 1)
+    return lo, step
+
+
+def _grid_nodes(lo: np.ndarray, step: np.ndarray, bins: int, start: int, stop: int) -> np.ndarray:
+    """Coordinates (n, D) of grid nodes start..stop-1 in C order of the (bins,)*D grid."""
+    idx = np.stack(np.unravel_index(np.arange(start, stop), (bins,) * len(lo)), axis=-1)
+    return lo + idx * step
+
+
+def _field_exact(codes: np.ndarray, lo, step, bins: int) -> np.ndarray:
+    """Exact node values by the device brute force of :func:`query_exact` (GPU, or small)."""
+    samples = jnp.asarray(codes, jnp.float32)
+    total = bins ** len(lo)
+    out = np.empty(total, np.float32)
+    chunk = 1 << 18
+    for start in range(0, total, chunk):
+        stop = min(start + chunk, total)
+        nodes = jnp.asarray(_grid_nodes(lo, step, bins, start, stop), jnp.float32)
+        mode = _default_mode()
+        qb, mb = _blocks(stop - start, len(codes), DEFAULT_BLOCK_BYTES, mode)
+        out[start:stop] = np.asarray(_nearest_kernel(samples, nodes, qb, mb, mode)[0])
+    return out
+
+
+@partial(jax.jit, static_argnames=("bins", "rounds"))
+def _field_sweep_kernel(codes: jax.Array, lo: jax.Array, step: jax.Array, bins: int, rounds: int):
+    """Vector propagation of nearest-sample candidates over the grid (Danielsson-style).
+
+    Every node starts with the nearest of the samples in the 2^D cells around it (each
+    sample seeds the corners of its cell), then axis-by-axis forward and backward raster
+    sweeps let a node adopt its neighbour's candidate when that one is closer.  Values are
+    exact distances to the node's final candidate: an upper bound on the true nearest
+    distance, equal to it wherever the nearest sample's Voronoi cell is reached through
+    grid neighbours (measured in tests and the benchmark).
+    """
+    num, dim = codes.shape
+    total = bins**dim
+    strides = np.array([bins ** (dim - 1 - d) for d in range(dim)], np.int64)
+    base = jnp.clip(jnp.floor((codes - lo) / step), 0, bins - 2).astype(jnp.int32)  # (M, D)
+    corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T  # (2^D, D)
+    cand = jnp.full((total,), -1, jnp.int32)
+    best = jnp.full((total,), jnp.inf, codes.dtype)
+    sid = jnp.arange(num, dtype=jnp.int32)
+    for c in corners:  # seeding: 2^D scatter-mins of M samples
+        node_i = base + jnp.asarray(c, jnp.int32)
+        flat = node_i @ jnp.asarray(strides, jnp.int32)
+        d2 = jnp.sum((lo + node_i * step - codes) ** 2, axis=-1)
+        new_best = best.at[flat].min(d2)
+        win = d2 <= new_best[flat]
+        cand = cand.at[jnp.where(win, flat, total)].set(sid, mode="drop")
+        best = new_best
+    cand = cand.reshape((bins,) * dim)
+    best = best.reshape((bins,) * dim)
+
+    def sweep_axis(cand, best, axis, reverse):
+        c = jnp.moveaxis(cand, axis, 0).reshape(bins, -1)
+        b = jnp.moveaxis(best, axis, 0).reshape(bins, -1)
+        others = [d for d in range(dim) if d != axis]
+        rest = np.stack(np.unravel_index(np.arange(bins ** (dim - 1)), (bins,) * (dim - 1)), -1)
+        rest_xyz = lo[np.array(others)] + jnp.asarray(rest, codes.dtype) * step[np.array(others)]
+
+        def body(carry, xs):
+            prev_c = carry
+            cur_c, cur_b, i = xs
+            pc = jnp.maximum(prev_c, 0)
+            diff_axis = lo[axis] + i * step[axis] - codes[pc, axis]
+            diff_rest = rest_xyz - codes[pc][:, np.array(others)]
+            d2 = diff_axis**2 + jnp.sum(diff_rest**2, axis=-1)
+            d2 = jnp.where(prev_c >= 0, d2, jnp.inf)
+            take = d2 < cur_b
+            new_c = jnp.where(take, prev_c, cur_c)
+            return new_c, (new_c, jnp.where(take, d2, cur_b))
+
+        idx = jnp.arange(bins, dtype=codes.dtype)
+        _, (c2, b2) = jax.lax.scan(body, jnp.full(c.shape[1], -1, jnp.int32), (c, b, idx),
+                                   reverse=reverse)
+        shape = (bins,) + tuple(bins for _ in others)
+        return (jnp.moveaxis(c2.reshape(shape), 0, axis), jnp.moveaxis(b2.reshape(shape), 0, axis))
+
+    for _ in range(rounds):
+        for axis in range(dim):
+            for reverse in (False, True):
+                cand, best = sweep_axis(cand, best, axis, reverse)
+    return jnp.sqrt(best), cand
+
+
+def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSettings(),
+                         *, method: str = "auto") -> dict[str, np.ndarray] | None:
+    """The distance field of the fast path over the manifold codes (M, D).
+
+    ``method``: "exact" (device brute force over all nodes, as :func:`query_exact`),
+    "sweep" (candidate propagation, :func:`_field_sweep_kernel`, O(nodes * D) per sweep) or
+    "auto" (exact on a GPU or when nodes * samples <= 2e10, else sweep).  Returns named
+    arrays ``values`` ((bins,)*D float32), ``lo`` (D,), ``step`` (D,), or None when
+    bins^D > ``settings.max_cells`` (the fast query then falls back to the exact one).
+    """
+    codes = np.asarray(codes, np.float64)
+    if codes.ndim != 2 or len(codes) == 0:
+        raise ValueError(f"an empty manifold: codes have shape {codes.shape}")
+    if settings.bins < 2:
+        raise ValueError(f"FieldSettings.bins must be >= 2, got {settings.bins}")
+    dim = codes.shape[1]
+    if float(settings.bins) ** dim > settings.max_cells:
+        return None
+    lo, step = _field_grid(codes, settings)
+    total = settings.bins**dim
+    if method == "auto":
+        on_gpu = jax.default_backend() == "gpu"
+        method = "exact" if on_gpu or total * len(codes) <= 2e10 else "sweep"
+    if method == "exact":
+        values = _field_exact(codes, lo, step, settings.bins)
+    elif method == "sweep":
+        values, _ = _field_sweep_kernel(jnp.asarray(codes, jnp.float32),
+                                        jnp.asarray(lo, jnp.float32),
+                                        jnp.asarray(step, jnp.float32),
+                                        settings.bins, 2)
+        values = np.asarray(values, np.float32)
+    else:
+        raise ValueError(f"unknown distance-field method {method!r} (auto, exact, sweep)")
+    return {"values": values.reshape((settings.bins,) * dim), "lo": lo, "step": step}
+
+
+def build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
+                   field: FieldSettings | None = FieldSettings(), *, verbose: bool = False):
+    """Sample M̂ and its distance field (no cache); returns a :class:`ReachabilityManifold`."""
+    data = sample_manifold(hand, settings, verbose=verbose)
+    fdata = build_distance_field(data["codes"], field) if field is not None else None
+    return _to_device(data, fdata, hand, settings, field, _manifold_key(hand, settings))
+
+
+def _to_device(data, fdata, hand, settings, field_settings, key) -> ReachabilityManifold:
+    codes = np.asarray(data["codes"])
+    if codes.ndim != 2 or len(codes) == 0:
+        raise ValueError(f"an empty manifold for hand {hand.name!r}: codes {codes.shape}")
+    if codes.shape[1] != code_size(hand.num_fingers):
+        raise ValueError(f"manifold codes have D = {codes.shape[1]}, hand {hand.name!r} "
+                         f"needs D = {code_size(hand.num_fingers)}")
+    f = None
+    if fdata is not None:
+        f = DistanceField(values=jnp.asarray(fdata["values"], jnp.float32),
+                          lo=jnp.asarray(fdata["lo"], jnp.float32),
+                          step=jnp.asarray(fdata["step"], jnp.float32),
+                          bins=int(fdata["values"].shape[0]),
+                          interpolate=bool(field_settings.interpolate))
+    return ReachabilityManifold(
+        codes=jnp.asarray(codes, jnp.float32),
+        joints=jnp.asarray(data["joints"], jnp.float32),
+        positions=jnp.asarray(data["positions"], jnp.float32),
+        normals=jnp.asarray(data["normals"], jnp.float32),
+        field=f, settings=settings, hand_name=hand.name, num_fingers=hand.num_fingers, key=key)
+
+
+def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
+                           field: FieldSettings | None = FieldSettings(), *,
+                           verbose: bool = False) -> ReachabilityManifold:
+    """The manifold of ``hand`` from the disk cache, building (and caching) it if missing.
+
+    Cache: ``cache_dir("reachability")``, one ``.npz`` for the samples keyed by the hand (name,
+    MJCF digest, coupling, limits) and ``settings``, one for the field keyed additionally by
+    ``field``.
+    """
+    if settings.num_samples < 1:
+        raise ValueError(f"an empty manifold: num_samples = {settings.num_samples} must be >= 1")
+    folder = cache_dir("reachability")
+    key = _manifold_key(hand, settings)
+    path = folder / f"{hand.name}_{key}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    else:
+        if verbose:
+            print(f"building reachability manifold {path.name}", flush=True)
+        data = sample_manifold(hand, settings, verbose=verbose)
+        _atomic_savez(path, **{k: (v.astype(np.float32) if k != "joints" and v.ndim else v)
+                               for k, v in data.items()})
+    fdata = None
+    if field is not None:
+        fkey = cache_key(samples=key, field=dataclasses.asdict(field), version=MANIFOLD_VERSION)
+        fpath = folder / f"{hand.name}_{key}_field_{fkey}.npz"
+        if fpath.exists():
+            with np.load(fpath) as z:
+                fdata = {k: z[k] for k in z.files} if "values" in z.files else None
+        else:
+            if verbose:
+                print(f"building distance field {fpath.name}", flush=True)
+            fdata = build_distance_field(data["codes"], field)
+            _atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
+    return _to_device(data, fdata, hand, settings, field, key)
+
+
+# --------------------------------------------------------------------------------------------
+# Device side: exact query
+# --------------------------------------------------------------------------------------------
+def _default_mode() -> str:
+    """Tile arithmetic: "dot" (a matmul, then min) on CPU; "fused" (the expansion written out
+    per code axis, which XLA fuses with the min so no tile is ever stored) elsewhere."""
+    return "dot" if jax.default_backend() == "cpu" else "fused"
+
+
+def _blocks(num_queries: int, num_samples: int, budget_bytes: int,
+            mode: str | None = None) -> tuple[int, int]:
+    """Tile sizes (queries, samples) with q_block * m_block * 4 bytes <= budget.
+
+    CPU tiles stay small (q_block <= 256: a tile that fits the caches is several times
+    faster there); GPU tiles are as large as the budget allows, for parallelism.
+    """
+    if budget_bytes < 4 * SUB_BLOCK:
+        raise ValueError(f"block budget {budget_bytes} bytes is below one sub-block")
+    mode = mode or _default_mode()
+    m_pad = -(-num_samples // SUB_BLOCK) * SUB_BLOCK
+    m_cap = 2048 if mode == "dot" else 16_384
+    m_block = min(m_pad, m_cap, max(SUB_BLOCK, (budget_bytes // 4 // SUB_BLOCK) * SUB_BLOCK))
+    q_cap = 256 if mode == "dot" else 1 << 16
+    q_block = max(1, min(budget_bytes // (4 * m_block), num_queries, q_cap))
+    q_block = 1 << (q_block.bit_length() - 1) if q_block < num_queries else q_block
+    return q_block, m_block
+
+
+@partial(jax.jit, static_argnames=("q_block", "m_block", "mode"))
+def _nearest_kernel(samples: jax.Array, queries: jax.Array, q_block: int, m_block: int,
+                    mode: str = "fused"):
+    """Exact nearest sample (index (Q,), distance (Q,)) by tiled brute force.
+
+    Tiles of q_block x m_block hold ||b||^2 - 2 a.b (the ||a||^2 term is constant per query;
+    codes are centred on the sample mean first to keep the expansion well conditioned); each
+    tile reduces to the minimum of every SUB_BLOCK group of samples, a running minimum keeps
+    the best group per query, and a final pass recomputes ||a - b|| directly for the
+    SUB_BLOCK samples of the winning group ("exact recheck of the winner").
+    """
+    num_samples, dim = samples.shape
+    num_queries = queries.shape[0]
+    dtype = samples.dtype
+    mean = jnp.mean(samples, axis=0)
+    s = samples - mean
+    x = queries - mean
+    nmb = -(-num_samples // m_block)
+    m_pad = nmb * m_block
+    s = jnp.pad(s, ((0, m_pad - num_samples), (0, 0)))
+    valid = jnp.arange(m_pad) < num_samples
+    sn = jnp.where(valid, jnp.sum(s * s, axis=1), jnp.inf)
+    nqb = -(-num_queries // q_block)
+    x = jnp.pad(x, ((0, nqb * q_block - num_queries), (0, 0)))
+    s_blocks = s.reshape(nmb, m_block, dim)
+    sn_blocks = sn.reshape(nmb, m_block)
+    groups = m_block // SUB_BLOCK
+    s_groups = s.reshape(m_pad // SUB_BLOCK, SUB_BLOCK, dim)
+    valid_groups = valid.reshape(m_pad // SUB_BLOCK, SUB_BLOCK)
+
+    def one_query_block(xb):  # (q_block, D)
+        def scan_body(carry, blk):
+            best_v, best_g = carry
+            sb, snb, b = blk
+            if mode == "dot":
+                d2 = snb[None, :] - 2.0 * jnp.dot(xb, sb.T, precision="highest")
+            else:
+                d2 = snb[None, :]
+                for d in range(dim):  # unrolled: fused into one elementwise + reduce kernel
+                    d2 = d2 - 2.0 * xb[:, d, None] * sb[None, :, d]
+            gmin = jnp.min(d2.reshape(q_block, groups, SUB_BLOCK), axis=2)
+            g = jnp.argmin(gmin, axis=1)
+            v = jnp.min(gmin, axis=1)
+            better = v < best_v
+            return (jnp.where(better, v, best_v),
+                    jnp.where(better, b * groups + g.astype(jnp.int32), best_g)), None
+
+        init = (jnp.full((q_block,), jnp.inf, dtype), jnp.zeros((q_block,), jnp.int32))
+        (_, best_g), _ = jax.lax.scan(
+            scan_body, init, (s_blocks, sn_blocks, jnp.arange(nmb, dtype=jnp.int32)))
+        cand = s_groups[best_g]  # (q_block, SUB_BLOCK, D)
+        d2 = jnp.sum((xb[:, None, :] - cand) ** 2, axis=-1)
+        d2 = jnp.where(valid_groups[best_g], d2, jnp.inf)
+        k = jnp.argmin(d2, axis=1).astype(jnp.int32)
+        return best_g * SUB_BLOCK + k
+
+    index = jax.lax.map(one_query_block, x.reshape(nqb, q_block, dim)).reshape(-1)[:num_queries]
+    residual = jnp.linalg.norm(queries - samples[index], axis=-1)
+    return residual, index
+
+
+def _check_codes(codes, dim: int, what: str = "codes") -> None:
+    shape = np.shape(codes)
+    if len(shape) < 1 or shape[-1] != dim:
+        raise ValueError(f"{what} must have shape (..., {dim}) for this manifold, got {shape}")
+    if isinstance(codes, jax.core.Tracer):
+        return
+    finite = jnp.all(jnp.isfinite(codes)) if isinstance(codes, jax.Array) else \
+        np.all(np.isfinite(np.asarray(codes, np.float64)))
+    if not bool(finite):
+        raise ValueError(f"{what} contain NaN or inf")
+
+
+def _check_manifold(manifold: ReachabilityManifold) -> None:
+    if manifold.codes.shape[0] == 0:
+        raise ValueError("an empty manifold: it has no samples")
+
+
+def query_exact(manifold: ReachabilityManifold, codes, *,
+                block_bytes: int = DEFAULT_BLOCK_BYTES,
+                mode: str | None = None) -> tuple[jax.Array, jax.Array]:
+    """R of Eq. (5): distance to the nearest manifold code, and that sample's index.
+
+    Args:
+      manifold: the sampled manifold.
+      codes: (..., D) query codes (``manifold.encode`` of grasps).
+      block_bytes: memory budget of one queries x samples tile (never exceeded).
+      mode: tile arithmetic, "fused" or "dot" (default: dot on CPU, fused elsewhere).
+    Returns:
+      residual (...,) float32 and index (...,) int32 into the manifold's arrays; the same
+      nearest neighbour as scipy's cKDTree up to float32 ties.
+    Jittable (the checks on values only run on concrete input).
+    """
+    _check_manifold(manifold)
+    _check_codes(codes, manifold.code_size)
+    codes = jnp.asarray(codes, manifold.codes.dtype)
+    lead = codes.shape[:-1]
+    flat = codes.reshape(-1, codes.shape[-1])
+    if flat.shape[0] == 0:
+        return jnp.zeros(lead, codes.dtype), jnp.zeros(lead, jnp.int32)
+    mode = mode or _default_mode()
+    if mode not in ("fused", "dot"):
+        raise ValueError(f"unknown exact-query mode {mode!r} (fused, dot)")
+    qb, mb = _blocks(flat.shape[0], manifold.size, block_bytes, mode)
+    residual, index = _nearest_kernel(manifold.codes, flat, qb, mb, mode)
+    return residual.reshape(lead), index.reshape(lead)
+
+
+# --------------------------------------------------------------------------------------------
+# Device side: fast approximate query (distance field)
+# --------------------------------------------------------------------------------------------
+@jax.jit
+def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
+    """Distance-field residual (Q,) for codes (Q, D): multilinear or nearest-node lookup."""
+    dim = codes.shape[-1]
+    bins = field.bins
+    values = field.values.reshape(-1)
+    strides = np.array([bins ** (dim - 1 - d) for d in range(dim)], np.int32)
+    hi = field.lo + field.step * (bins - 1)
+    inside = jnp.clip(codes, field.lo, hi)
+    outside2 = jnp.sum((codes - inside) ** 2, axis=-1)
+    u = (inside - field.lo) / field.step  # (Q, D) in [0, bins - 1]
+    if field.interpolate:
+        base = jnp.clip(jnp.floor(u), 0, bins - 2)
+        t = u - base  # (Q, D) in [0, 1]
+        base = base.astype(jnp.int32) @ strides
+        corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T  # (2^D, D)
+        offsets = jnp.asarray(corners @ strides, jnp.int32)  # (2^D,)
+        w = jnp.prod(jnp.where(jnp.asarray(corners, bool)[None], t[:, None, :],
+                               1.0 - t[:, None, :]), axis=-1)  # (Q, 2^D)
+        inner = jnp.sum(w * values[base[:, None] + offsets[None, :]], axis=-1)
+    else:
+        node = jnp.clip(jnp.round(u), 0, bins - 1).astype(jnp.int32) @ strides
+        inner = values[node]
+    return jnp.sqrt(outside2 + inner**2)
+
+
+def query_fast(manifold: ReachabilityManifold, codes) -> jax.Array:
+    """Approximate R (...,) for the search's inner loop, from the distance field.
+
+    Falls back to :func:`query_exact` when the manifold has no field (bins^D too large,
+    e.g. K = 4).  Error against the exact R: see experiments/bench_reachability.py and the
+    report (multilinear lookup over-estimates R near the manifold by up to about half a
+    grid step, nearest-node lookup is within half a node diagonal by 1-Lipschitzness).
+    """
+    _check_manifold(manifold)
+    _check_codes(codes, manifold.code_size)
+    if manifold.field is None:
+        return query_exact(manifold, codes)[0]
+    codes = jnp.asarray(codes, jnp.float32)
+    lead = codes.shape[:-1]
+    return _field_kernel(manifold.field, codes.reshape(-1, codes.shape[-1])).reshape(lead)
+
+
+def query_grasps(manifold: ReachabilityManifold, positions, normals, *,
+                 block_bytes: int = DEFAULT_BLOCK_BYTES):
+    """Exact R, the nearest sample's joints q (initial Joint_g) and its index for grasps.
+
+    Args:
+      positions, normals: (..., K, 3) contact positions and INWARD normals.
+    Returns:
+      residual (...,), joints (..., A), index (...,).
+    """
+    codes = manifold.encode(positions, normals)
+    residual, index = query_exact(manifold, codes, block_bytes=block_bytes)
+    return residual, manifold.joints[index], index

@@ -1,0 +1,271 @@
+"""fsjax.reachability: the code of Eq. (5), the sampled manifold, exact and fast queries."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+import fsjax.reachability as reach
+from fsjax.hand import barrett, synthetic_hand
+from fsjax.reachability import (FieldSettings, ReachabilitySettings, build_distance_field,
+                                build_manifold, encode, encode_np, load_or_build_manifold,
+                                query_exact, query_fast, query_grasps, sample_manifold)
+
+ENC_TOL = 1e-6  # float32 encode vs float64 reference, metres
+RES_TOL = 2e-6  # float32 exact residual vs cKDTree float64 distance, metres
+
+HANDS = {"barrett": barrett, "synthetic_2": lambda: synthetic_hand(2),
+         "synthetic_4": lambda: synthetic_hand(4)}
+
+
+@pytest.fixture(scope="module")
+def manifolds():
+    """Small manifolds (built once per module) of every test hand, with a small field."""
+    out = {}
+    for name, make in HANDS.items():
+        settings = ReachabilitySettings(num_samples=6000 if name == "barrett" else 3000,
+                                        batch=8192)
+        out[name] = build_manifold(make(), settings, FieldSettings(bins=6))
+    return out
+
+
+def random_grasps(rng, n, k):
+    p = rng.normal(size=(n, k, 3)) * 0.05
+    nrm = rng.normal(size=(n, k, 3))
+    return p, nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)
+
+
+def box_queries(codes, n, rng, grow=0.1):
+    lo, hi = codes.min(0), codes.max(0)
+    ext = hi - lo
+    return rng.uniform(lo - grow * ext, hi + grow * ext, (n, codes.shape[1])).astype(np.float32)
+
+
+# -- the code ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_encode_matches_reference_and_is_rigid_invariant(k):
+    rng = np.random.default_rng(k)
+    p, n = random_grasps(rng, 50, k)
+    ref = encode_np(p, n)
+    assert ref.shape == (50, k * (k - 1))
+    got = np.asarray(jax.jit(encode)(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32)))
+    np.testing.assert_allclose(got, ref, atol=ENC_TOL)
+    # explicit values for pair (0, 1)
+    np.testing.assert_allclose(ref[:, 0], np.linalg.norm(p[:, 0] - p[:, 1], axis=-1))
+    half = k * (k - 1) // 2
+    np.testing.assert_allclose(ref[:, half], reach.NORMAL_WEIGHT * np.linalg.norm(n[:, 0] - n[:, 1], axis=-1))
+    rot = Rotation.random(random_state=k).as_matrix()
+    moved = encode_np(p @ rot.T + np.array([0.3, -1.0, 2.0]), n @ rot.T)
+    np.testing.assert_allclose(moved, ref, atol=1e-12)
+
+
+def test_encode_bad_input():
+    with pytest.raises(ValueError, match="same shape"):
+        encode(np.zeros((3, 3)), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="at least 2"):
+        encode(np.zeros((1, 3)), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match=r"\(\.\.\., K, 3\)"):
+        encode(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+# -- the sampler ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", list(HANDS))
+def test_samples_are_feasible(name, manifolds):
+    hand = HANDS[name]()
+    man = manifolds[name]
+    s = man.settings
+    q = np.asarray(man.joints, np.float64)
+    assert man.size == s.num_samples and q.shape == (s.num_samples, hand.num_actuated)
+    assert np.all(q >= hand.lower) and np.all(q <= hand.upper)
+    pos, nrm = np.asarray(man.positions, np.float64), np.asarray(man.normals, np.float64)
+    # poses are the fingertip poses of the joints, codes their encoding
+    fk_p, fk_n = jax.vmap(hand.fingertip_poses)(jnp.asarray(q[:200], jnp.float32))
+    np.testing.assert_allclose(pos[:200], fk_p, atol=1e-5)
+    np.testing.assert_allclose(nrm[:200], fk_n, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(man.codes), encode_np(pos, nrm, s.normal_weight), atol=1e-5)
+    # pads face the centroid, fingertips apart
+    to_c = pos.mean(1, keepdims=True) - pos
+    cos = np.sum(to_c * nrm, -1) / np.linalg.norm(to_c, axis=-1)
+    assert cos.min() >= s.min_facing_cos - 1e-5
+    i, j = np.triu_indices(hand.num_fingers, 1)
+    assert np.linalg.norm(pos[:, i] - pos[:, j], axis=-1).min() >= s.min_distance - 1e-6
+    # no self-collision (recheck with MuJoCo)
+    m = hand.model
+    d = mujoco.MjData(m)
+    for qq in q[:300]:
+        d.qpos[:] = hand.coupling @ qq
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        assert not np.any(d.contact.dist[: d.ncon] < 0)
+
+
+def test_sampler_rejects_and_is_deterministic():
+    hand = barrett()
+    s = ReachabilitySettings(num_samples=500, batch=2048, seed=3)
+    a, b = sample_manifold(hand, s), sample_manifold(hand, s)
+    np.testing.assert_array_equal(a["joints"], b["joints"])
+    assert 0.05 < a["acceptance"] < 0.8  # some configurations are infeasible
+    c = sample_manifold(hand, dataclasses.replace(s, seed=4))
+    assert not np.allclose(a["joints"], c["joints"])
+    # the self-collision filter is live: a fully closed hand collides
+    assert reach._self_collision(hand, (hand.coupling @ hand.upper)[None])[0]
+
+
+# -- exact query ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", list(HANDS))
+def test_exact_query_equals_ckdtree(name, manifolds):
+    man = manifolds[name]
+    codes = np.asarray(man.codes, np.float64)
+    rng = np.random.default_rng(7)
+    n = 10_000 if name == "barrett" else 3000
+    queries = box_queries(codes, n, rng)
+    dist, idx = cKDTree(codes).query(queries.astype(np.float64))
+    res, got = query_exact(man, queries)
+    got = np.asarray(got)
+    np.testing.assert_allclose(np.asarray(res), dist, atol=RES_TOL)
+    differ = np.flatnonzero(got != idx)
+    # a different index is only acceptable for a float32 tie of the two distances
+    own = np.linalg.norm(codes[got[differ]] - queries[differ], axis=-1)
+    np.testing.assert_allclose(own, dist[differ], atol=RES_TOL)
+    assert len(differ) <= n // 1000
+
+
+def test_exact_query_modes_blocks_and_jit(manifolds):
+    man = manifolds["barrett"]
+    rng = np.random.default_rng(8)
+    queries = box_queries(np.asarray(man.codes), 777, rng)  # odd sizes: padded blocks
+    r0, i0 = query_exact(man, queries)
+    for mode in ("dot", "fused"):
+        for budget in (4 * 128 * 64, 4 * 2048 * 512):  # many tiny tiles / a few large ones
+            r, i = query_exact(man, queries, block_bytes=budget, mode=mode)
+            np.testing.assert_array_equal(np.asarray(i), np.asarray(i0))
+            np.testing.assert_allclose(np.asarray(r), np.asarray(r0), atol=1e-7)
+    qb, mb = reach._blocks(777, man.size, 4 * 128 * 64)
+    assert qb * mb * 4 <= 4 * 128 * 64
+    rj, ij = jax.jit(lambda m, c: query_exact(m, c))(man, jnp.asarray(queries))
+    np.testing.assert_array_equal(np.asarray(ij), np.asarray(i0))
+    # batched leading axes
+    r2, i2 = query_exact(man, queries[:770].reshape(7, 110, -1))
+    np.testing.assert_array_equal(np.asarray(i2).ravel(), np.asarray(i0)[:770])
+
+
+def test_query_grasps_returns_joints_and_finds_own_samples(manifolds):
+    man = manifolds["barrett"]
+    sel = np.array([0, 17, 4242])
+    res, joints, idx = query_grasps(man, man.positions[sel], man.normals[sel])
+    np.testing.assert_allclose(np.asarray(res), 0.0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(idx), sel)
+    np.testing.assert_allclose(np.asarray(joints), np.asarray(man.joints)[sel])
+    # a rigidly moved sample is still a perfect match (the code is invariant)
+    rot = Rotation.from_euler("xyz", [0.3, -1.1, 2.0]).as_matrix().astype(np.float32)
+    p = np.asarray(man.positions[sel]) @ rot.T + 0.5
+    n = np.asarray(man.normals[sel]) @ rot.T
+    res, _, idx = query_grasps(man, p, n)
+    np.testing.assert_array_equal(np.asarray(idx), sel)
+    assert np.all(np.asarray(res) < 1e-6)
+
+
+# -- fast path ------------------------------------------------------------------------------------
+def test_field_sweep_is_an_upper_bound_close_to_exact(manifolds):
+    codes = np.asarray(manifolds["barrett"].codes, np.float64)
+    fs = FieldSettings(bins=6)
+    exact = build_distance_field(codes, fs, method="exact")
+    sweep = build_distance_field(codes, fs, method="sweep")
+    np.testing.assert_allclose(sweep["lo"], exact["lo"])
+    e = sweep["values"] - exact["values"]
+    assert e.min() > -1e-6  # never below the true distance
+    assert np.mean(e) < 2e-3  # and close to it on average (coarse 6-bin grid)
+    # node values are the exact nearest distances (spot check against cKDTree)
+    nodes = reach._grid_nodes(exact["lo"], exact["step"], 6, 0, 6**6)
+    pick = np.random.default_rng(0).integers(0, 6**6, 300)
+    np.testing.assert_allclose(exact["values"].ravel()[pick], cKDTree(codes).query(nodes[pick])[0],
+                               atol=RES_TOL)
+
+
+@pytest.mark.parametrize("interpolate", [True, False])
+@pytest.mark.parametrize("name", ["barrett", "synthetic_2"])
+def test_fast_query_within_its_lipschitz_bound(name, interpolate, manifolds):
+    """R is 1-Lipschitz, so |fast - R| <= sum_c w_c |m - node_c| (interpolation) or
+    |m - node| (nearest node) for queries inside the grid box, with exact node values."""
+    man = manifolds[name]
+    codes = np.asarray(man.codes, np.float64)
+    fdata = build_distance_field(codes, FieldSettings(bins=6), method="exact")
+    field = reach.DistanceField(values=jnp.asarray(fdata["values"]), lo=jnp.asarray(fdata["lo"], jnp.float32),
+                                step=jnp.asarray(fdata["step"], jnp.float32), bins=6,
+                                interpolate=interpolate)
+    man = dataclasses.replace(man, field=field)
+    rng = np.random.default_rng(9)
+    queries = box_queries(codes, 4000, rng, grow=0.05)  # inside the grid box (margin 0.1)
+    fast = np.asarray(jax.jit(query_fast)(man, queries))
+    exact = cKDTree(codes).query(queries.astype(np.float64))[0]
+    u = (queries - fdata["lo"]) / fdata["step"]
+    if interpolate:
+        base = np.clip(np.floor(u), 0, 4)
+        t = u - base
+        dim = codes.shape[1]
+        corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T
+        w = np.prod(np.where(corners[None], t[:, None], 1 - t[:, None]), -1)
+        gap = np.linalg.norm((t[:, None] - corners[None]) * fdata["step"], axis=-1)
+        bound = np.sum(w * gap, -1)
+    else:
+        bound = np.linalg.norm((u - np.round(u)) * fdata["step"], axis=-1)
+    assert np.all(np.abs(fast - exact) <= bound + 1e-5)
+    assert np.mean(np.abs(fast - exact)) < np.mean(bound)  # and not trivially at the bound
+    # far outside the box the residual grows with the distance to the box
+    far = codes.max(0) + 1.0
+    assert float(query_fast(man, far[None])[0]) >= 1.0 - 1e-5
+
+
+def test_fast_query_falls_back_to_exact_for_k4(manifolds):
+    man = manifolds["synthetic_4"]
+    assert man.field is None  # 6^12 nodes > max_cells
+    q = box_queries(np.asarray(man.codes), 200, np.random.default_rng(1))
+    np.testing.assert_allclose(np.asarray(query_fast(man, q)), np.asarray(query_exact(man, q)[0]))
+
+
+# -- cache --------------------------------------------------------------------------------------------
+def test_cache_roundtrip(tmp_path, monkeypatch):
+    monkeypatch.setenv("FSJAX_CACHE_DIR", str(tmp_path))
+    hand = synthetic_hand(2)
+    s = ReachabilitySettings(num_samples=400, batch=1024)
+    fs = FieldSettings(bins=8)
+    a = load_or_build_manifold(hand, s, fs)
+    files = sorted(p.name for p in (tmp_path / "reachability").iterdir())
+    assert len(files) == 2 and all(f.endswith(".npz") for f in files)
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("rebuilt although cached")
+
+    monkeypatch.setattr(reach, "sample_manifold", no_build)
+    monkeypatch.setattr(reach, "build_distance_field", no_build)
+    b = load_or_build_manifold(hand, s, fs)
+    for f in ("codes", "joints", "positions", "normals"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    np.testing.assert_array_equal(np.asarray(a.field.values), np.asarray(b.field.values))
+    assert a.key == b.key
+    with pytest.raises(AssertionError, match="rebuilt"):  # other settings: another key
+        load_or_build_manifold(hand, dataclasses.replace(s, seed=1), fs)
+
+
+# -- bad input ----------------------------------------------------------------------------------------
+def test_bad_input(manifolds):
+    man = manifolds["barrett"]
+    with pytest.raises(ValueError, match="NaN"):
+        query_exact(man, np.full((3, 6), np.nan, np.float32))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 6\)"):
+        query_exact(man, np.zeros((3, 5), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        query_fast(man, np.array([[0.1] * 5 + [np.inf]], np.float32))
+    with pytest.raises(ValueError, match="wrong number of fingers"):
+        query_grasps(man, np.zeros((2, 4, 3)), np.ones((2, 4, 3)))
+    with pytest.raises(ValueError, match="empty manifold"):
+        sample_manifold(barrett(), ReachabilitySettings(num_samples=0))
+    with pytest.raises(ValueError, match="empty manifold"):
+        query_exact(dataclasses.replace(man, codes=man.codes[:0]), np.zeros((2, 6), np.float32))
+    with pytest.raises(ValueError, match="empty manifold"):
+        build_distance_field(np.zeros((0, 6)))
