@@ -77,7 +77,10 @@ class ReachabilitySettings:
         nominal coupling, any penetrating contact rejects).
     """
 
-    num_samples: int = 1_048_576  # |M̂|; chosen by experiments/manifold_size.py (see report)
+    # |M̂| = 2^20: the smallest size from which every further doubling lowers the mean and the
+    # 10 % quantile of R of random sphere / bunny-unit grasps by < 2 %
+    # (experiments/manifold_size.py, experiments/results/reach_manifold_size.json)
+    num_samples: int = 1_048_576
     normal_weight: float = NORMAL_WEIGHT  # w of the code
     min_facing_cos: float = 0.2  # pads face the centroid within ~78 degrees
     min_distance: float = 0.01  # metres between any two fingertips
@@ -91,16 +94,21 @@ class FieldSettings:
 
     Nodes: ``bins`` per axis over the bounding box of the manifold codes grown by ``margin``
     of its extent on each side; each node stores the exact distance to the nearest manifold
-    code.  A query reads it by multilinear interpolation (``interpolate``, 2^D nodes) or at the
-    nearest node; outside the box it adds the distance to the box in quadrature.  If
+    code.  ``lookup`` reads it by linear interpolation on the Kuhn simplex of the cell that
+    holds the query ("simplex": D + 1 nodes, sorted fractional coordinates), by multilinear
+    interpolation ("multilinear": 2^D nodes) or at the nearest node ("nearest"); outside the
+    box it adds the distance to the box in quadrature (a lower bound there).  All three are
+    within sum_v w_v |m - v| of the exact R inside the box (R is 1-Lipschitz; w_v are the
+    interpolation weights of nodes v), given exact node values.  If
     bins^D > max_cells (e.g. K = 4, D = 12) no field is built and ``query_fast`` falls back
     to the exact query.
     """
 
     bins: int = 16
     margin: float = 0.1
-    interpolate: bool = True
+    lookup: str = "simplex"
     max_cells: int = 2**25
+    method: str = "auto"  # node values: "exact", "sweep" or "auto" (build_distance_field)
 
 
 # --------------------------------------------------------------------------------------------
@@ -160,7 +168,7 @@ def encode_np(positions: np.ndarray, normals: np.ndarray,
 # Containers (pytrees: arrays are leaves, settings are static)
 # --------------------------------------------------------------------------------------------
 @partial(jax.tree_util.register_dataclass,
-         data_fields=["values", "lo", "step"], meta_fields=["bins", "interpolate"])
+         data_fields=["values", "lo", "step"], meta_fields=["bins", "lookup"])
 @dataclasses.dataclass(frozen=True)
 class DistanceField:
     """Distance to the nearest manifold code at the nodes of a regular grid (fast path)."""
@@ -169,7 +177,7 @@ class DistanceField:
     lo: jax.Array  # (D,) first node
     step: jax.Array  # (D,) node spacing
     bins: int
-    interpolate: bool
+    lookup: str  # "simplex", "multilinear" or "nearest" (FieldSettings)
 
 
 @partial(jax.tree_util.register_dataclass,
@@ -388,12 +396,13 @@ def _field_sweep_kernel(codes: jax.Array, lo: jax.Array, step: jax.Array, bins: 
 
 
 def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSettings(),
-                         *, method: str = "auto") -> dict[str, np.ndarray] | None:
+                         *, method: str | None = None) -> dict[str, np.ndarray] | None:
     """The distance field of the fast path over the manifold codes (M, D).
 
-    ``method``: "exact" (device brute force over all nodes, as :func:`query_exact`),
-    "sweep" (candidate propagation, :func:`_field_sweep_kernel`, O(nodes * D) per sweep) or
-    "auto" (exact on a GPU or when nodes * samples <= 2e10, else sweep).  Returns named
+    ``method`` (default ``settings.method``): "exact" (device brute force over all nodes, as
+    :func:`query_exact`), "sweep" (candidate propagation, :func:`_field_sweep_kernel`,
+    O(nodes * D) per sweep) or "auto" (exact when nodes * samples <= 2e10, else sweep: the
+    default 16^6-node field of a 10^6-sample manifold is a sweep on every backend).  Returns named
     arrays ``values`` ((bins,)*D float32), ``lo`` (D,), ``step`` (D,), or None when
     bins^D > ``settings.max_cells`` (the fast query then falls back to the exact one).
     """
@@ -402,14 +411,16 @@ def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSetti
         raise ValueError(f"an empty manifold: codes have shape {codes.shape}")
     if settings.bins < 2:
         raise ValueError(f"FieldSettings.bins must be >= 2, got {settings.bins}")
+    if settings.lookup not in LOOKUPS:
+        raise ValueError(f"FieldSettings.lookup must be one of {LOOKUPS}, got {settings.lookup!r}")
     dim = codes.shape[1]
     if float(settings.bins) ** dim > settings.max_cells:
         return None
     lo, step = _field_grid(codes, settings)
     total = settings.bins**dim
+    method = settings.method if method is None else method
     if method == "auto":
-        on_gpu = jax.default_backend() == "gpu"
-        method = "exact" if on_gpu or total * len(codes) <= 2e10 else "sweep"
+        method = "exact" if total * len(codes) <= 2e10 else "sweep"
     if method == "exact":
         values = _field_exact(codes, lo, step, settings.bins)
     elif method == "sweep":
@@ -444,7 +455,7 @@ def _to_device(data, fdata, hand, settings, field_settings, key) -> Reachability
                           lo=jnp.asarray(fdata["lo"], jnp.float32),
                           step=jnp.asarray(fdata["step"], jnp.float32),
                           bins=int(fdata["values"].shape[0]),
-                          interpolate=bool(field_settings.interpolate))
+                          lookup=str(field_settings.lookup))
     return ReachabilityManifold(
         codes=jnp.asarray(codes, jnp.float32),
         joints=jnp.asarray(data["joints"], jnp.float32),
@@ -478,7 +489,9 @@ def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = Reachabi
                                for k, v in data.items()})
     fdata = None
     if field is not None:
-        fkey = cache_key(samples=key, field=dataclasses.asdict(field), version=MANIFOLD_VERSION)
+        node_settings = dataclasses.asdict(field)
+        node_settings.pop("lookup")  # read-time only: the node values do not depend on it
+        fkey = cache_key(samples=key, field=node_settings, version=MANIFOLD_VERSION)
         fpath = folder / f"{hand.name}_{key}_field_{fkey}.npz"
         if fpath.exists():
             with np.load(fpath) as z:
@@ -504,16 +517,18 @@ def _blocks(num_queries: int, num_samples: int, budget_bytes: int,
             mode: str | None = None) -> tuple[int, int]:
     """Tile sizes (queries, samples) with q_block * m_block * 4 bytes <= budget.
 
-    CPU tiles stay small (q_block <= 256: a tile that fits the caches is several times
-    faster there); GPU tiles are as large as the budget allows, for parallelism.
+    On CPU tiles stay small (at most 256 x 2048: a tile that fits the caches is several times
+    faster there); elsewhere they are as large as the budget allows (up to 2^16 x 16384),
+    for parallelism.  ``mode`` is accepted for symmetry; the sizes depend on the backend.
     """
+    del mode
     if budget_bytes < 4 * SUB_BLOCK:
         raise ValueError(f"block budget {budget_bytes} bytes is below one sub-block")
-    mode = mode or _default_mode()
+    cpu = jax.default_backend() == "cpu"
     m_pad = -(-num_samples // SUB_BLOCK) * SUB_BLOCK
-    m_cap = 2048 if mode == "dot" else 16_384
+    m_cap = 2048 if cpu else 16_384
     m_block = min(m_pad, m_cap, max(SUB_BLOCK, (budget_bytes // 4 // SUB_BLOCK) * SUB_BLOCK))
-    q_cap = 256 if mode == "dot" else 1 << 16
+    q_cap = 256 if cpu else 1 << 16
     q_block = max(1, min(budget_bytes // (4 * m_block), num_queries, q_cap))
     q_block = 1 << (q_block.bit_length() - 1) if q_block < num_queries else q_block
     return q_block, m_block
@@ -630,9 +645,12 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
 # --------------------------------------------------------------------------------------------
 # Device side: fast approximate query (distance field)
 # --------------------------------------------------------------------------------------------
+LOOKUPS = ("simplex", "multilinear", "nearest")
+
+
 @jax.jit
 def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
-    """Distance-field residual (Q,) for codes (Q, D): multilinear or nearest-node lookup."""
+    """Distance-field residual (Q,) for codes (Q, D) (FieldSettings: the three lookups)."""
     dim = codes.shape[-1]
     bins = field.bins
     values = field.values.reshape(-1)
@@ -641,18 +659,38 @@ def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
     inside = jnp.clip(codes, field.lo, hi)
     outside2 = jnp.sum((codes - inside) ** 2, axis=-1)
     u = (inside - field.lo) / field.step  # (Q, D) in [0, bins - 1]
-    if field.interpolate:
+    if field.lookup == "nearest":
+        node = jnp.clip(jnp.round(u), 0, bins - 1).astype(jnp.int32) @ strides
+        inner = values[node]
+    else:
         base = jnp.clip(jnp.floor(u), 0, bins - 2)
         t = u - base  # (Q, D) in [0, 1]
         base = base.astype(jnp.int32) @ strides
-        corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T  # (2^D, D)
-        offsets = jnp.asarray(corners @ strides, jnp.int32)  # (2^D,)
-        w = jnp.prod(jnp.where(jnp.asarray(corners, bool)[None], t[:, None, :],
-                               1.0 - t[:, None, :]), axis=-1)  # (Q, 2^D)
-        inner = jnp.sum(w * values[base[:, None] + offsets[None, :]], axis=-1)
-    else:
-        node = jnp.clip(jnp.round(u), 0, bins - 1).astype(jnp.int32) @ strides
-        inner = values[node]
+        if field.lookup == "multilinear":
+            # weights and node offsets built one axis at a time: 2^D corners
+            w = jnp.ones_like(t[:, :1])
+            off = jnp.zeros((1,), jnp.int32)
+            for d in range(dim):
+                w = jnp.concatenate([w * (1.0 - t[:, d:d + 1]), w * t[:, d:d + 1]], axis=1)
+                off = jnp.concatenate([off, off + int(strides[d])])
+            inner = jnp.sum(w * values[base[:, None] + off[None, :]], axis=-1)
+        else:
+            # Kuhn simplex: order the axes by decreasing t; vertex k adds the first k axes
+            # of that order; weights are the gaps between consecutive sorted t values.
+            # rank[d] = position of axis d in the order (ties broken by axis index).
+            ti, tj = t[:, :, None], t[:, None, :]
+            earlier = np.arange(dim)[None, :] < np.arange(dim)[:, None]  # e < d
+            before = (tj > ti) | ((tj == ti) & earlier[None])  # axis e ordered before d
+            rank = jnp.sum(before, axis=2)  # (Q, D)
+            onehot = rank[:, :, None] == np.arange(dim)[None, None, :]  # (Q, D, k)
+            t_sorted = jnp.sum(jnp.where(onehot, t[:, :, None], 0.0), axis=1)  # (Q, D) desc
+            step_off = jnp.sum(jnp.where(onehot, jnp.asarray(strides)[None, :, None], 0),
+                               axis=1)  # (Q, D): stride of the k-th axis in the order
+            vert = base[:, None] + jnp.concatenate(
+                [jnp.zeros_like(step_off[:, :1]), jnp.cumsum(step_off, axis=1)], axis=1)
+            upper = jnp.concatenate([jnp.ones_like(t_sorted[:, :1]), t_sorted], axis=1)
+            lower = jnp.concatenate([t_sorted, jnp.zeros_like(t_sorted[:, :1])], axis=1)
+            inner = jnp.sum((upper - lower) * values[vert], axis=-1)  # D + 1 nodes
     return jnp.sqrt(outside2 + inner**2)
 
 
@@ -660,9 +698,9 @@ def query_fast(manifold: ReachabilityManifold, codes) -> jax.Array:
     """Approximate R (...,) for the search's inner loop, from the distance field.
 
     Falls back to :func:`query_exact` when the manifold has no field (bins^D too large,
-    e.g. K = 4).  Error against the exact R: see experiments/bench_reachability.py and the
-    report (multilinear lookup over-estimates R near the manifold by up to about half a
-    grid step, nearest-node lookup is within half a node diagonal by 1-Lipschitzness).
+    e.g. K = 4).  Error bound: see :class:`FieldSettings`; measured errors against the exact R
+    are in experiments/results/reach_bench_*.json (experiments/bench_reachability.py).
+    Jittable (pass the manifold as an argument).
     """
     _check_manifold(manifold)
     _check_codes(codes, manifold.code_size)

@@ -187,38 +187,62 @@ def test_field_sweep_is_an_upper_bound_close_to_exact(manifolds):
                                atol=RES_TOL)
 
 
-@pytest.mark.parametrize("interpolate", [True, False])
+def field_lookup_np(fdata, bins, queries, lookup):
+    """numpy reference of the fast path inside the grid box: value and the Lipschitz bound
+    sum_v w_v |m - v| of the lookup's nodes v and weights w_v."""
+    dim = queries.shape[1]
+    values = fdata["values"].reshape(-1).astype(np.float64)
+    strides = np.array([bins ** (dim - 1 - d) for d in range(dim)])
+    u = (queries - fdata["lo"]) / fdata["step"]
+    if lookup == "nearest":
+        node = np.round(u)
+        return values[node.astype(int) @ strides], np.linalg.norm((u - node) * fdata["step"], axis=-1)
+    base = np.clip(np.floor(u), 0, bins - 2)
+    t = u - base
+    if lookup == "multilinear":
+        corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T
+        w = np.prod(np.where(corners[None], t[:, None], 1 - t[:, None]), -1)
+        verts = base[:, None] + corners[None]
+    else:
+        order = np.argsort(-t, axis=1, kind="stable")
+        ts = np.take_along_axis(t, order, 1)
+        w = np.concatenate([1 - ts[:, :1], ts[:, :-1] - ts[:, 1:], ts[:, -1:]], axis=1)
+        steps = np.zeros((len(t), dim + 1, dim))
+        for k in range(1, dim + 1):
+            steps[:, k] = steps[:, k - 1]
+            steps[np.arange(len(t)), k, order[:, k - 1]] = 1
+        verts = base[:, None] + steps
+    value = np.sum(w * values[verts.astype(int) @ strides], -1)
+    bound = np.sum(w * np.linalg.norm((u[:, None] - verts) * fdata["step"], axis=-1), -1)
+    return value, bound
+
+
+@pytest.mark.parametrize("lookup", ["simplex", "multilinear", "nearest"])
 @pytest.mark.parametrize("name", ["barrett", "synthetic_2"])
-def test_fast_query_within_its_lipschitz_bound(name, interpolate, manifolds):
-    """R is 1-Lipschitz, so |fast - R| <= sum_c w_c |m - node_c| (interpolation) or
-    |m - node| (nearest node) for queries inside the grid box, with exact node values."""
+def test_fast_query_matches_reference_and_lipschitz_bound(name, lookup, manifolds):
+    """The kernel equals the numpy reference, and since R is 1-Lipschitz, |fast - R| <=
+    sum_v w_v |m - v| for queries inside the grid box when node values are exact."""
     man = manifolds[name]
     codes = np.asarray(man.codes, np.float64)
     fdata = build_distance_field(codes, FieldSettings(bins=6), method="exact")
     field = reach.DistanceField(values=jnp.asarray(fdata["values"]), lo=jnp.asarray(fdata["lo"], jnp.float32),
-                                step=jnp.asarray(fdata["step"], jnp.float32), bins=6,
-                                interpolate=interpolate)
+                                step=jnp.asarray(fdata["step"], jnp.float32), bins=6, lookup=lookup)
     man = dataclasses.replace(man, field=field)
     rng = np.random.default_rng(9)
     queries = box_queries(codes, 4000, rng, grow=0.05)  # inside the grid box (margin 0.1)
     fast = np.asarray(jax.jit(query_fast)(man, queries))
+    ref, bound = field_lookup_np(fdata, 6, queries.astype(np.float64), lookup)
+    np.testing.assert_allclose(fast, ref, atol=2e-6)
     exact = cKDTree(codes).query(queries.astype(np.float64))[0]
-    u = (queries - fdata["lo"]) / fdata["step"]
-    if interpolate:
-        base = np.clip(np.floor(u), 0, 4)
-        t = u - base
-        dim = codes.shape[1]
-        corners = np.array(np.unravel_index(np.arange(2**dim), (2,) * dim)).T
-        w = np.prod(np.where(corners[None], t[:, None], 1 - t[:, None]), -1)
-        gap = np.linalg.norm((t[:, None] - corners[None]) * fdata["step"], axis=-1)
-        bound = np.sum(w * gap, -1)
-    else:
-        bound = np.linalg.norm((u - np.round(u)) * fdata["step"], axis=-1)
     assert np.all(np.abs(fast - exact) <= bound + 1e-5)
-    assert np.mean(np.abs(fast - exact)) < np.mean(bound)  # and not trivially at the bound
+    assert np.mean(np.abs(fast - exact)) < 0.7 * np.mean(bound)  # not trivially at the bound
+    # at the nodes themselves every lookup returns the node value
+    nodes = reach._grid_nodes(fdata["lo"], fdata["step"], 6, 0, 6 ** codes.shape[1])[::37]
+    np.testing.assert_allclose(np.asarray(query_fast(man, nodes.astype(np.float32))),
+                               fdata["values"].reshape(-1)[::37], atol=2e-5)
     # far outside the box the residual grows with the distance to the box
     far = codes.max(0) + 1.0
-    assert float(query_fast(man, far[None])[0]) >= 1.0 - 1e-5
+    assert float(query_fast(man, far[None].astype(np.float32))[0]) >= 1.0 - 1e-5
 
 
 def test_fast_query_falls_back_to_exact_for_k4(manifolds):
