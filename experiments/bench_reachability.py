@@ -87,6 +87,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--fast-queries", type=int, default=None, help="fast-path query count")
     ap.add_argument("--kdtree-queries", type=int, default=10_000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
     samples = args.samples or (100_000 if args.quick else 1_000_000)
     queries = args.queries or (10_000 if args.quick else 1_000_000)
@@ -188,7 +189,7 @@ def main(argv=None) -> dict:
     })
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"{jax.default_backend()}{'_quick' if args.quick else ''}"
+    tag = f"{jax.default_backend()}{'_quick' if args.quick else ''}{'_' + args.tag if args.tag else ''}"
     path = out / f"reach_bench_{tag}.json"
     path.write_text(json.dumps(result, indent=1))
     print(f"wrote {path}")

@@ -154,6 +154,23 @@ def test_exact_query_modes_blocks_and_jit(manifolds):
     np.testing.assert_array_equal(np.asarray(i2).ravel(), np.asarray(i0)[:770])
 
 
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_blocks_respect_the_budget(backend, monkeypatch, manifolds):
+    monkeypatch.setattr(reach.jax, "default_backend", lambda: backend)
+    for q, m, budget in [(10**6, 10**6, 256 * 2**20), (10**6, 10**6, 2**20), (5, 300, 4 * 128 * 8),
+                         (777, 6000, 4 * 2048 * 512)]:
+        qb, mb = reach._blocks(q, m, budget)
+        assert qb * mb * 4 <= budget and mb % reach.SUB_BLOCK == 0 and 1 <= qb <= q
+    # the GPU tiling (one large tile here) gives the same answer on this CPU
+    man = manifolds["barrett"]
+    queries = jnp.asarray(box_queries(np.asarray(man.codes), 500, np.random.default_rng(3)))
+    qb, mb = reach._blocks(500, man.size, reach.DEFAULT_BLOCK_BYTES)
+    r, i = reach._nearest_kernel(man.codes, queries, qb, mb, "fused")
+    monkeypatch.undo()
+    r0, i0 = query_exact(man, queries)
+    np.testing.assert_array_equal(np.asarray(i), np.asarray(i0))
+
+
 def test_query_grasps_returns_joints_and_finds_own_samples(manifolds):
     man = manifolds["barrett"]
     sel = np.array([0, 17, 4242])
