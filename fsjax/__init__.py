@@ -34,6 +34,10 @@ from fsjax.reachability import load_or_build_manifold
 from fsjax.reachability import query_exact
 from fsjax.reachability import query_fast
 from fsjax.reachability import query_grasps
+from fsjax.quality import QualitySettings
+from fsjax.quality import l1_quality
+from fsjax.quality import l1_quality_exact
+from fsjax.quality import l1_quality_unchecked
 
 __all__ = [
     "enable_compilation_cache",
@@ -63,4 +67,8 @@ __all__ = [
     "query_exact",
     "query_fast",
     "query_grasps",
+    "QualitySettings",
+    "l1_quality",
+    "l1_quality_exact",
+    "l1_quality_unchecked",
 ]

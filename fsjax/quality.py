@@ -1,0 +1,825 @@
+"""Grasp quality Q_μ: the L1 epsilon of the contact wrench hull (Sec. IV-A of the paper).
+
+Definition (the paper's Q = Q_μ, from Ferrari and Canny's L1 metric as in Borst et al. 2003).
+Contact k has position p_k and INWARD unit normal n_k.  Its Coulomb friction cone (coefficient
+μ) is approximated by E edges with unit normal component
+
+    f_kj = n_k + μ (cos a_j t1_k + sin a_j t2_k),      a_j = 2π j / E,   j = 0..E-1,
+
+where (t1_k, t2_k) is the tangent frame of :func:`tangent_frame` (a fixed, documented choice,
+because the E-gon's rotation about n_k changes Q slightly).  The primitive wrenches are
+
+    w_kj = [f_kj, (p_k - c) × f_kj / ρ]   in R^6,
+
+with c the object's centre of mass (the paper takes the centroid of the point cloud) and ρ a
+torque scale; the default the callers use is the object radius, the largest distance of the
+object's points from c (``PointCloud.radius``).  Q is the signed distance from the origin to
+the boundary of W = conv{w_kj}:
+
+    Q = min over unit u in R^6 of  h(u),    h(u) = max_kj <u, w_kj>,
+
+positive exactly when the grasp is force closed (then Q is the L1 epsilon, the largest ball
+about the origin inside W), and Q = -dist(0, W) otherwise.
+
+The batched method (:func:`l1_quality`, :func:`hull_quality`).  Every unit u gives an upper
+bound h(u) >= Q, so the kernel gathers a few candidate directions and returns the least h
+among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
+
+* Inside part (Q > 0: the least facet offset).
+  - K = 3 (``method="enumerate"``, the default there): the E wrenches of one contact lie on a
+    2-flat, so a facet meets each contact in a vertex, an edge or its whole E-gon and is
+    spanned by one of E^3 + 6 E^2 patterns of 6 wrenches (:func:`_candidate_table`).  For each
+    pattern S the polar vertex y = W_S^{-1} 1 is solved by a 6x6 elimination written as one
+    elementwise expression, and h(y/|y|) evaluated.  The optimal facet is among them, so the
+    result is exact for every full-dimensional K = 3 hull (896 solves for E = 8).
+  - Any K (``method="walk"``, the default for K >= 4): a multi-start vertex walk on the polar
+    P° = {y : <w_i, y> <= 1}, whose vertices y = a/b are the facets (normal a, offset b), so
+    Q = 1 / max |y|: a ray-shooting LP along a start direction (simplex pivots on max <u, y>:
+    the facet hit by the ray), then pivots to the neighbouring vertex of largest |y| (the
+    adjacent facet of least offset) until none is larger (:func:`_polar_walk`).  It stops at
+    a facet whose foot point lies inside it, a local minimum: starts from -mean(w) and from
+    the best sampled direction of several groups guard against that; not exact.
+* Outside part (Q <= 0: -dist(0, W)): the min-norm point x* of W by Wolfe's algorithm in
+  fixed slots, with a Gram-Schmidt corral solve (:func:`_min_norm_direction`); u = -x*/|x*|.
+* Degenerate hulls: the normals of the 5-spaces holding two contacts' wrenches
+  (:func:`_pair_normals`) certify Q <= 0 where the min-norm point is the origin (K = 2,
+  coincident contacts).
+* Fixed iteration counts, ``jnp.where`` selections, no data-dependent branches: the kernel
+  is jit- and vmap-able and runs in float32 on the device.
+
+The exact reference (:func:`l1_quality_exact`, :func:`hull_quality_exact`) uses qhull on the
+6-D points for the inside case, a float64 min-norm-point solve for the outside case, and
+treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "QualitySettings",
+    "tangent_frame",
+    "cone_wrenches",
+    "hull_quality",
+    "l1_quality",
+    "l1_quality_unchecked",
+    "l1_quality_exact",
+    "hull_quality_exact",
+    "cone_wrenches_np",
+]
+
+
+METHODS = ("auto", "enumerate", "walk", "sample")
+
+
+@dataclasses.dataclass(frozen=True)
+class QualitySettings:
+    """Static settings of the batched quality kernel (the paper fixes none of them).
+
+    Attributes:
+        method: "auto" (= "enumerate" for K = 3 contacts, "walk" otherwise); "enumerate"
+            (every generic facet of a K = 3 hull, exact); "walk" (multi-start polar vertex
+            walk, any K); "sample" (the naive baseline: least h over ``num_directions``
+            fixed directions, no min-norm part; for the cost-accuracy study only).
+        num_starts: starts of the polar vertex walk ("walk" only).
+        walk_steps: vertex-walk pivots on the facet offset, per start ("walk" only).
+        lp_steps: ray-shooting LP pivots before the offset walk, per start ("walk" only).
+        num_directions: fixed sampled directions on S^5 ("walk": the starts are the best
+            of each group of them; "sample": the whole method).
+        min_norm_steps: Wolfe cycles of the min-norm-point (outside) part.
+        seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
+    """
+
+    method: str = "auto"
+    num_starts: int = 8
+    walk_steps: int = 16
+    lp_steps: int = 8
+    num_directions: int = 64
+    min_norm_steps: int = 24
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"QualitySettings.method must be one of {METHODS}, got {self.method!r}")
+        if self.num_starts < 1 or min(self.walk_steps, self.lp_steps, self.min_norm_steps) < 0:
+            raise ValueError(f"QualitySettings: step counts must be >= 0, starts >= 1: {self}")
+        if self.num_directions < self.num_starts:
+            raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
+
+
+# --------------------------------------------------------------------------------------------
+# Wrenches
+# --------------------------------------------------------------------------------------------
+
+
+def tangent_frame(normals: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Orthonormal tangents (t1, t2) of unit normals (..., 3), branch-free.
+
+    The frame of Duff et al. (2017, "Building an orthonormal basis, revisited"), with
+    s = sign(n_z) (+1 at n_z = 0): t1 = (1 - s n_x^2/(s+n_z), -s n_x n_y/(s+n_z), -s n_x),
+    t2 = (-n_x n_y/(s+n_z), s - n_y^2/(s+n_z), -n_y).  (n, t1, t2) is right-handed.
+    """
+    nx, ny, nz = normals[..., 0], normals[..., 1], normals[..., 2]
+    s = jnp.where(nz >= 0, 1.0, -1.0).astype(normals.dtype)
+    a = -1.0 / (s + nz)
+    b = nx * ny * a
+    t1 = jnp.stack([1.0 + s * nx * nx * a, s * b, -s * nx], axis=-1)
+    t2 = jnp.stack([b, s + ny * ny * a, -ny], axis=-1)
+    return t1, t2
+
+
+def _tangent_frame_np(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 numpy twin of :func:`tangent_frame` (same formula)."""
+    nx, ny, nz = normals[..., 0], normals[..., 1], normals[..., 2]
+    s = np.where(nz >= 0, 1.0, -1.0)
+    a = -1.0 / (s + nz)
+    b = nx * ny * a
+    t1 = np.stack([1.0 + s * nx * nx * a, s * b, -s * nx], axis=-1)
+    t2 = np.stack([b, s + ny * ny * a, -ny], axis=-1)
+    return t1, t2
+
+
+def cone_wrenches(positions, normals, center, mu, radius, num_edges: int = 8) -> jax.Array:
+    """Primitive wrenches w_kj = [f_kj, (p_k - c) × f_kj / ρ] (module docstring), JAX.
+
+    Args:
+        positions: (..., K, 3) contact points.
+        normals: (..., K, 3) inward normals (normalised here).
+        center: (3,) (or broadcastable (..., 1, 3)) centre of mass c.
+        mu: friction coefficient μ >= 0 (scalar, may be traced).
+        radius: torque scale ρ > 0 (scalar, may be traced).
+        num_edges: E, static.
+
+    Returns:
+        (..., K*E, 6) wrenches, contact-major (row k*E + j is w_kj).
+    """
+    n = normals / jnp.linalg.norm(normals, axis=-1, keepdims=True)
+    t1, t2 = tangent_frame(n)
+    ang = 2.0 * math.pi * np.arange(num_edges) / num_edges
+    cos = jnp.asarray(np.cos(ang), n.dtype)
+    sin = jnp.asarray(np.sin(ang), n.dtype)
+    mu = jnp.asarray(mu, n.dtype)
+    f = n[..., None, :] + mu * (cos[:, None] * t1[..., None, :] + sin[:, None] * t2[..., None, :])
+    r = (positions - jnp.asarray(center, n.dtype))[..., None, :]  # (..., K, 1, 3)
+    tau = jnp.cross(jnp.broadcast_to(r, f.shape), f) / jnp.asarray(radius, n.dtype)
+    w = jnp.concatenate([f, tau], axis=-1)  # (..., K, E, 6)
+    return w.reshape(w.shape[:-3] + (w.shape[-3] * num_edges, 6))
+
+
+def cone_wrenches_np(positions, normals, center, mu, radius, num_edges: int = 8) -> np.ndarray:
+    """float64 numpy twin of :func:`cone_wrenches`: (..., K*E, 6)."""
+    positions = np.asarray(positions, np.float64)
+    n = np.asarray(normals, np.float64)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    t1, t2 = _tangent_frame_np(n)
+    ang = 2.0 * math.pi * np.arange(num_edges) / num_edges
+    f = n[..., None, :] + mu * (
+        np.cos(ang)[:, None] * t1[..., None, :] + np.sin(ang)[:, None] * t2[..., None, :]
+    )
+    r = (positions - np.asarray(center, np.float64))[..., None, :]
+    tau = np.cross(np.broadcast_to(r, f.shape), f) / float(radius)
+    w = np.concatenate([f, tau], axis=-1)
+    return w.reshape(w.shape[:-3] + (w.shape[-3] * num_edges, 6))
+
+
+# --------------------------------------------------------------------------------------------
+# Batched kernel
+# --------------------------------------------------------------------------------------------
+
+
+def _sample_directions(settings: QualitySettings) -> np.ndarray:
+    """(M, 6) fixed unit directions on S^5 (a trace-time constant of the seed).
+
+    The first 12 are ±e_i (force and torque axes), the rest Gaussian-normalised.
+    """
+    rng = np.random.default_rng(settings.seed)
+    axes = np.concatenate([np.eye(6), -np.eye(6)])
+    rand = rng.standard_normal((max(settings.num_directions - 12, 0), 6))
+    d = np.concatenate([axes, rand / np.linalg.norm(rand, axis=1, keepdims=True)])
+    return d[: settings.num_directions]
+
+
+def _householder_frame(u: jax.Array) -> jax.Array:
+    """(6, 6) symmetric orthogonal H with H e_0 = u (row 0 of H is u), for unit u."""
+    e0 = jnp.zeros_like(u).at[0].set(1.0)
+    flip = u[0] > 0  # reflect e_0 to -u then negate, to keep v = e_0 -/+ u well away from 0
+    v = jnp.where(flip, e0 + u, e0 - u)
+    H = jnp.eye(6, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / (v @ v)
+    return jnp.where(flip, H.at[0].multiply(-1.0), H)
+
+
+def _unit(v: jax.Array) -> jax.Array:
+    nv = jnp.linalg.norm(v)
+    safe = nv > 1e-30
+    return jnp.where(safe, v / jnp.where(safe, nv, 1.0), jnp.zeros_like(v).at[0].set(1.0))
+
+
+_FIRST, _CRASH, _LP, _NORM = 0, 1, 2, 3  # pivot kinds of the walk's schedule
+
+
+def _polar_walk(
+    W: jax.Array, u: jax.Array, rhs: jax.Array, walk_steps: int, lp_steps: int = 0
+) -> jax.Array:
+    """One start of the polar vertex walk from unit direction u; returns a unit facet normal.
+
+    A fixed schedule of simplex pivots on P° = {y : W y <= rhs} (rhs = 1), one ``scan``
+    body for all of them:
+      first: shoot the ray along u from y = 0 (to y = u / h(u)), the first row of an
+        orthonormal start frame (``_householder_frame``) leaving the basis;
+      crash (5): pivot out the other artificial frame rows, each moved either way, picking
+        the move that gains most (in <u, y> when an LP phase follows, else in |y|);
+      LP (``lp_steps``): simplex pivots on max <u, y>, the ray-shooting LP, whose optimum is
+        the facet of W hit by the ray along u;
+      norm (``walk_steps``): move to the neighbouring vertex of largest |y| while |y| grows,
+        i.e. to an adjacent facet of smaller offset 1/|y|; stops at a facet whose foot point
+        lies inside it.
+    At a degenerate vertex an ascent edge blocked at t = 0 is still pivoted (Bland's rule),
+    so the walk does not stall on the grasp hull's coplanar E-gons.
+
+    State: basis (6,) slot -> wrench index (-1: an artificial frame row), binv (6, 6) the
+    inverse of the basis rows (its columns span the edges), y (6,) the current point of P°,
+    is_basic (N,), stuck (the polar is unbounded: the origin is not interior, or the crash
+    found no move).  W (N, 6), rhs (N,).
+    """
+    N = W.shape[0]
+    dtype = W.dtype
+    eye = jnp.eye(6, dtype=dtype)
+    tol = jnp.asarray(1e-6, dtype)
+    slack_tol = jnp.asarray(1e-6, dtype)
+    schedule = np.array([_FIRST] + [_CRASH] * 5 + [_LP] * lp_steps + [_NORM] * walk_steps)
+    crash_linear = np.array([False] + [lp_steps > 0] * 5 + [True] * lp_steps + [False] * walk_steps)
+    C = 12
+    cand = jnp.arange(C)
+    slot_of = cand % 6
+
+    def pivot(state, step):
+        kind, linear = step
+        basis, binv, y, is_basic, stuck = state
+        crash = kind <= _CRASH
+        # Column i of -binv relaxes basis row i (a real constraint moves inwards); an
+        # artificial row may also be moved the other way (+binv, candidates 6..11).
+        dirs = jnp.concatenate([-binv, binv], axis=1)  # (6, 12)
+        leaving = basis[slot_of]  # (12,) wrench index each move relaxes (-1: artificial)
+        allowed = jnp.where(crash, leaving < 0, (leaving >= 0) & (cand < 6))
+        allowed = jnp.where(kind == _FIRST, cand == 6, allowed)  # +binv[:, 0] = u
+        A = W @ dirs  # (N, 12): rate of change of <w_j, y> along each direction
+        slack = rhs - W @ y  # (N,)
+        # Constraints tight up to rounding count as exactly tight, so that ratio-test ties at
+        # a degenerate vertex are exact and broken by index (Bland's rule).
+        slack = jnp.where(slack > slack_tol, slack, 0.0)
+        block = (A > tol) & ~is_basic[:, None]
+        ratio = jnp.where(block, slack[:, None] / jnp.where(block, A, 1.0), jnp.inf)
+        j = jnp.argmin(ratio, axis=0)  # (12,) first index among ties
+        t = jnp.min(ratio, axis=0)  # (12,)
+        bounded = jnp.isfinite(t)
+        yy = y @ y
+        ts = jnp.where(bounded, t, 0.0)
+        dd = jnp.sum(dirs * dirs, axis=0)
+        yd = y @ dirs
+        ud = u @ dirs
+        # the ray-shooting LP scores the gain in <u, y>; the offset walk the new |y|^2
+        new = jnp.where(linear, ts * ud, yy + 2.0 * ts * yd + ts * ts * dd)
+        base = jnp.where(linear, 0.0, yy)
+        slope = jnp.where(linear, ud, yd)
+        slope_scale = jnp.where(linear, jnp.sqrt(dd), jnp.sqrt(yy * dd))
+        score = jnp.where(allowed & bounded, new, -jnp.inf)
+        c_best = jnp.argmax(score)
+        strict = jnp.where(
+            crash, jnp.isfinite(score[c_best]), score[c_best] > base + 1e-6 * jnp.maximum(yy, 1e-12)
+        )
+        # At a degenerate vertex an ascent edge may be blocked at t = 0: pivot anyway (y
+        # stays put), choosing the smallest leaving then entering index (Bland), which cannot
+        # cycle because the linear objective there is fixed meanwhile.
+        degen = allowed & bounded & (ts == 0.0) & (slope > 1e-5 * slope_scale)
+        c_deg = jnp.argmin(jnp.where(degen, leaving, N))
+        use_deg = ~crash & ~strict & jnp.any(degen)
+        c = jnp.where(strict, c_best, c_deg)
+        # An allowed unbounded edge means P° is unbounded: the origin is not interior to W
+        # (the min-norm part then supplies Q <= 0); stop moving.
+        unbounded = jnp.any(allowed & ~bounded)
+        go = (strict | use_deg) & ~unbounded & ~stuck
+        i = slot_of[c]
+        jn = j[c]
+        g = W[jn] @ binv  # (6,): <w_j, column> for every column; g[i] is the pivot
+        gi = jnp.where(go, g[i], 1.0)
+        binv_new = binv - jnp.outer(binv[:, i], g - eye[i]) / gi
+        y_new = y + ts[c] * dirs[:, c]
+        old = basis[i]
+        is_basic_new = is_basic.at[jnp.maximum(old, 0)].set(
+            jnp.where(old >= 0, False, is_basic[jnp.maximum(old, 0)])
+        )
+        is_basic_new = is_basic_new.at[jn].set(True)
+        basis = jnp.where(go, basis.at[i].set(jn), basis)
+        binv = jnp.where(go, binv_new, binv)
+        y = jnp.where(go, y_new, y)
+        is_basic = jnp.where(go, is_basic_new, is_basic)
+        stuck = stuck | unbounded | (crash & ~go)
+        return (basis, binv, y, is_basic, stuck), None
+
+    state = (
+        -jnp.ones(6, jnp.int32),
+        _householder_frame(u).T,
+        jnp.zeros(6, dtype),
+        jnp.zeros(N, bool),
+        jnp.asarray(False),
+    )
+    state, _ = jax.lax.scan(pivot, state, (jnp.asarray(schedule), jnp.asarray(crash_linear)))
+    basis, binv, y, _, stuck = state
+    # Rebuild the facet from the basis wrenches: W_S y = 1 by two rounds of iterative
+    # refinement on the kept inverse.  If the crash did not finish (origin not interior),
+    # fall back to the current point's direction: still a valid u.
+    rows = W[jnp.maximum(basis, 0)]  # (6, 6)
+    ones = jnp.ones(6, dtype)
+    ys = binv @ ones
+    ys = ys + binv @ (ones - rows @ ys)
+    ys = ys + binv @ (ones - rows @ ys)
+    done = ~stuck & jnp.all(basis >= 0) & jnp.all(jnp.isfinite(ys))
+    return jnp.where(done, _unit(jnp.where(jnp.isfinite(ys), ys, 0.0)), _unit(y))
+
+
+def _candidate_table(num_contacts: int, num_edges: int) -> np.ndarray:
+    """(C, 6) wrench indices spanning every generic facet of a K = 3 grasp hull.
+
+    With w_kj = L_k f_kj, the E wrenches of one contact lie on a 2-flat, so a facet (5-flat)
+    meets contact k in a vertex, an edge or the whole E-gon, and 6 affinely independent
+    points of it come in one of three patterns:
+      (2, 2, 2): an edge of every contact, E^3 candidates;
+      (3, 2, 1): the whole E-gon of k (3 well-spread edges 0, E/3, 2E/3 stand for it), an edge
+        of k2 and a vertex of k3, 6 E^2 candidates;
+      (3, 3, 0): two whole E-gons; their span is a linear 5-space through the origin
+        (two contacts cannot resist torque about the line through them), so such a facet
+        has offset 0 and is left out (Q > 0 never needs it).
+    Row k*E + j of the wrench array is w_kj.
+    """
+    K, E = num_contacts, num_edges
+    assert K == 3
+    rows = []
+    for j1 in range(E):
+        for j2 in range(E):
+            for j3 in range(E):
+                rows.append([j1, (j1 + 1) % E, E + j2, E + (j2 + 1) % E, 2 * E + j3,
+                             2 * E + (j3 + 1) % E])
+    spread = [0, E // 3, (2 * E) // 3]
+    for k in range(3):
+        for k2 in range(3):
+            k3 = 3 - k - k2
+            if k2 == k or k3 == k or k3 == k2:
+                continue
+            for j in range(E):
+                for i in range(E):
+                    rows.append([k * E + s for s in spread]
+                                + [k2 * E + j, k2 * E + (j + 1) % E, k3 * E + i])
+    return np.asarray(rows, np.int32)
+
+
+def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
+    """Solve M y = 1 for many 6x6 systems at once, written as elementwise array arithmetic.
+
+    M[r][c] are arrays of one shape (the candidates); Gaussian elimination with partial
+    pivoting, the pivot search done by compare-and-swap selects so that the whole solve is
+    one elementwise expression (XLA fuses it into a single kernel; no 6x6 array is ever
+    materialised per candidate).  Singular systems give non-finite entries.
+    """
+    n = 6
+    one = jnp.ones_like(M[0][0])
+    A = [list(M[r]) + [one] for r in range(n)]
+    for k in range(n):
+        for r in range(k + 1, n):
+            swap = jnp.abs(A[r][k]) > jnp.abs(A[k][k])
+            rk, rr = A[k], A[r]
+            A[k] = [jnp.where(swap, b, a) for a, b in zip(rk, rr)]
+            A[r] = [jnp.where(swap, a, b) for a, b in zip(rk, rr)]
+        inv = 1.0 / A[k][k]
+        for r in range(k + 1, n):
+            f = A[r][k] * inv
+            A[r] = A[r][: k + 1] + [A[r][c] - f * A[k][c] for c in range(k + 1, n + 1)]
+        A[k] = [a * inv for a in A[k]]
+    y = [None] * n
+    for k in range(n - 1, -1, -1):
+        acc = A[k][n]
+        for c in range(k + 1, n):
+            acc = acc - A[k][c] * y[c]
+        y[k] = acc
+    return y
+
+
+def _enumerated_quality(W: jax.Array, table: np.ndarray) -> jax.Array:
+    """min over the candidate facets of h(y/|y|), y the polar vertex W_S y = 1 (K = 3).
+
+    Exact for a full-dimensional K = 3 hull with the origin inside (the least facet offset
+    is attained by a candidate); an upper bound of Q in every case.
+    """
+    M = [[W[table[:, r], c] for c in range(6)] for r in range(6)]  # each (C,)
+    y = _solve6_soa(M)
+    norm2 = sum(v * v for v in y)
+    hmax = None
+    for i in range(W.shape[0]):
+        s = sum(W[i, c] * y[c] for c in range(6))
+        hmax = s if hmax is None else jnp.maximum(hmax, s)
+    ok = jnp.isfinite(hmax) & jnp.isfinite(norm2) & (norm2 > 0)
+    val = jnp.where(ok, hmax * jax.lax.rsqrt(jnp.where(ok, norm2, 1.0)), jnp.inf)
+    return jnp.min(val)
+
+
+def _corral_geometry(W: jax.Array, idx: jax.Array):
+    """Affine min-norm point of a corral by Gram-Schmidt (no squared conditioning).
+
+    Classical Gram-Schmidt with re-orthogonalisation (CGS2, as stable as modified GS) of the
+    corral's difference vectors, one slot per ``fori_loop`` step.
+
+    Args:
+        W: (N, 6) wrenches.
+        idx: (7,) int32 corral slots, -1 where empty; at least one slot is filled.
+
+    Returns:
+        x (6,) the min-norm point of the corral's affine hull, alpha (7,) its affine weights
+        (0 in empty slots), Q (7, 6) orthonormal rows spanning the corral's difference
+        vectors (zero rows where a slot adds no new direction).
+    """
+    m = idx.shape[0]
+    dt = W.dtype
+    active = idx >= 0
+    anchor = jnp.argmax(active)
+    P = W[jnp.maximum(idx, 0)]  # (7, 6)
+    p0 = P[anchor]
+    use = active & (jnp.arange(m) != anchor)
+    D = jnp.where(use[:, None], P - p0, 0.0)
+    tol = 1e-6 * jnp.max(jnp.abs(W))
+
+    def gs(i, carry):
+        Q, R = carry
+        v = D[i]
+        c1 = Q @ v
+        v = v - c1 @ Q
+        c2 = Q @ v
+        v = v - c2 @ Q
+        rii = jnp.linalg.norm(v)
+        ok = use[i] & (rii > tol)
+        Q = Q.at[i].set(jnp.where(ok, v / jnp.where(ok, rii, 1.0), 0.0))
+        R = R.at[:, i].set((c1 + c2).at[i].set(jnp.where(ok, rii, 1.0)))
+        return Q, R
+
+    Q, R = jax.lax.fori_loop(0, m, gs, (jnp.zeros((m, 6), dt), jnp.zeros((m, m), dt)))
+    c = Q @ p0  # (7,)
+    x = p0 - c @ Q
+    # Project twice ("twice is enough"): Q's loss of orthogonality otherwise leaves a part of
+    # x along the corral's face, which float32 shows as spurious Frank-Wolfe gaps.
+    x = x - (Q @ x) @ Q
+    beta = jax.lax.linalg.triangular_solve(R, -c[:, None], left_side=True, lower=False)[:, 0]
+    alpha = beta.at[anchor].set(1.0 - jnp.sum(beta))
+    return x, jnp.where(active, alpha, 0.0), Q
+
+
+def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
+    """u ~ -x*/|x*| for x* the min-norm point of conv(W): Wolfe's algorithm (1976), batched.
+
+    The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
+    in 7 fixed slots.  Each step is one Wolfe cycle: after an accepted affine solution, add
+    the wrench minimising <w, x> (a major cycle); compute the corral's affine min-norm point
+    (:func:`_corral_geometry`); accept it when all weights are positive, otherwise move to
+    the boundary of the simplex and drop the wrench whose weight hits zero (a minor cycle).
+    It freezes once the Frank-Wolfe gap |x|^2 - min <w, x> is below a relative tolerance.
+
+    Float32: x is tiny near the boundary, and a direction error with a component along the
+    corral's face moves h(u) to first order.  So u is finally projected orthogonal to the
+    corral's difference vectors, leaving only a second-order error.  When the origin is
+    interior, x -> 0 and u is a harmless extra candidate (h(u) >= Q for every unit u).
+    """
+    m = 7
+    dt = W.dtype
+    sq = jnp.sum(W * W, axis=1)
+    scale = jnp.max(sq)
+    i0 = jnp.argmin(sq).astype(jnp.int32)
+    slots = jnp.arange(m)
+    idx = jnp.full(m, -1, jnp.int32).at[0].set(i0)
+    lam = jnp.zeros(m, dt).at[0].set(1.0)
+
+    def body(_, carry):
+        idx, lam, x, Qc, major, done = carry
+        s_ = W @ x
+        j = jnp.argmin(s_).astype(jnp.int32)
+        gap = x @ x - s_[j]
+        active = idx >= 0
+        empty = jnp.argmin(active)  # first free slot
+        # A best wrench already in the corral's affine hull (e.g. a 4th edge of one contact's
+        # E-gon, coplanar with 3 in the corral) has gap 0 in exact arithmetic: stop.
+        anchor = W[idx[jnp.argmax(active)]]
+        r = W[j] - anchor  # Qc spans the corral's face: the last cycle accepted it
+        r = r - (Qc @ r) @ Qc
+        dependent = jnp.linalg.norm(r) <= 1e-5 * jnp.sqrt(scale)
+        stop = major & (
+            (gap <= 1e-4 * (x @ x) + 1e-11 * scale)
+            | jnp.any(idx == j)
+            | jnp.all(active)
+            | dependent
+        )
+        done = done | stop
+        add = major & ~done
+        idx = jnp.where(add, idx.at[empty].set(j), idx)
+        lam = jnp.where(add, lam.at[empty].set(0.0), lam)
+        active = idx >= 0
+        y, alpha, Qy = _corral_geometry(W, idx)
+        ok = jnp.all(jnp.where(active, alpha > 1e-7, True)) & jnp.all(jnp.isfinite(alpha))
+        neg = active & ~(alpha > 1e-7)
+        den = lam - alpha
+        th = jnp.where(neg & (den > 0), lam / jnp.where(den > 0, den, 1.0), jnp.inf)
+        th = jnp.where(neg & ~(den > 0), 0.0, th)
+        k = jnp.argmin(th)
+        theta = jnp.clip(th[k], 0.0, 1.0)
+        lam_c = jnp.where(slots == k, 0.0, jnp.maximum(theta * alpha + (1.0 - theta) * lam, 0.0))
+        lam_c = lam_c / jnp.sum(lam_c)
+        idx_c = jnp.where(slots == k, -1, idx)
+        lam_n = jnp.where(ok, alpha, lam_c)
+        idx_n = jnp.where(ok, idx, idx_c)
+        x_n = jnp.where(ok, y, lam_c @ W[jnp.maximum(idx_c, 0)])
+        keep = done
+        return (
+            jnp.where(keep, idx, idx_n),
+            jnp.where(keep, lam, lam_n),
+            jnp.where(keep, x, x_n),
+            jnp.where(keep | ~ok, Qc, Qy),
+            jnp.where(keep, major, ok),
+            done,
+        )
+
+    Q0 = jnp.zeros((m, 6), dt)
+    init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
+    idx, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    u = _unit(-x)
+    return _unit(u - (Qc @ u) @ Qc)
+
+
+def _pair_normals(levers: jax.Array) -> jax.Array:
+    """(P, 6) unit normals of the linear 5-spaces holding the wrenches of two contacts.
+
+    Contacts k, k' with levers r_k = (p_k - c)/ρ: every w = [f, r × f] of either is
+    orthogonal to ν = [r_k × d, d], d = r_k - r_k'.  ±ν are the directions of the (3, 3, 0)
+    hyperplanes through the origin; they certify Q <= 0 for K = 2 (h(±ν) = 0) and for
+    coincident or collinear contact sets, where the min-norm point sits at the origin.
+    """
+    K = levers.shape[0]
+    nus = []
+    for k in range(K):
+        for k2 in range(k + 1, K):
+            d = levers[k] - levers[k2]
+            nu = _unit(jnp.concatenate([jnp.cross(levers[k], d), d]))
+            nus += [nu, -nu]
+    return jnp.stack(nus)
+
+
+def _hull_quality_one(
+    W: jax.Array, num_edges: int, dirs: jax.Array, settings: QualitySettings, levers=None
+) -> jax.Array:
+    """Q of one point set W (N, 6), N = K * E (module docstring); levers (K, 3) or None."""
+    N = W.shape[0]
+    K = N // num_edges
+    method = settings.method
+    if method == "auto":
+        method = "enumerate" if K == 3 else "walk"
+    h = jnp.max(dirs @ W.T, axis=1)  # (M,) sampled upper bounds
+    if method == "sample":
+        return jnp.min(h)
+    cand = [jnp.min(h)]
+    if levers is not None:
+        cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
+    if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
+        if method == "enumerate":
+            if K != 3:
+                raise ValueError(f"method='enumerate' needs K = 3 contacts, got K = {K}")
+            cand.append(_enumerated_quality(W, _candidate_table(K, num_edges)))
+        else:
+            S = settings.num_starts
+            m = -jnp.mean(W, axis=0)
+            starts = [_unit(m)[None]]
+            if S > 1:  # the best direction of each of S - 1 groups: good and spread out
+                g = dirs.shape[0] // (S - 1)
+                best = jnp.argmin(h[: g * (S - 1)].reshape(S - 1, g), axis=1)
+                starts.append(dirs[best + g * jnp.arange(S - 1)])
+            U = jnp.concatenate(starts, axis=0)
+            rhs = jnp.ones(N, W.dtype)
+            a = jax.vmap(
+                lambda u: _polar_walk(W, u, rhs, settings.walk_steps, settings.lp_steps)
+            )(U)  # (S, 6)
+            cand.append(jnp.min(jnp.max(a @ W.T, axis=1)))
+    u = _min_norm_direction(W, settings.min_norm_steps)
+    cand.append(jnp.max(W @ u))
+    return jnp.min(jnp.stack(cand))
+
+
+def hull_quality(
+    wrenches: jax.Array,
+    num_edges: int = 8,
+    settings: QualitySettings = QualitySettings(),
+    levers: jax.Array | None = None,
+) -> jax.Array:
+    """Q = min_{|u|=1} max_i <u, w_i> of contact wrench sets (..., K*E, 6), batched JAX.
+
+    Rows k*E .. k*E+E-1 must be the E edges of contact k (as :func:`cone_wrenches` lays
+    them out).  ``levers`` (..., K, 3) = (p_k - c)/ρ, when given, adds the certificates of
+    :func:`_pair_normals` for degenerate hulls.  No host checks (call it inside jit freely).
+    """
+    if wrenches.shape[-2] % num_edges:
+        raise ValueError(f"{wrenches.shape[-2]} wrenches are not K groups of E = {num_edges}")
+    dirs = jnp.asarray(_sample_directions(settings), wrenches.dtype)
+    batch = wrenches.shape[:-2]
+    flat = wrenches.reshape((-1,) + wrenches.shape[-2:])
+    if levers is None:
+        q = jax.vmap(lambda W: _hull_quality_one(W, num_edges, dirs, settings))(flat)
+    else:
+        lev = jnp.broadcast_to(levers, batch + levers.shape[-2:]).reshape((-1,) + levers.shape[-2:])
+        q = jax.vmap(lambda W, r: _hull_quality_one(W, num_edges, dirs, settings, r))(flat, lev)
+    return q.reshape(batch)
+
+
+def l1_quality_unchecked(
+    positions,
+    normals,
+    *,
+    center,
+    mu,
+    radius,
+    num_edges: int = 8,
+    settings: QualitySettings = QualitySettings(),
+) -> jax.Array:
+    """:func:`l1_quality` without host-side checks: the entry the search kernel calls inside jit.
+
+    All arguments may be traced except ``num_edges`` and ``settings`` (static).  Garbage in
+    (zero normals, ρ <= 0) gives garbage out; validate at the boundary with
+    :func:`l1_quality`.
+    """
+    positions = jnp.asarray(positions)
+    dtype = positions.dtype if jnp.issubdtype(positions.dtype, jnp.floating) else jnp.float32
+    positions = positions.astype(dtype)
+    w = cone_wrenches(positions, jnp.asarray(normals, dtype), center, mu, radius, num_edges)
+    levers = (positions - jnp.asarray(center, dtype)) / jnp.asarray(radius, dtype)
+    return hull_quality(w, num_edges, settings, levers)
+
+
+_l1_quality_jit = jax.jit(l1_quality_unchecked, static_argnames=("num_edges", "settings"))
+
+
+def _validate(positions, normals, center, mu, radius, num_edges):
+    """Host-side checks shared by :func:`l1_quality` and :func:`l1_quality_exact`."""
+    for name, value in (("positions", positions), ("normals", normals), ("center", center),
+                        ("mu", mu), ("radius", radius)):
+        if isinstance(value, jax.core.Tracer):
+            raise ValueError(
+                f"l1_quality: {name} is a JAX tracer; inside jit call l1_quality_unchecked"
+            )
+    p = np.asarray(positions, np.float64)
+    n = np.asarray(normals, np.float64)
+    c = np.asarray(center, np.float64)
+    if p.ndim < 2 or p.shape[-1] != 3:
+        raise ValueError(f"positions must have shape (..., K, 3), got {p.shape}")
+    if n.shape != p.shape:
+        raise ValueError(f"normals shape {n.shape} does not match positions shape {p.shape}")
+    if p.shape[-2] < 2:
+        raise ValueError(f"need K >= 2 contacts, got K = {p.shape[-2]}")
+    if c.shape != (3,):
+        raise ValueError(f"center must have shape (3,), got {c.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("positions contain NaN or inf")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("center contains NaN or inf")
+    if not np.all(np.isfinite(n)):
+        raise ValueError("normals contain NaN or inf")
+    norms = np.linalg.norm(n, axis=-1)
+    if np.any(norms < 1e-6):
+        raise ValueError(f"{int(np.sum(norms < 1e-6))} normal(s) have (near) zero length")
+    if np.ndim(mu) != 0 or not np.isfinite(mu) or mu < 0:
+        raise ValueError(f"mu must be a finite scalar >= 0, got {mu!r}")
+    if np.ndim(radius) != 0 or not np.isfinite(radius) or radius <= 0:
+        raise ValueError(f"radius (torque scale ρ) must be a finite scalar > 0, got {radius!r}")
+    if not isinstance(num_edges, (int, np.integer)) or num_edges < 3:
+        raise ValueError(f"num_edges must be an int >= 3, got {num_edges!r}")
+    return p, n, c, float(mu), float(radius), int(num_edges)
+
+
+def l1_quality(
+    positions, normals, *, center, mu, radius, num_edges: int = 8, settings: QualitySettings = QualitySettings()
+) -> jax.Array:
+    """Grasp quality Q_μ of Sec. IV-A (module docstring), batched JAX, float32.
+
+    Args:
+        positions: (..., K, 3) contact points, K >= 2, any leading batch axes.
+        normals: (..., K, 3) INWARD unit normals (normalised again here).
+        center: (3,) centre of mass c (the paper: the point-cloud centroid).
+        mu: friction coefficient μ >= 0.
+        radius: torque scale ρ > 0; by convention the object radius (max |p - c| over
+            the object's points, ``PointCloud.radius``).
+        num_edges: E, friction-cone edges (default 8).
+        settings: :class:`QualitySettings` of the search (static).
+
+    Returns:
+        (...) float32 array of Q, an upper bound of the exact value (error measured in
+        ``experiments/quality_accuracy.py``).
+
+    Raises:
+        ValueError: zero / NaN normals, μ < 0, ρ <= 0, K < 2, shape mismatch, or a traced
+            argument (inside jit use :func:`l1_quality_unchecked`).
+    """
+    p, n, c, mu, radius, num_edges = _validate(positions, normals, center, mu, radius, num_edges)
+    batch, K = p.shape[:-2], p.shape[-2]
+    p, n = p.reshape(-1, K, 3), n.reshape(-1, K, 3)
+    # Pad the batch to a power of two (at least 64) so that calls of many sizes share a few
+    # compiled kernels; the padding repeats the first grasp and is dropped.
+    B = p.shape[0]
+    size = max(64, 1 << max(B - 1, 0).bit_length())
+    pad = np.zeros(size - B, np.int64)
+    p, n = np.concatenate([p, p[pad]]), np.concatenate([n, n[pad]])
+    f32 = jnp.float32
+    q = _l1_quality_jit(
+        jnp.asarray(p, f32), jnp.asarray(n, f32), center=jnp.asarray(c, f32), mu=f32(mu),
+        radius=f32(radius), num_edges=num_edges, settings=settings,
+    )
+    return q[:B].reshape(batch)
+
+
+# --------------------------------------------------------------------------------------------
+# Exact reference (numpy / scipy, float64)
+# --------------------------------------------------------------------------------------------
+
+
+def _min_norm_point_np(W: np.ndarray, iters: int = 200) -> np.ndarray:
+    """Exact min-norm point of conv(W) (N, d), Wolfe's algorithm (1976) in float64."""
+    N = W.shape[0]
+    tol = 1e-12 * max(1.0, float(np.max(np.sum(W * W, axis=1))))
+    S = [int(np.argmin(np.sum(W * W, axis=1)))]
+    lam = np.array([1.0])
+    x = W[S[0]].copy()
+    for _ in range(iters):
+        j = int(np.argmin(W @ x))
+        if x @ x - W[j] @ x <= tol or j in S:
+            break
+        S.append(j)
+        lam = np.append(lam, 0.0)
+        while True:  # minor cycles: affine min-norm point of the corral, clipped back
+            P = W[S]
+            # min |P^T a|^2 s.t. sum a = 1: KKT system, least squares for robustness.
+            m = len(S)
+            K = np.zeros((m + 1, m + 1))
+            K[:m, :m] = P @ P.T
+            K[:m, m] = 1.0
+            K[m, :m] = 1.0
+            rhs = np.zeros(m + 1)
+            rhs[m] = 1.0
+            alpha = np.linalg.lstsq(K, rhs, rcond=None)[0][:m]
+            if np.all(alpha > 1e-14):
+                lam = alpha
+                break
+            neg = alpha <= 1e-14
+            with np.errstate(divide="ignore", invalid="ignore"):
+                th = np.where(neg, lam / (lam - alpha), np.inf)
+            theta = min(1.0, float(np.min(th)))
+            lam = theta * alpha + (1 - theta) * lam
+            keep = lam > 1e-14
+            keep[int(np.argmin(np.where(neg, th, np.inf)))] = False
+            S = [s for s, k in zip(S, keep) if k]
+            lam = lam[keep]
+            lam = lam / lam.sum()
+        x = lam @ W[S]
+    return x
+
+
+def hull_quality_exact(W: np.ndarray) -> float:
+    """Exact Q = min_{|u|=1} max_i <u, w_i> of one point set W (N, 6), float64.
+
+    Full-dimensional hull with the origin inside: the least facet offset from qhull's
+    equations.  Origin outside (or on the boundary): -|x*| with x* the min-norm point
+    (Wolfe's algorithm).  Lower-dimensional hull (affine rank < 6, e.g. μ = 0 or coplanar
+    contacts): it has no interior, so Q = -dist(0, W) <= 0, the min-norm branch.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    W = np.asarray(W, np.float64)
+    scale = max(1.0, float(np.max(np.abs(W))))
+    sv = np.linalg.svd(W - W.mean(axis=0), compute_uv=False)
+    full = sv.size >= 6 and sv[5] > 1e-9 * scale * math.sqrt(W.shape[0])
+    if full:
+        try:
+            hull = ConvexHull(W)
+        except QhullError:
+            hull = ConvexHull(W, qhull_options="QJ")
+        # equations: n . x + c <= 0 inside, |n| = 1; the origin's distance to facet is -c.
+        q_in = float(np.min(-hull.equations[:, -1]))
+        if q_in > 0:
+            return q_in
+    x = _min_norm_point_np(W)
+    return -float(np.linalg.norm(x))
+
+
+def l1_quality_exact(positions, normals, *, center, mu, radius, num_edges: int = 8) -> np.ndarray:
+    """Exact Q_μ (same signature and convention as :func:`l1_quality`), numpy + scipy.
+
+    Returns a float64 array of shape (...), looping over the batch on the host.
+    """
+    p, n, c, mu, radius, num_edges = _validate(positions, normals, center, mu, radius, num_edges)
+    w = cone_wrenches_np(p, n, c, mu, radius, num_edges)
+    flat = w.reshape((-1,) + w.shape[-2:])
+    q = np.array([hull_quality_exact(W) for W in flat], np.float64)
+    return q.reshape(w.shape[:-2])

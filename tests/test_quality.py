@@ -1,0 +1,299 @@
+"""Grasp quality Q_μ (fsjax.quality): the batched JAX kernel against the exact numpy/scipy one.
+
+The exact reference is itself checked against closed forms (cross-polytopes), a brute-force
+facet enumeration over all 6-subsets, and the sampled upper bound h(u) >= Q.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsjax import quality as Q
+
+# Tolerances, set once for the file.
+ATOL_EXACT = 1e-9  # float64 reference vs closed forms / brute force
+ATOL = 2e-5  # float32 kernel vs the reference (measured worst ~1e-6)
+RTOL = 1e-3  # relative, where Q > 0.01 (the issue asks 2%)
+VERDICT_MARGIN = 1e-4  # verdicts must agree where |Q| exceeds this
+
+
+def sphere_grasps(rng, batch, num_contacts=3):
+    d = rng.standard_normal((batch, num_contacts, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    return d, -d  # points on the unit sphere, inward normals
+
+
+@pytest.fixture(scope="module")
+def bunny_units():
+    from fsjax.fingertip import fingertip_space
+    from fsjax.pointcloud import load_object
+
+    cloud = load_object("bunny", num_points=20_000)
+    space = fingertip_space(cloud, "r1")
+    return space.positions, -space.normals, np.asarray(cloud.centroid), float(cloud.radius)
+
+
+def brute_force_quality(W):
+    """Q from every hyperplane through 6 of the points (tiny N only), float64."""
+    best_in = np.inf
+    inside = True
+    for S in itertools.combinations(range(W.shape[0]), 6):
+        P = W[list(S)]
+        try:
+            y = np.linalg.solve(P, np.ones(6))  # hyperplane <y, w> = 1 (misses the origin)
+        except np.linalg.LinAlgError:
+            continue
+        v = W @ y
+        if np.all(v <= 1 + 1e-9):
+            best_in = min(best_in, 1.0 / np.linalg.norm(y))
+        elif np.all(v >= 1 - 1e-9):
+            inside = False  # a facet with the origin on its outer side
+    return best_in if inside else None
+
+
+def cross_polytope(dim=6):
+    return np.concatenate([np.eye(6)[:dim], -np.eye(6)[:dim]])
+
+
+# ---------------------------------------------------------------------------------------
+# The exact reference
+# ---------------------------------------------------------------------------------------
+
+
+def test_exact_closed_forms():
+    W = cross_polytope()
+    assert Q.hull_quality_exact(W) == pytest.approx(1 / math.sqrt(6), abs=ATOL_EXACT)
+    e0 = np.eye(6)[0]
+    # shifted, origin still inside: nearest facet s.x = 1 + 0.5 s_0 with s_0 = -1
+    assert Q.hull_quality_exact(W + 0.5 * e0) == pytest.approx(0.5 / math.sqrt(6), abs=ATOL_EXACT)
+    # shifted, origin outside: nearest point e_0 of the L1 ball about 2 e_0
+    assert Q.hull_quality_exact(W + 2.0 * e0) == pytest.approx(-1.0, abs=ATOL_EXACT)
+    # lower-dimensional hulls (no interior): Q = -dist, 0 when the origin is in the flat
+    W5 = cross_polytope(5)
+    assert Q.hull_quality_exact(W5) == pytest.approx(0.0, abs=ATOL_EXACT)
+    assert Q.hull_quality_exact(W5 + 2.0 * e0) == pytest.approx(-1.0, abs=ATOL_EXACT)
+    assert Q.hull_quality_exact(W5 + 0.3 * np.eye(6)[5]) == pytest.approx(-0.3, abs=ATOL_EXACT)
+
+
+def test_exact_matches_brute_force_and_bounds():
+    rng = np.random.default_rng(0)
+    U = rng.standard_normal((20000, 6))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    checked_inside = 0
+    for shift in np.linspace(0.0, 1.0, 12):
+        G = rng.standard_normal((12, 6))
+        W = G - G.mean(axis=0) + shift * rng.standard_normal(6)  # centred: inside at shift 0
+        q = Q.hull_quality_exact(W)
+        bf = brute_force_quality(W)
+        if bf is not None:
+            checked_inside += 1
+            assert q == pytest.approx(bf, abs=ATOL_EXACT)
+        else:
+            assert q <= 0
+        # every direction bounds Q from above; near-optimal directions come close
+        assert np.min(np.max(U @ W.T, axis=1)) >= q - ATOL_EXACT
+    assert checked_inside >= 3
+
+
+def test_exact_outside_is_min_norm_point():
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        W = rng.standard_normal((24, 6)) + 3.0 * rng.standard_normal(6)
+        x = Q._min_norm_point_np(W)
+        # KKT: x in the hull's supporting hyperplane in direction -x
+        assert np.min(W @ x) >= x @ x - 1e-9
+        assert Q.hull_quality_exact(W) == pytest.approx(-np.linalg.norm(x), abs=ATOL_EXACT)
+
+
+# ---------------------------------------------------------------------------------------
+# Wrenches
+# ---------------------------------------------------------------------------------------
+
+
+def test_wrenches_match_numpy_twin_and_definition():
+    rng = np.random.default_rng(2)
+    p, n = sphere_grasps(rng, 5, 4)
+    c = np.array([0.1, -0.2, 0.05])
+    w = np.asarray(Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32),
+                                   c, 0.4, 1.7, 6))
+    w64 = Q.cone_wrenches_np(p, n, c, 0.4, 1.7, 6)
+    assert w.shape == (5, 24, 6)
+    np.testing.assert_allclose(w, w64, atol=1e-6)
+    f = w64[..., :3].reshape(5, 4, 6, 3)
+    # unit normal component, tangential part of length μ, torque (p - c) x f / ρ
+    np.testing.assert_allclose(np.einsum("bkej,bkj->bke", f, n), 1.0, atol=1e-12)
+    tang = f - n[:, :, None, :]
+    np.testing.assert_allclose(np.linalg.norm(tang, axis=-1), 0.4, atol=1e-12)
+    tau = np.cross((p - c)[:, :, None, :], f) / 1.7
+    np.testing.assert_allclose(w64[..., 3:].reshape(5, 4, 6, 3), tau, atol=1e-12)
+    t1, t2 = Q.tangent_frame(jnp.asarray(n))
+    frame = np.stack([np.asarray(t1), np.asarray(t2), n], axis=-1)
+    np.testing.assert_allclose(np.einsum("...ji,...jk->...ik", frame, frame),
+                               np.broadcast_to(np.eye(3), frame.shape), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# The batched kernel against the reference
+# ---------------------------------------------------------------------------------------
+
+
+def assert_close_to_exact(qa, qe, atol=ATOL):
+    qa = np.asarray(qa, np.float64)
+    decided = np.abs(qe) > VERDICT_MARGIN
+    assert np.all((qa > 0)[decided] == (qe > 0)[decided]), "force-closure verdict differs"
+    big = qe > 0.01
+    assert np.all(np.abs(qa - qe)[big] <= RTOL * qe[big])
+    np.testing.assert_allclose(qa, qe, atol=atol)
+
+
+def test_sphere_grasps_match_exact():
+    rng = np.random.default_rng(3)
+    p, n = sphere_grasps(rng, 256)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    assert 0.2 < np.mean(qe > 0) < 0.8  # both verdicts are exercised
+    qa = Q.l1_quality(p, n, **args)
+    assert qa.dtype == jnp.float32 and qa.shape == (256,)
+    assert_close_to_exact(qa, qe)
+    # an upper bound up to float32 rounding
+    assert np.all(np.asarray(qa) >= qe - 1e-6)
+
+
+def test_bunny_grasps_match_exact(bunny_units):
+    pos, nrm, c, rho = bunny_units
+    rng = np.random.default_rng(4)
+    units = rng.choice(len(pos), size=(256, 3))
+    p, n = pos[units], nrm[units]
+    args = dict(center=c, mu=0.8, radius=rho)
+    qe = Q.l1_quality_exact(p, n, **args)
+    assert np.mean(qe > 0) > 0.05
+    assert_close_to_exact(Q.l1_quality(p, n, **args), qe)
+
+
+@pytest.mark.parametrize("num_edges", [4, 6])
+def test_other_edge_counts_match_exact(num_edges):
+    rng = np.random.default_rng(5)
+    p, n = sphere_grasps(rng, 60)
+    args = dict(center=np.zeros(3), mu=0.6, radius=1.0, num_edges=num_edges)
+    assert_close_to_exact(Q.l1_quality(p, n, **args), Q.l1_quality_exact(p, n, **args))
+
+
+def test_two_contacts_never_force_close():
+    rng = np.random.default_rng(6)
+    p, n = sphere_grasps(rng, 40, 2)
+    args = dict(center=np.zeros(3), mu=1.0, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    assert np.all(qe <= 1e-12)
+    assert_close_to_exact(Q.l1_quality(p, n, **args), qe)
+
+
+def test_four_contacts_walk_against_exact():
+    rng = np.random.default_rng(7)
+    p, n = sphere_grasps(rng, 64, 4)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    qa = np.asarray(Q.l1_quality(p, n, **args), np.float64)
+    assert np.mean(qe > 0) > 0.5
+    decided = np.abs(qe) > VERDICT_MARGIN
+    assert np.all((qa > 0)[decided] == (qe > 0)[decided])
+    assert np.all(qa >= qe - 1e-6)
+    big = qe > 0.01
+    assert np.median(np.abs(qa - qe)[big] / qe[big]) < 1e-4
+
+
+def test_frictionless_and_coincident_contacts_are_degenerate():
+    rng = np.random.default_rng(8)
+    p, n = sphere_grasps(rng, 20)
+    args = dict(center=np.zeros(3), radius=1.0)
+    qe = Q.l1_quality_exact(p, n, mu=0.0, **args)  # 3 wrenches: no interior in R^6
+    assert np.all(qe <= 0)
+    assert_close_to_exact(Q.l1_quality(p, n, mu=0.0, **args), qe)
+    p2, n2 = p.copy(), n.copy()
+    p2[:, 2], n2[:, 2] = p2[:, 1], n2[:, 1]  # two fingers on one spot
+    qe2 = Q.l1_quality_exact(p2, n2, mu=0.5, **args)
+    assert np.all(qe2 <= 1e-12)
+    assert_close_to_exact(Q.l1_quality(p2, n2, mu=0.5, **args), qe2)
+
+
+def test_sampling_baseline_is_a_loose_upper_bound():
+    rng = np.random.default_rng(9)
+    p, n = sphere_grasps(rng, 100)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    qs = np.asarray(Q.l1_quality(p, n, **args, settings=Q.QualitySettings(method="sample")))
+    assert np.all(qs >= qe - 1e-6)
+    assert np.median(qs - qe) > 0.05  # why the method exists
+
+
+# ---------------------------------------------------------------------------------------
+# Batching, jit, invariances
+# ---------------------------------------------------------------------------------------
+
+
+def test_batch_axes_vmap_and_jit_agree():
+    rng = np.random.default_rng(10)
+    p, n = sphere_grasps(rng, 6)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    flat = np.asarray(Q.l1_quality(p, n, **args))
+    batched = np.asarray(Q.l1_quality(p.reshape(2, 3, 3, 3), n.reshape(2, 3, 3, 3), **args))
+    assert batched.shape == (2, 3)
+    np.testing.assert_allclose(batched.reshape(-1), flat, atol=1e-6)
+    single = np.array([float(Q.l1_quality(p[i], n[i], **args)) for i in range(6)])
+    np.testing.assert_allclose(single, flat, atol=1e-6)
+
+    @jax.jit
+    def inside(pp, nn, mu):  # the search's use: traced μ, no host checks
+        return jax.vmap(
+            lambda a, b: Q.l1_quality_unchecked(a, b, center=jnp.zeros(3), mu=mu, radius=1.0)
+        )(pp, nn)
+
+    np.testing.assert_allclose(np.asarray(inside(p, n, 0.5)), flat, atol=1e-6)
+    with pytest.raises(ValueError, match="tracer"):
+        jax.jit(lambda a: Q.l1_quality(a, n, **args))(p)
+
+
+def test_invariant_to_finger_order_and_normal_scale():
+    rng = np.random.default_rng(11)
+    p, n = sphere_grasps(rng, 50)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    q = np.asarray(Q.l1_quality(p, n, **args))
+    perm = [2, 0, 1]
+    np.testing.assert_allclose(np.asarray(Q.l1_quality(p[:, perm], n[:, perm], **args)), q, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(Q.l1_quality(p, 3.0 * n, **args)), q, atol=1e-5)
+
+
+def test_bad_input_raises():
+    rng = np.random.default_rng(12)
+    p, n = sphere_grasps(rng, 2)
+    ok = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    for fn in (Q.l1_quality, Q.l1_quality_exact):
+        bad_n = n.copy()
+        bad_n[0, 1] = 0.0
+        with pytest.raises(ValueError, match="zero length"):
+            fn(p, bad_n, **ok)
+        bad_n[0, 1] = np.nan
+        with pytest.raises(ValueError, match="normals contain NaN"):
+            fn(p, bad_n, **ok)
+        with pytest.raises(ValueError, match="mu"):
+            fn(p, n, **{**ok, "mu": -0.1})
+        with pytest.raises(ValueError, match="radius"):
+            fn(p, n, **{**ok, "radius": 0.0})
+        with pytest.raises(ValueError, match="K >= 2"):
+            fn(p[:, :1], n[:, :1], **ok)
+        with pytest.raises(ValueError, match="does not match"):
+            fn(p, n[:, :2], **ok)
+        with pytest.raises(ValueError, match="center"):
+            fn(p, n, **{**ok, "center": np.zeros(2)})
+        with pytest.raises(ValueError, match="num_edges"):
+            fn(p, n, **ok, num_edges=2)
+    with pytest.raises(ValueError, match="method"):
+        Q.QualitySettings(method="qhull")
+    with pytest.raises(ValueError, match="K = 3"):
+        Q.l1_quality(np.zeros((4, 3)) + np.eye(4, 3), np.tile([0, 0, 1.0], (4, 1)), **ok,
+                     settings=Q.QualitySettings(method="enumerate"))
