@@ -8,7 +8,7 @@ Shapes: C grasps, K fingers, A actuated hand coordinates.
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+from typing import ClassVar, Optional
 
 import numpy as np
 
@@ -41,3 +41,47 @@ class GraspBatch:
     @property
     def num_fingers(self) -> int:
         return int(self.units.shape[1])
+
+    # -- saving ------------------------------------------------------------------------------
+    _CONTACT_FIELDS: ClassVar[tuple] = ("units", "positions", "normals", "quality", "residual", "theta", "sample",
+                       "joints", "accepted", "rounds", "reason")
+
+    def save(self, folder) -> "Path":
+        """Write ``grasps.npz`` (named arrays) and, once realised, ``scene.xml`` + mesh assets.
+
+        npz keys (C grasps, K fingers, J hand joints, U actuators; object frame, metres):
+        the search's fields under their own names (``positions``/``normals`` = planned contacts
+        C_g* with inward normals, ``quality`` = planned Q, ``residual`` = R, ...), and after
+        :func:`fsjax.realisation.realise` / ``dynamic_test``: ``hand_pos (C,3)``,
+        ``hand_quat (C,4)`` (wxyz; the hand base = the scene's mocap body, in the object
+        frame), ``hand_qpos (C,J)`` (hand joints in model order), ``ctrl (C,U)`` (position
+        targets of the dynamic test), ``contacts``/``contact_normals (C,K,3)`` (realised C_g+),
+        ``quality_realised (C,)``, ``rho (C,)``, ``collision_free``, ``force_closed``,
+        ``dynamic_stable (C,)`` (the three verdicts), ``realised_reason (C,)`` (int8, see
+        ``fsjax.realisation.REASONS``), ``displacement``/``rotation (C,)``, and the scalars
+        ``object_name``, ``object_scale``, ``friction``.
+        """
+        from pathlib import Path
+
+        out = Path(folder)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {f: np.asarray(getattr(self, f)) for f in self._CONTACT_FIELDS}
+        arrays["object_name"] = np.asarray(self.object_name)
+        scene = None
+        if self.realised is not None:
+            for key, value in self.realised.items():
+                if key == "scene":
+                    scene = value
+                    continue
+                name = {"quality": "quality_realised", "reason": "realised_reason"}.get(key, key)
+                arrays[name] = np.asarray(value)
+        if scene is not None:
+            arrays["object_scale"] = np.asarray(scene.scale)
+            arrays["friction"] = np.asarray(scene.mu)
+            for k, v in dataclasses.asdict(scene.dynamic).items():
+                arrays[f"dynamic_{k}"] = np.asarray(v)
+            (out / "scene.xml").write_text(scene.xml)
+            for name, data in scene.assets.items():
+                (out / name).write_bytes(data)
+        np.savez(out / "grasps.npz", **arrays)
+        return out

@@ -905,3 +905,269 @@ def realise(batch, rz: Realiser, manifold_positions: np.ndarray, *, chunk: int =
         reason=reason,
     )
     return _dc.replace(batch, realised=realised)
+
+
+# ----------------------------------------------------------------------------------------
+# Dynamic test (object free, external forces along +-x, +-y, +-z one after another)
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicSettings:
+    """Constants of the dynamic stability test (DexGraspBench-style, sequential).
+
+    Gravity is OFF in the scene (``SceneSettings.gravity``): the object's weight is one of the
+    six test loads (-z), and the others are the same force along +-x, +-y, +z, so no direction
+    is privileged by where "down" happens to be in the object's file frame.
+    """
+
+    force_factor: float = 2.0  # external force = force_factor x object weight (m g)
+    gravity: float = 9.81  # m/s^2, for the weight only
+    settle_time: float = 0.1  # s of squeezing with no external force first
+    phase_time: float = 0.5  # s per direction, six directions in the order +x -x +y -y +z -z
+    squeeze: float = 0.3  # rad added to the position targets of every flexion joint (closing)
+    max_displacement: float = 0.02  # m, object centre-of-mass travel allowed (from the grasp)
+    max_rotation_deg: float = 15.0  # deg, object rotation allowed
+
+    def steps(self, timestep: float) -> tuple[int, int]:
+        return int(round(self.settle_time / timestep)), int(round(self.phase_time / timestep))
+
+
+_DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DynamicScene:
+    """The compiled scene and the index tables the dynamic test needs."""
+
+    model: mujoco.MjModel
+    hand_qpos_adr: np.ndarray  # (J,) scene qpos address of each hand joint (hand model order)
+    object_qpos_adr: int  # first qpos address of the object's free joint
+    object_body: int
+    actuator_joint: np.ndarray  # (U,) hand joint index (hand model order) driven by actuator u
+    flexion_actuator: np.ndarray  # (U,) bool, the actuator closes a finger (prox or distal)
+    settings: DynamicSettings
+
+    @staticmethod
+    def build(rz: Realiser, scene_settings=None, settings: DynamicSettings = DynamicSettings()) -> "DynamicScene":
+        from fsjax.scene import SceneSettings, scene_model
+
+        scene_settings = SceneSettings() if scene_settings is None else scene_settings
+        model = scene_model(rz.hand, rz.obj, scene_settings)
+        names = rz.hand.joint_names
+        adr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in names])
+        oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+        ob = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
+        hm = rz.hand.model
+        act_joint = np.array([int(hm.jnt_qposadr[hm.actuator_trnid[u, 0]]) for u in range(hm.nu)])
+        flex = np.isin(act_joint, np.concatenate([rz.prox_joint, rz.dist_joint]))
+        return DynamicScene(model, adr, int(model.jnt_qposadr[oj]), ob, act_joint, flex, settings)
+
+    def ctrl(self, hand_qpos: np.ndarray, rz: Realiser) -> np.ndarray:
+        """Position targets (C, U): the realised joints, flexions pushed on by ``squeeze``."""
+        hm = rz.hand.model
+        target = hand_qpos[:, self.actuator_joint] + self.settings.squeeze * self.flexion_actuator
+        lo = hm.actuator_ctrlrange[:, 0]
+        hi = hm.actuator_ctrlrange[:, 1]
+        return np.clip(target, lo, hi)
+
+    def schedule(self) -> np.ndarray:
+        """(T, 3) external force on the object at every step."""
+        s = self.settings
+        n0, n1 = s.steps(self.model.opt.timestep)
+        f = s.force_factor * float(self.model.body_mass[self.object_body]) * s.gravity
+        return np.concatenate([np.zeros((n0, 3))] + [np.tile(f * d, (n1, 1)) for d in _DIRECTIONS])
+
+
+def _quat_angle(q):
+    w = jnp.clip(jnp.abs(q[..., 0]) / jnp.linalg.norm(q, axis=-1), 0.0, 1.0)
+    return 2.0 * jnp.arccos(w)
+
+
+def make_dynamic_kernel(ds: DynamicScene):
+    """Jitted, vmapped MJX dynamic test: ``(hand_pos, hand_quat, hand_qpos, ctrl) -> Info``.
+
+    Returns per grasp the largest object displacement (m) and rotation (rad) over the whole
+    test and the stable flag.  One ``lax.scan`` over the force schedule; ``d = mjx.step(m, d)``.
+    """
+    m = mjx.put_model(ds.model)
+    d0 = mjx.make_data(m)
+    sched = jnp.asarray(ds.schedule(), jnp.float32)
+    ob = ds.object_body
+    s = ds.settings
+    adr = jnp.asarray(ds.hand_qpos_adr)
+    oadr = ds.object_qpos_adr
+    qpos0 = np.array(ds.model.qpos0, np.float64)
+
+    def one(hand_pos, hand_quat, hand_qpos, ctrl):
+        qpos = jnp.asarray(qpos0, jnp.float32).at[adr].set(hand_qpos)
+        d = d0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=hand_pos[None], mocap_quat=hand_quat[None])
+        d = mjx.forward(m, d)
+        com0 = d.xipos[ob]
+
+        def step(carry, f):
+            d, dmax, rmax = carry
+            d = d.replace(xfrc_applied=d.xfrc_applied.at[ob, :3].set(f))
+            d = mjx.step(m, d)
+            disp = jnp.linalg.norm(d.xipos[ob] - com0)
+            rot = _quat_angle(d.qpos[oadr + 3:oadr + 7])
+            bad = ~jnp.isfinite(disp) | ~jnp.isfinite(rot)
+            return (d, jnp.where(bad, jnp.inf, jnp.maximum(dmax, disp)),
+                    jnp.where(bad, jnp.inf, jnp.maximum(rmax, rot))), None
+
+        (d, dmax, rmax), _ = jax.lax.scan(step, (d, jnp.zeros(()), jnp.zeros(())), sched)
+        stable = (dmax < s.max_displacement) & (rmax < np.deg2rad(s.max_rotation_deg))
+        return dmax, rmax, stable
+
+    return jax.jit(jax.vmap(one))
+
+
+def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, hand_qpos, ctrl):
+    """The same dynamic test in plain MuJoCo (``mj_step``, one grasp after another, host).
+
+    Returns (displacement (C,), rotation (C,), stable (C,)); the reference for the MJX kernel
+    and the replay of saved grasps.
+    """
+    m = ds.model
+    sched = ds.schedule()
+    s = ds.settings
+    C = len(hand_pos)
+    disp = np.zeros(C)
+    rot = np.zeros(C)
+    d = mujoco.MjData(m)
+    for c in range(C):
+        mujoco.mj_resetData(m, d)
+        d.qpos[ds.hand_qpos_adr] = hand_qpos[c]
+        d.ctrl[:] = ctrl[c]
+        d.mocap_pos[0] = hand_pos[c]
+        d.mocap_quat[0] = hand_quat[c]
+        mujoco.mj_forward(m, d)
+        com0 = d.xipos[ds.object_body].copy()
+        dmax = rmax = 0.0
+        for f in sched:
+            d.xfrc_applied[ds.object_body, :3] = f
+            mujoco.mj_step(m, d)
+            q = d.qpos[ds.object_qpos_adr + 3:ds.object_qpos_adr + 7]
+            dmax = max(dmax, float(np.linalg.norm(d.xipos[ds.object_body] - com0)))
+            rmax = max(rmax, 2.0 * float(np.arccos(np.clip(abs(q[0]) / np.linalg.norm(q), 0.0, 1.0))))
+            if not np.isfinite(dmax) or dmax > 10 * s.max_displacement:
+                dmax = dmax if np.isfinite(dmax) else np.inf
+                break  # clearly lost; nothing later can bring it back under the threshold
+        disp[c], rot[c] = dmax, rmax
+    stable = (disp < s.max_displacement) & (rot < np.deg2rad(s.max_rotation_deg))
+    return disp, rot, stable
+
+
+def dynamic_test(batch, rz: Realiser, ds: DynamicScene, *, kernel=None, use_mjx: bool = True,
+                 chunk: int = 256):
+    """Run the dynamic test on realised grasps; adds ``ctrl``, ``displacement``, ``rotation``
+    (rad), ``dynamic_stable`` to ``batch.realised`` and the replayable scene (``scene``).
+
+    Grasps whose geometric verdict failed (reason 1..7) are not simulated: their displacement
+    and rotation are NaN and ``dynamic_stable`` is False.  ``use_mjx=False`` runs plain MuJoCo.
+    """
+    import dataclasses as _dc
+
+    r = dict(batch.realised)
+    C = len(r["reason"])
+    ctrl = ds.ctrl(r["hand_qpos"], rz)
+    run = (r["reason"] == OK) | (r["reason"] == NOT_FC)
+    disp = np.full(C, np.nan)
+    rot = np.full(C, np.nan)
+    stable = np.zeros(C, bool)
+    idx = np.nonzero(run)[0]
+    if idx.size:
+        args = (r["hand_pos"][idx], r["hand_quat"][idx], r["hand_qpos"][idx], ctrl[idx])
+        if use_mjx:
+            kernel = make_dynamic_kernel(ds) if kernel is None else kernel
+            outs = []
+            for s in range(0, idx.size, chunk):
+                n = min(chunk, idx.size - s)
+                pad = chunk - n if idx.size > chunk else 0
+                part = [np.concatenate([a[s:s + n], np.repeat(a[s:s + 1], pad, axis=0)]) for a in args]
+                o = kernel(*[jnp.asarray(a, jnp.float32) for a in part])
+                outs.append([np.asarray(x)[:n] for x in o])
+            d_, r_, s_ = [np.concatenate(x) for x in zip(*outs)]
+        else:
+            d_, r_, s_ = dynamic_test_mujoco(ds, *args)
+        disp[idx], rot[idx], stable[idx] = d_, r_, s_
+    reason = r["reason"].copy()
+    reason[(reason == OK) & ~stable] = UNSTABLE
+    r.update(ctrl=ctrl, displacement=disp, rotation=rot, dynamic_stable=stable, reason=reason.astype(np.int8),
+             scene=scene_files(rz, ds))
+    return _dc.replace(batch, realised=r)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneFiles:
+    """A replayable MuJoCo scene: the MJCF text and its asset files (name -> bytes)."""
+
+    xml: str
+    assets: dict
+    dynamic: DynamicSettings
+    mu: float
+    scale: float
+
+
+def scene_files(rz: Realiser, ds: DynamicScene) -> SceneFiles:
+    """The scene of ``ds`` as MJCF text (mesh ``object.obj`` beside it, if the object has one)."""
+    import io
+
+    from fsjax.scene import SceneSettings, scene_spec
+
+    obj = rz.obj
+    assets = {}
+    mesh_file = ""
+    if obj.mesh_vertices is not None:
+        buf = io.StringIO()
+        buf.write("# fsjax object mesh (object frame, metres)\n")
+        np.savetxt(buf, obj.mesh_vertices, fmt="v %.7f %.7f %.7f")
+        np.savetxt(buf, obj.mesh_faces + 1, fmt="f %d %d %d")
+        assets["object.obj"] = buf.getvalue().encode()
+        mesh_file = "object.obj"
+    m = ds.model
+    settings = SceneSettings(timestep=float(m.opt.timestep), gravity=bool(np.any(m.opt.gravity != 0)),
+                             solver_iterations=int(m.opt.iterations), ls_iterations=int(m.opt.ls_iterations))
+    spec = scene_spec(rz.hand, obj, settings, mesh_file=mesh_file)
+    if mesh_file:
+        spec.assets = {mesh_file: assets[mesh_file]}
+    xml = spec.to_xml()
+    return SceneFiles(xml=xml, assets=assets, dynamic=ds.settings, mu=float(obj.mu), scale=float(getattr(obj, "scale", 1.0)))
+
+
+def replay(folder, *, use_mjx: bool = False):
+    """Replay saved grasps (``GraspBatch.save``) in the saved ``scene.xml``: the dynamic test.
+
+    Only ``scene.xml`` and ``grasps.npz`` are read (no fsjax model objects), so this is what
+    anyone with MuJoCo can do.  Returns (displacement (C,), rotation (C,), stable (C,)) for the
+    grasps that were simulated (``displacement`` saved finite), NaN/False elsewhere.
+    """
+    from pathlib import Path
+
+    folder = Path(folder)
+    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    with np.load(folder / "grasps.npz") as f:
+        g = {k: f[k] for k in f.files}
+    settings = DynamicSettings(**{k[len("dynamic_"):]: g[k].item() for k in g if k.startswith("dynamic_")
+                                  and k != "dynamic_stable"})
+    hand_joints = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    adr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in hand_joints])
+    oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+    ob = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
+    ds = DynamicScene(model, adr, int(model.jnt_qposadr[oj]), ob, np.zeros(model.nu, int), np.zeros(model.nu, bool),
+                      settings)
+    C = len(g["hand_pos"])
+    run = np.isfinite(g["displacement"]) if "displacement" in g else np.ones(C, bool)
+    disp = np.full(C, np.nan)
+    rot = np.full(C, np.nan)
+    stable = np.zeros(C, bool)
+    idx = np.nonzero(run)[0]
+    if idx.size:
+        args = (g["hand_pos"][idx], g["hand_quat"][idx], g["hand_qpos"][idx], g["ctrl"][idx])
+        if use_mjx:
+            o = make_dynamic_kernel(ds)(*[jnp.asarray(a, jnp.float32) for a in args])
+            d_, r_, s_ = [np.asarray(x) for x in o]
+        else:
+            d_, r_, s_ = dynamic_test_mujoco(ds, *args)
+        disp[idx], rot[idx], stable[idx] = d_, r_, s_
+    return disp, rot, stable

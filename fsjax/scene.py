@@ -78,6 +78,7 @@ class ObjectModel:
     radius: float  # max distance of a cloud point from com, m
     mesh_vertices: Optional[np.ndarray] = None  # (V, 3) visual mesh, object frame, or None
     mesh_faces: Optional[np.ndarray] = None  # (F, 3) int
+    scale: float = 1.0  # the scale applied to the object's file coordinates (for the record)
 
     @property
     def num_spheres(self) -> int:
@@ -229,6 +230,7 @@ def object_model(
     name: str = "",
     settings: ObjectSettings = ObjectSettings(),
     mesh=None,
+    scale: float = 1.0,
     use_cache: bool = True,
 ) -> ObjectModel:
     """Build (or load from the cache) the simulation model of an object from its oriented cloud.
@@ -278,6 +280,7 @@ def object_model(
         radius=float(np.linalg.norm(points - com, axis=1).max()),
         mesh_vertices=verts,
         mesh_faces=faces,
+        scale=float(scale),
     )
 
 

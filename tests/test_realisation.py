@@ -1,0 +1,256 @@
+"""Realisation (Sec. IV-D) and validation: kernels against numpy/MuJoCo references.
+
+Small sizes throughout (few object spheres, few optimisation steps, short dynamic phases),
+one compiled kernel per fixture.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from fsjax import realisation as R
+from fsjax.grasps import GraspBatch
+from fsjax.hand import barrett
+from fsjax.scene import ObjectSettings, SceneSettings, object_model
+
+ATOL = 2e-5  # float32 kernels vs float64 references
+
+
+def _ball(radius=0.035, centre=(0.0, 0.0, 0.15), n=1500, spheres=24):
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return object_model(np.asarray(centre) + radius * u, u, name="ball",
+                        settings=ObjectSettings(num_spheres=spheres, max_radius=0.05), use_cache=False)
+
+
+def _block(zc=0.15, half_y=0.03, spheres=48):
+    box = trimesh.creation.box(extents=[0.08, 2 * half_y, 0.08])
+    box.apply_translation([0, 0, zc])
+    pts, fi = trimesh.sample.sample_surface_even(box, 2000, seed=0)
+    return object_model(pts, box.face_normals[fi], name="block", mesh=box,
+                        settings=ObjectSettings(num_spheres=spheres, max_radius=0.05, exclude=0.002),
+                        use_cache=False)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return barrett()
+
+
+@pytest.fixture(scope="module")
+def ball_rz(hand):
+    settings = R.RealisationSettings(opt_steps=2, close_steps=8, close_iters=3)
+    return R.Realiser.build(hand, _ball(), settings)
+
+
+def _random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, q)
+    return m.reshape(3, 3)
+
+
+def test_kabsch_recovers_a_rigid_transform():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        src = rng.normal(size=(3, 3)) * 0.05
+        rot = _random_rotation(rng)
+        t = rng.normal(size=3) * 0.1
+        dst = src @ rot.T + t
+        r, tt, rms, cond = jax.jit(R.kabsch)(jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32))
+        np.testing.assert_allclose(np.asarray(r), rot, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(tt), t, atol=1e-5)
+        assert float(rms) < 1e-5 and float(cond) > 1e-3
+    # collinear fingertips: the rotation about their line is undefined -> flagged
+    src = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]], np.float32)
+    assert float(R.kabsch(jnp.asarray(src), jnp.asarray(src + 0.1))[3]) < 1e-4
+
+
+def test_kinematics_matches_mujoco(hand, ball_rz):
+    rng = np.random.default_rng(1)
+    m = hand.model
+    d = mujoco.MjData(m)
+    kin = jax.jit(lambda q: R._kinematics(ball_rz, q))
+    for _ in range(4):
+        qpos = rng.uniform(m.jnt_range[:, 0], m.jnt_range[:, 1])
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        xpos, xmat, site = kin(jnp.asarray(qpos, jnp.float32))
+        np.testing.assert_allclose(np.asarray(xpos), d.geom_xpos, atol=ATOL)
+        np.testing.assert_allclose(np.asarray(xmat), d.geom_xmat.reshape(-1, 3, 3), atol=ATOL)
+        np.testing.assert_allclose(np.asarray(site)[ball_rz.site_id], d.site_xpos[ball_rz.site_id], atol=ATOL)
+
+
+def _np_box_sdf(p, half):
+    q = np.abs(p) - half
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
+
+def test_geom_distances_match_numpy(hand, ball_rz):
+    m = hand.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.array([0.3, 1.0, 0.3, 0.3, 1.1, 0.35, 0.9, 0.3])
+    mujoco.mj_kinematics(m, d)
+    rng = np.random.default_rng(3)
+    centres = rng.uniform([-0.08, -0.08, 0.0], [0.08, 0.08, 0.2], size=(60, 3))
+    obj = dataclasses.replace(ball_rz.obj, centres=centres, radii=rng.uniform(0.002, 0.02, 60))
+    rz = R.Realiser.build(hand, obj, ball_rz.settings)
+    phi, idx = R._geom_phi(rz, jnp.asarray(d.geom_xpos, jnp.float32),
+                           jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32), jnp.asarray(centres, jnp.float32))
+    ref = np.empty((m.ngeom, len(centres)))
+    for g in range(m.ngeom):
+        local = (centres - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
+        ref[g] = _np_box_sdf(local, m.geom_size[g]) - obj.radii
+    np.testing.assert_allclose(np.asarray(phi), ref.min(1), atol=ATOL)
+    np.testing.assert_array_equal(np.asarray(idx), ref.argmin(1))
+
+
+def test_close_stops_every_finger_at_first_contact(ball_rz):
+    c = jax.jit(lambda q: R._close(ball_rz, q, ball_rz.centres))(jnp.asarray([0.0, 0.5, 0.5, 0.5]))
+    phi = np.asarray(c.phi)
+    res = 2.45 / (ball_rz.settings.close_steps + 1) ** ball_rz.settings.close_iters  # flexion resolution
+    # pads touch (within what one resolution step of flexion moves them), nothing penetrates
+    assert np.all(phi[ball_rz.pad_geom] <= 0.0)
+    assert np.all(phi[ball_rz.pad_geom] > -0.2 * res)
+    assert phi.min() > -0.2 * res
+    assert not np.any(np.asarray(c.missed)) and not np.any(np.asarray(c.blocked))
+    # one resolution step less flexion and the finger is free (first contact, not a later one)
+    q = np.asarray(c.qpos).copy()
+    hand = ball_rz.hand
+    d = mujoco.MjData(hand.model)
+    for k in range(3):
+        qq = q.copy()
+        qq[ball_rz.prox_joint[k]] -= res
+        qq[ball_rz.dist_joint[k]] -= res * ball_rz.dist_ratio[k]
+        d.qpos[:] = qq
+        mujoco.mj_kinematics(hand.model, d)
+        phis = R._geom_phi(ball_rz, jnp.asarray(d.geom_xpos, jnp.float32),
+                           jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32), ball_rz.centres)[0]
+        assert float(np.asarray(phis)[ball_rz.geom_finger == k].min()) > 0.0
+
+
+def test_breakaway_closes_the_distal_link_on(hand):
+    # an object low between the fingers: the proximal links meet it first
+    rz = R.Realiser.build(hand, _ball(radius=0.03, centre=(0.0, 0.0, 0.13)),
+                          R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3))
+    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.0, 0.0, 0.0]))
+    brk = np.asarray(c.breakaway)
+    q = np.asarray(c.qpos)
+    for k in np.nonzero(brk)[0]:
+        # distal has closed past the nominal 1/3 coupling
+        assert q[rz.dist_joint[k]] > rz.dist_ratio[k] * q[rz.prox_joint[k]] + 1e-3
+
+
+@pytest.fixture(scope="module")
+def consistent(ball_rz):
+    return _self_consistent(ball_rz)
+
+
+def _self_consistent(rz):
+    """Planned contacts = where the closing hand touches; tips and joints of that hand."""
+    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.5, 0.5, 0.5]))
+    ct = R._contacts(rz, c, rz.centres)
+    q = np.asarray(c.qpos)
+    qa = np.array([0.0, q[rz.prox_joint[0]], q[rz.prox_joint[1]], q[rz.prox_joint[2]]])
+    return np.asarray(ct.positions, float), np.asarray(c.site, float), qa
+
+
+def _batch(pos, sample, joints):
+    C = len(pos)
+    return GraspBatch(units=np.zeros((C, 3), np.int32), positions=pos, normals=np.zeros_like(pos),
+                      quality=np.zeros(C), residual=np.zeros(C), theta=np.zeros(C), sample=sample,
+                      joints=joints, accepted=np.ones(C, bool), rounds=np.ones(C, np.int32),
+                      reason=np.zeros(C, np.int8), object_name="ball")
+
+
+@pytest.fixture(scope="module")
+def ball_realised(ball_rz, consistent):
+    targets, tips, qa = consistent
+    pos = np.stack([targets] * 4)
+    pos[1] += 0.05  # off the object
+    pos[2, 0, 0] = np.nan  # not a number
+    joints = np.stack([qa] * 4)
+    b = _batch(pos, np.array([0, 0, 0, 7]), joints)  # grasp 3: no such manifold sample
+    return R.realise(b, ball_rz, tips[None], chunk=4), targets, tips
+
+
+def test_realise_reproduces_a_reachable_grasp_and_flags_bad_rows(ball_realised):
+    b, targets, _ = ball_realised
+    r = b.realised
+    assert list(r["reason"][1:]) == [R.OFF_OBJECT, R.OFF_OBJECT, R.ALIGN_FAILED]
+    # grasp 0 is realised with pad contacts only; the paper's verdict is then decided by Q
+    assert r["reason"][0] in (R.OK, R.NOT_FC)
+    assert r["collision_free"][0] and r["on_pad"][0].all()
+    assert r["rho"][0] <= r["rho_init"][0] + 1e-6
+    assert r["rho"][0] < 0.03  # m, the pad centre vs. contact offset of this hand/ball
+    np.testing.assert_allclose(np.linalg.norm(r["contact_normals"][0], axis=1), 1.0, atol=1e-4)
+    assert np.isfinite(r["quality"][0]) and np.isnan(r["quality"][1:]).all()
+    assert r["force_closed"][0] == (r["quality"][0] > 0)
+    np.testing.assert_allclose(np.linalg.norm(r["hand_quat"], axis=1), 1.0, atol=1e-6)
+
+
+def test_realise_rejects_inconsistent_shapes(ball_rz, consistent):
+    targets, tips, qa = consistent
+    b = _batch(np.stack([targets]), np.array([0]), np.stack([qa[:3]]))
+    with pytest.raises(ValueError, match="joints"):
+        R.realise(b, ball_rz, tips[None])
+    with pytest.raises(ValueError, match="manifold_positions"):
+        R.realise(_batch(np.stack([targets]), np.array([0]), np.stack([qa])), ball_rz, tips)
+
+
+def test_collision_check_sees_non_pad_contact(ball_rz, consistent):
+    targets, tips, qa = consistent
+    check = jax.jit(R.make_collision_check(ball_rz))
+    free = check(jnp.asarray(targets[None], jnp.float32), jnp.asarray(tips[None], jnp.float32),
+                 jnp.asarray(qa[None], jnp.float32))
+    # the same grasp with the fingers curled far in: links cut into the ball
+    qa_in = qa.copy()
+    qa_in[1:] = 2.2
+    hit = check(jnp.asarray(targets[None], jnp.float32), jnp.asarray(tips[None], jnp.float32),
+                jnp.asarray(qa_in[None], jnp.float32))
+    assert bool(free[0]) and not bool(hit[0])
+
+
+# -- dynamic test: MJX vs plain MuJoCo, and replay of saved grasps ---------------------------
+
+
+@pytest.fixture(scope="module")
+def dynamic_case(hand):
+    obj = _block(spheres=24)
+    rz = R.Realiser.build(hand, obj, R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3))
+    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.0, 0.0, 0.0]))
+    held = np.asarray(c.qpos, float)
+    settings = R.DynamicSettings(settle_time=0.04, phase_time=0.06, force_factor=1.0)
+    ds = R.DynamicScene.build(rz, SceneSettings(timestep=0.004), settings)
+    C = 2
+    realised = dict(hand_pos=np.zeros((C, 3)), hand_quat=np.tile([1.0, 0, 0, 0], (C, 1)),
+                    hand_qpos=np.stack([held, np.zeros(8)]), reason=np.array([R.OK, R.OK], np.int8))
+    b = dataclasses.replace(_batch(np.zeros((C, 3, 3)), np.zeros(C, int), np.zeros((C, 4))), realised=realised)
+    return rz, ds, b
+
+
+def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
+    rz, ds, b = dynamic_case
+    mj = R.dynamic_test(b, rz, ds, use_mjx=False).realised
+    mx = R.dynamic_test(b, rz, ds, use_mjx=True, chunk=2).realised
+    print("dynamic", mj["displacement"], mj["rotation"], mj["dynamic_stable"], mx["displacement"], mx["dynamic_stable"])
+    # grasp 1 is an open hand: the object leaves under the first force
+    assert not mj["dynamic_stable"][1] and mj["displacement"][1] > ds.settings.max_displacement
+    np.testing.assert_array_equal(mj["dynamic_stable"], mx["dynamic_stable"])
+    np.testing.assert_allclose(mx["displacement"][0], mj["displacement"][0], atol=3e-3)
+    saved = dataclasses.replace(b, realised=mj)
+    saved.save(tmp_path)
+    assert (tmp_path / "scene.xml").exists() and (tmp_path / "object.obj").exists()
+    with np.load(tmp_path / "grasps.npz") as f:
+        for key in ("hand_pos", "hand_quat", "hand_qpos", "ctrl", "positions", "dynamic_stable", "friction"):
+            assert key in f.files
+    disp, rot, stable = R.replay(tmp_path)
+    np.testing.assert_array_equal(stable, mj["dynamic_stable"])
+    np.testing.assert_allclose(disp, mj["displacement"], atol=1e-6)
