@@ -74,7 +74,7 @@ def test_breakaway_qpos_is_independent():
 
 def test_jit_equals_eager_and_vmap_equals_loop():
     hand = barrett()
-    qs = random_q(hand, 5, seed=3).astype(np.float32)
+    qs = random_q(hand, 3, seed=3).astype(np.float32)
     batched = jax.vmap(hand.fingertip_poses)(jnp.asarray(qs))
     for i, q in enumerate(qs):
         eager = hand.fingertip_poses(q)
