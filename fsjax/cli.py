@@ -120,7 +120,93 @@ def _run_demo(args) -> int:
     return 0
 
 
-SUBCOMMANDS = [_add_units, _add_demo]
+def _add_synthesize(subparsers):
+    parser = subparsers.add_parser(
+        "synthesize", help="synthesise precision grasps with multilevel refinement (Alg. 1)")
+    _common_object_args(parser)
+    parser.add_argument("--chains", type=int, default=4096, help="parallel chains C")
+    parser.add_argument("--rounds", type=int, default=10, help="most runs of Alg. 1 per chain")
+    parser.add_argument("--zeta", type=float, default=None, help="ζ of Eq. (6)")
+    parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR")
+    parser.add_argument("--threshold", type=float, default=None, help="largest accepted residual R")
+    parser.add_argument("--mu", type=float, default=0.5, help="friction coefficient μ")
+    parser.add_argument("--iters", type=int, default=100, help="maxIter of Alg. 1")
+    parser.add_argument("--key", type=int, default=0, help="PRNG seed of the search")
+    parser.add_argument("--out", default=None, help="folder to write the batch to")
+    parser.set_defaults(func=_run_synthesize)
+
+
+def _search_params(args):
+    from fsjax import search
+
+    defaults = search.Params.default()
+    return search.Params.default(
+        zeta=float(defaults.zeta) if args.zeta is None else args.zeta,
+        alpha=float(defaults.alpha) if args.alpha is None else args.alpha,
+        residual_threshold=(float(defaults.residual_threshold) if args.threshold is None
+                            else args.threshold))
+
+
+def _prepare_problem(args):
+    from fsjax import search
+    from fsjax.fingertip import FingertipSettings
+    from fsjax.pointcloud import DEFAULT_NUM_POINTS, load_object
+
+    radius = args.radius
+    try:
+        radius = float(radius)
+    except ValueError:
+        pass
+    cloud = load_object(args.object, num_points=args.num_points or DEFAULT_NUM_POINTS, seed=args.seed)
+    settings = None if args.lam is None else FingertipSettings(lam=args.lam)
+    return search.prepare(cloud, radius=radius, levels=args.levels, top=args.top, eta=args.eta,
+                          mu=args.mu, fingertip_settings=settings, progress=True)
+
+
+def _print_search_summary(problem, batch, seconds):
+    import numpy as np
+
+    from fsjax import search
+
+    n = len(batch)
+    acc = batch.accepted
+    print(f"object       {problem.cloud.name}, r = {problem.radius * 1e3:.1f} mm, "
+          f"{len(problem.space)} units, levels {problem.level_sizes}")
+    print(f"chains       {n}, rounds run {batch.stats['rounds_run']}, "
+          f"{batch.stats['evaluations_per_run']} θ evaluations per chain and run")
+    print(f"accepted     {int(acc.sum())} / {n} ({100.0 * acc.mean():.1f}%)")
+    if acc.any():
+        print(f"rounds       {batch.rounds[acc].mean():.2f} per accepted grasp (Fig. 6's Rounds)")
+        print(f"quality      Q median {np.median(batch.quality[acc]):.4f}, "
+              f"max {batch.quality[acc].max():.4f} (exact L1)")
+        print(f"residual     R median {np.median(batch.residual[acc]):.4f} (exact, Eq. 5)")
+    else:
+        print("none found   no chain passed the final check")
+    for code, count in zip(*np.unique(batch.reason[~acc], return_counts=True)):
+        print(f"rejected     {count} x {search.REASONS[int(code)]}")
+    print(f"time         search {batch.stats['time_search']:.2f} s, final check "
+          f"{batch.stats['time_check']:.2f} s, total {seconds:.2f} s")
+
+
+def _run_synthesize(args) -> int:
+    import jax
+
+    from fsjax import search
+
+    problem = _prepare_problem(args)
+    params = _search_params(args)
+    settings = search.SearchSettings(max_iter=args.iters)
+    t0 = time.perf_counter()
+    batch = search.synthesize(problem, jax.random.PRNGKey(args.key), args.chains, params, settings,
+                              max_rounds=args.rounds, progress=True)
+    _print_search_summary(problem, batch, time.perf_counter() - t0)
+    if args.out:
+        path = batch.save(Path(args.out))
+        print(f"wrote        {path}")
+    return 0 if batch.accepted.any() else 1
+
+
+SUBCOMMANDS = [_add_units, _add_demo, _add_synthesize]
 
 
 def build_parser() -> argparse.ArgumentParser:
