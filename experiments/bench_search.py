@@ -1,0 +1,107 @@
+"""Benchmark of the multilevel stochastic hill-climbing kernel (issue 5).
+
+    python experiments/bench_search.py --out experiments/results            # GPU sizes
+    python experiments/bench_search.py --quick --out experiments/results    # 2-core CPU
+
+Times :func:`fsjax.search.run_chains` (4 levels x 100 iterations per chain, the paper's
+settings) on the bunny at r1 after a warm-up compile, and the sequential numpy reference of
+Alg. 1 (tests/search_reference.py) on a few chains in the same run, as a ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+import fsjax  # noqa: E402
+from fsjax import search  # noqa: E402
+
+
+def _commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
+    except Exception:
+        return "unknown"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    ap.add_argument("--quick", action="store_true", help="small sizes for the 2-core CPU")
+    ap.add_argument("--object", default="bunny")
+    ap.add_argument("--radius", default="r1")
+    ap.add_argument("--chains", type=int, nargs="*", default=None)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--reference-chains", type=int, default=None)
+    args = ap.parse_args(argv)
+    fsjax.enable_compilation_cache()
+
+    t0 = time.perf_counter()
+    problem = search.prepare(args.object, radius=args.radius)
+    t_prepare = time.perf_counter() - t0
+    settings = search.SearchSettings()
+    params = search.Params.default()
+    chain_counts = args.chains or ([256, 1024, 4096] if args.quick else [10_000, 100_000])
+    device = jax.devices()[0]
+    rows = []
+    for c in chain_counts:
+        keys = jax.random.split(jax.random.PRNGKey(0), c)
+        t0 = time.perf_counter()
+        jax.block_until_ready(search.run_chains(keys, problem.data, params, settings, problem.num_fingers))
+        t_compile = time.perf_counter() - t0
+        times = []
+        for r in range(args.repeats):
+            keys = jax.random.split(jax.random.PRNGKey(r + 1), c)
+            t0 = time.perf_counter()
+            jax.block_until_ready(search.run_chains(keys, problem.data, params, settings, problem.num_fingers))
+            times.append(time.perf_counter() - t0)
+        best = min(times)
+        rows.append(dict(chains=c, seconds=best, chains_per_s=c / best, first_call_s=t_compile,
+                         theta_evals_per_s=c * search.evaluations_per_chain(settings, problem.data.num_levels) / best))
+        print(f"chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s; first call {t_compile:.1f} s)")
+
+    # The sequential numpy reference of Alg. 1, same θ oracle, a few chains.
+    import search_reference as ref
+
+    obj = jax.jit(lambda lv_pos, lv_nrm: search.objective(problem.data, params, lv_pos, lv_nrm, settings.num_edges))
+    pos0 = [np.asarray(problem.data.positions[i]) for i in range(problem.data.num_levels)]
+    nrm0 = [np.asarray(problem.data.normals[i]) for i in range(problem.data.num_levels)]
+
+    def theta_fn(level, units):
+        return float(obj(pos0[level][units], nrm0[level][units])[0])
+
+    n_ref = args.reference_chains or (2 if args.quick else 3)
+    t0 = time.perf_counter()
+    for i in range(n_ref):
+        u = ref.chain_uniforms(jax.random.PRNGKey(100 + i), problem.data.num_levels, settings, problem.num_fingers)
+        ref.alg1(problem.data, theta_fn, u, settings, problem.num_fingers, float(params.zeta))
+    t_ref = (time.perf_counter() - t0) / n_ref
+    print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
+
+    result = dict(
+        benchmark="search", date=time.strftime("%Y-%m-%d"), commit=_commit(), platform=device.platform,
+        device=str(getattr(device, "device_kind", device)), host=platform.node(), object=args.object,
+        radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
+        settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels),
+        kernel=rows, reference_s_per_chain=t_ref,
+        speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows],
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = f"search_{device.platform}{'_quick' if args.quick else ''}.json"
+    (args.out / name).write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out / name}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# All GPU measurements of one device session, in one call (the device tool's advice):
+#   bash experiments/gpu_session.sh "$OUT" [bench ...]       (default: every bench script)
+# Installs the wheels carried in .whl (see ../shared/device/wheels.sh), then runs each
+# experiments/bench_<name>.py --out "$OUT", logging to "$OUT/gpu_session.log".
+set -uo pipefail
+out=${1:?usage: gpu_session.sh OUT [bench ...]}; shift
+benches=("$@"); [ ${#benches[@]} -gt 0 ] || benches=(quality reachability search realisation)
+mkdir -p "$out"
+log="$out/gpu_session.log"
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
+  >>"$log" 2>&1 || { echo "wheel install failed" | tee -a "$log"; exit 1; }
+export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1
+export FSJAX_CACHE_DIR=$PWD/.cache/gpu
+{
+  date -u; git rev-parse --short HEAD 2>/dev/null || true
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+  python3 -c "import jax, numpy, scipy, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'numpy', numpy.__version__, 'scipy', scipy.__version__, 'mujoco', mujoco.__version__)"
+} 2>&1 | tee -a "$log"
+for b in "${benches[@]}"; do
+  echo "=== bench_$b $(date -u +%T)" | tee -a "$log"
+  t0=$(date +%s)
+  python3 "experiments/bench_$b.py" --out "$out" 2>&1 | tee -a "$log"
+  echo "=== bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
+done

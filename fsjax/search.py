@@ -1,0 +1,500 @@
+"""Multilevel refinement with stochastic hill climbing (Sec. II-C, IV-C and Alg. 1 of the paper).
+
+The search works on the packed fingertip hierarchy (:class:`fsjax.hierarchy.PackedHierarchy`):
+a grasp hypothesis is a tuple of K node indices of one hierarchy level, one per finger, and
+its objective is Eq. (1)'s
+
+    θ(C_g) = Q(C_g) - α R(C_g),
+
+with Q the L1 quality of Sec. IV-A on the nodes' positions and inward normals
+(:mod:`fsjax.quality`) and R the reachability residual of Eq. (5) (:mod:`fsjax.reachability`).
+The paper writes θ = Q + αR with α < 0 and reports α = 0.4 as the penalty's weight; here
+``alpha`` is that positive weight.
+
+One chain runs Alg. 1:
+
+* level l-1 (the top, ``top`` cells per finger): K nodes drawn uniformly (line 3);
+* every lower level: *extension* (line 5) takes the best child combination of the previous
+  level's solution, the argmax of θ over all products of the K nodes' children; where that
+  product exceeds ``SearchSettings.max_children`` combinations, a uniform random subset of
+  ``max_children`` combinations (drawn with replacement) is evaluated instead;
+* then ``max_iter`` refinement steps (lines 7-12): a proposal moves ONE finger, chosen
+  uniformly, to a node drawn uniformly from its unit's neighbourhood in G_Φ (its siblings and
+  cousins, i.e. every other node of the level with the same grandparent), and is accepted with
+  the probability of Eq. (6), ``(1 + exp((θ(C_g) - θ(C_g'))/ζ))^-1``.  Moving one finger at a
+  time makes the proposal graph the product graph of the K hierarchy levels (a proposal is a
+  grasp at Hamming distance one), which keeps steps local so θ changes by bounded amounts, the
+  regime in which Eq. (6) trades off exploration and ascent as the paper describes; moving all
+  K fingers at once would be closer to a random restart.
+
+The kernel is written for one chain in the house style (``init`` / ``step`` / ``extend``),
+vmapped over chains once in :func:`run_chains`; levels are unrolled at trace time and the
+iterations of a level are a ``lax.scan``.  Randomness is drawn only through
+:func:`_draw_init`, :func:`_draw_step` and :func:`_draw_extend`, so the sequential numpy
+reference in the tests can be fed the very same numbers.
+
+:func:`synthesize` adds the final check of Sec. V-A (exact Q > 0, exact residual under a
+threshold, and optionally the aligned hand being collision free) with batched restarts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fsjax import quality as _quality
+from fsjax import reachability as _reach
+from fsjax.grasps import GraspBatch
+
+# Reason codes of GraspBatch.reason.
+ACCEPTED = 0
+UNSTABLE = 1  # exact Q <= 0
+UNREACHABLE = 2  # exact residual above the threshold
+COLLIDING = 3  # aligned hand touches the object away from the pads
+NOT_RUN = 4
+REASONS = {
+    ACCEPTED: "accepted",
+    UNSTABLE: "not force closed (exact Q <= 0)",
+    UNREACHABLE: "reachability residual above threshold",
+    COLLIDING: "aligned hand collides away from the fingertips",
+    NOT_RUN: "not run",
+}
+
+
+# ----------------------------------------------------------------------------------------
+# Settings (static), parameters (dynamic, sweepable) and the problem data (arrays).
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchSettings:
+    """Static settings of the search kernel (changing one recompiles)."""
+
+    max_iter: int = 100  # maxIter of Alg. 1, refinement steps per level
+    max_children: int = 64  # bound on child combinations evaluated in an extension
+    num_edges: int = 8  # friction-cone edges E of Q_mu
+    trace: bool = False  # record θ, Q, R per iteration in Info (Fig. 13)
+    levels: Optional[int] = None  # search levels used, from the top; None: all
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Swept hyperparameters, a dynamic pytree: a sweep is a ``vmap``, not a recompile."""
+
+    zeta: jax.Array  # ζ of Eq. (6), the acceptance temperature
+    alpha: jax.Array  # α, the weight of the reachability penalty in θ = Q - αR
+    residual_threshold: jax.Array  # final check (b): largest accepted exact residual
+
+    @staticmethod
+    def default(zeta: float = 0.01, alpha: float = 0.4, residual_threshold: float = 0.03) -> "Params":
+        f = jnp.float32
+        return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SearchData:
+    """Everything a chain reads, as device arrays (levels 0..L-1; L search levels)."""
+
+    positions: jax.Array  # (L, Z, 3) node positions
+    normals: jax.Array  # (L, Z, 3) node INWARD unit normals
+    size: jax.Array  # (L,) int32, nodes per level z_i
+    child_start: jax.Array  # (L, Z) int32
+    child_count: jax.Array  # (L, Z) int32
+    nbr_start: jax.Array  # (L, Z) int32
+    nbr_count: jax.Array  # (L, Z) int32
+    center: jax.Array  # (3,) object centre of mass (cloud centroid)
+    mu: jax.Array  # () friction coefficient
+    torque_scale: jax.Array  # () ρ of the wrench, largest point distance from the centre
+    reach: object  # ReachabilityManifold: its distance field serves the fast residual
+
+    @property
+    def num_levels(self) -> int:
+        return int(self.positions.shape[0])
+
+
+class State(NamedTuple):
+    """One chain's current solution at its current level."""
+
+    units: jax.Array  # (K,) int32 node indices of the current level
+    theta: jax.Array  # () θ of the solution
+    quality: jax.Array  # () Q of the solution
+    residual: jax.Array  # () fast R of the solution
+
+
+class Info(NamedTuple):
+    """Per-iteration diagnostics, stacked by ``lax.scan`` (the curves of Fig. 13)."""
+
+    theta: jax.Array  # θ after the step
+    quality: jax.Array  # Q after the step
+    residual: jax.Array  # R after the step
+    accepted: jax.Array  # bool, the proposal was accepted
+
+
+# ----------------------------------------------------------------------------------------
+# The objective θ = Q - αR.
+# ----------------------------------------------------------------------------------------
+
+
+def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int):
+    """θ, Q and R for one grasp: ``positions`` and inward ``normals`` (K, 3)."""
+    q = _quality.l1_quality_unchecked(
+        positions, normals, center=data.center, mu=data.mu, radius=data.torque_scale, num_edges=num_edges
+    )
+    r = _reach.query_fast(data.reach, data.reach.encode(positions, normals))
+    return q - params.alpha * r, q, r
+
+
+def _evaluate(data, params, level: int, units, num_edges: int):
+    pos = data.positions[level][units]
+    nrm = data.normals[level][units]
+    return objective(data, params, pos, nrm, num_edges)
+
+
+# ----------------------------------------------------------------------------------------
+# Random draws: the only places randomness enters a chain.
+# ----------------------------------------------------------------------------------------
+
+
+def _draw_init(key, num_fingers: int):
+    return jax.random.uniform(key, (num_fingers,))
+
+
+def _draw_step(key):
+    return jax.random.uniform(key, (3,))  # finger, neighbour, acceptance
+
+
+def _draw_extend(key, max_children: int, num_fingers: int):
+    return jax.random.uniform(key, (max_children, num_fingers))
+
+
+def _uniform_index(u, n):
+    """floor(u * n) clipped to [0, n-1]; the float arithmetic the numpy reference repeats."""
+    return jnp.minimum(jnp.floor(u * n.astype(jnp.float32)).astype(jnp.int32), n - 1)
+
+
+def _level_keys(key, num_levels: int, max_iter: int):
+    """Keys of a chain: one for init, and per level one for extension and one per step."""
+    k_init, k_levels = jax.random.split(key)
+    per_level = []
+    for level in range(num_levels):
+        k_ext, k_steps = jax.random.split(jax.random.fold_in(k_levels, level))
+        per_level.append((k_ext, jax.random.split(k_steps, max_iter)))
+    return k_init, per_level
+
+
+# ----------------------------------------------------------------------------------------
+# The kernel, for one chain.
+# ----------------------------------------------------------------------------------------
+
+
+def init(key, data: SearchData, params: Params, *, level: int, num_fingers: int, num_edges: int) -> State:
+    """Alg. 1 line 3: K nodes uniformly at random from level ``level``."""
+    u = _draw_init(key, num_fingers)
+    units = _uniform_index(u, jnp.broadcast_to(data.size[level], (num_fingers,)))
+    theta, q, r = _evaluate(data, params, level, units, num_edges)
+    return State(units, theta, q, r)
+
+
+def extend(key, state: State, data: SearchData, params: Params, *, level: int, max_children: int,
+           num_edges: int) -> State:
+    """Alg. 1 line 5: the best child combination, one level down from ``level + 1``."""
+    num_fingers = state.units.shape[0]
+    start = data.child_start[level + 1][state.units]  # (K,)
+    count = data.child_count[level + 1][state.units]  # (K,)
+    # Saturating product of the counts, so it cannot overflow for large cells.
+    cap = max_children + 1
+    total = jnp.int32(1)
+    strides = []
+    for k in range(num_fingers):
+        strides.append(total)
+        total = jnp.minimum(total * count[k], cap)
+    strides = jnp.stack(strides)  # (K,)
+    combo = jnp.arange(max_children, dtype=jnp.int32)[:, None]  # (B, 1)
+    enumerated = (combo // strides[None, :]) % count[None, :]  # (B, K)
+    sampled = _uniform_index(_draw_extend(key, max_children, num_fingers), count[None, :])
+    exhaustive = total <= max_children
+    digits = jnp.where(exhaustive, enumerated, sampled)
+    valid = jnp.where(exhaustive, combo[:, 0] < total, True)
+    children = start[None, :] + digits  # (B, K) nodes of `level`
+    theta, q, r = jax.vmap(lambda u: _evaluate(data, params, level, u, num_edges))(children)
+    best = jnp.argmax(jnp.where(valid, theta, -jnp.inf))
+    return State(children[best], theta[best], q[best], r[best])
+
+
+def step(key, state: State, data: SearchData, params: Params, *, level: int, num_edges: int):
+    """Alg. 1 lines 8-11: propose a neighbour, accept it with the probability of Eq. (6)."""
+    num_fingers = state.units.shape[0]
+    u = _draw_step(key)
+    finger = _uniform_index(u[0], jnp.int32(num_fingers))
+    node = state.units[finger]
+    start = data.nbr_start[level][node]
+    count = data.nbr_count[level][node]
+    # Uniform over the neighbourhood without the node itself.
+    offset = _uniform_index(u[1], jnp.maximum(count - 1, 1))
+    candidate = start + offset
+    candidate = jnp.where(candidate >= node, candidate + 1, candidate)
+    candidate = jnp.where(count > 1, candidate, node)
+    units = state.units.at[finger].set(candidate)
+    theta, q, r = _evaluate(data, params, level, units, num_edges)
+    # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.
+    prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
+    accept = prob >= u[2]
+    new = State(
+        jnp.where(accept, units, state.units),
+        jnp.where(accept, theta, state.theta),
+        jnp.where(accept, q, state.quality),
+        jnp.where(accept, r, state.residual),
+    )
+    return new, Info(new.theta, new.quality, new.residual, accept)
+
+
+def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
+    """Alg. 1 for one chain: the level-0 solution and, with ``settings.trace``, its Info trace."""
+    num_levels = data.num_levels if settings.levels is None else settings.levels
+    top = num_levels - 1
+    k_init, per_level = _level_keys(key, num_levels, settings.max_iter)
+    traces = []
+    state = None
+    for level in range(top, -1, -1):
+        k_ext, k_steps = per_level[level]
+        if level == top:
+            state = init(k_init, data, params, level=level, num_fingers=num_fingers, num_edges=settings.num_edges)
+        else:
+            state = extend(k_ext, state, data, params, level=level, max_children=settings.max_children,
+                           num_edges=settings.num_edges)
+
+        def body(s, k, level=level):
+            s, info = step(k, s, data, params, level=level, num_edges=settings.num_edges)
+            return s, (info if settings.trace else None)
+
+        state, info = jax.lax.scan(body, state, k_steps)
+        traces.append(info)
+    if settings.trace:
+        info = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *traces)
+    else:
+        info = None
+    return state, info
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "num_fingers"))
+def run_chains(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
+    """Alg. 1 for C chains at once: ``keys (C, 2)``; returns State and Info with a chain axis."""
+    return jax.vmap(lambda k: run_chain(k, data, params, settings, num_fingers))(keys)
+
+
+def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:
+    """θ evaluations one chain of :func:`run_chain` spends (the baselines get the same budget)."""
+    return 1 + num_levels * settings.max_iter + (num_levels - 1) * settings.max_children
+
+
+def sweep(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
+    """:func:`run_chains` vmapped over a batch of ``Params`` (leading axis P): one compile."""
+    fn = functools.partial(run_chains, settings=settings, num_fingers=num_fingers)
+    return jax.vmap(lambda p: fn(keys, data, p))(params)
+
+
+# ----------------------------------------------------------------------------------------
+# Baselines on the same code paths and θ budget.
+# ----------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("num_iter", "num_fingers", "num_edges"))
+def run_flat(keys, data: SearchData, params: Params, num_iter: int, num_fingers: int, num_edges: int = 8):
+    """Baseline: stochastic hill climbing on level 0 alone (no hierarchy), ``num_iter`` steps."""
+
+    def chain(key):
+        k_init, k_steps = jax.random.split(key)
+        state = init(k_init, data, params, level=0, num_fingers=num_fingers, num_edges=num_edges)
+
+        def body(s, k):
+            return step(k, s, data, params, level=0, num_edges=num_edges)[0], None
+
+        return jax.lax.scan(body, state, jax.random.split(k_steps, num_iter))[0]
+
+    return jax.vmap(chain)(keys)
+
+
+@functools.partial(jax.jit, static_argnames=("num_fingers", "num_edges"))
+def run_random(keys, data: SearchData, params: Params, num_fingers: int, num_edges: int = 8):
+    """Baseline: one uniformly random contact tuple of level 0 per key (sampling planners)."""
+    return jax.vmap(lambda k: init(k, data, params, level=0, num_fingers=num_fingers, num_edges=num_edges))(keys)
+
+
+# ----------------------------------------------------------------------------------------
+# The host-side driver: prepare a problem once, synthesise batches of grasps from it.
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A prepared synthesis problem: the host-side stages and the device data of the search."""
+
+    cloud: object  # fsjax.pointcloud.PointCloud, the object as given
+    space: object  # fsjax.fingertip.FingertipSpace
+    hierarchy: object  # fsjax.hierarchy.FingertipHierarchy
+    hand: object  # fsjax.hand.Hand
+    manifold: object  # fsjax.reachability.ReachabilityManifold
+    data: SearchData  # device arrays the kernel reads
+    radius: float  # fingertip unit radius r of Eq. (2)
+    mu: float  # friction coefficient
+    num_edges: int  # friction-cone edges E
+
+    @property
+    def num_fingers(self) -> int:
+        return int(self.hand.num_fingers)
+
+    @property
+    def level_sizes(self) -> tuple:
+        return tuple(self.hierarchy.level_sizes)
+
+
+def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
+            mu: float = 0.5, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
+            progress: bool = False) -> Problem:
+    """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
+
+    Args:
+      cloud: a :class:`fsjax.PointCloud`, or an object name / path for :func:`fsjax.load_object`.
+      hand: a :class:`fsjax.hand.Hand`; default the Barrett hand.
+      radius: fingertip unit radius in metres, or "r1" / "r2" (Sec. V-B).
+      levels, top, eta: l, m_{l-1} and η of the hierarchy (Sec. III-B; paper: 4, 20, 1).
+      mu: the (known) friction coefficient of the Coulomb model.
+      num_edges: friction-cone edges of Q_mu.
+
+    The manifold is cached on disk (keyed by hand and settings); the rest is rebuilt, which
+    takes about a second for the bunny.
+    """
+    from fsjax import fingertip, hand as hand_mod, hierarchy, pointcloud
+
+    if not isinstance(cloud, pointcloud.PointCloud):
+        cloud = pointcloud.load_object(cloud)
+    hand = hand_mod.barrett() if hand is None else hand
+    if mu < 0 or not np.isfinite(mu):
+        raise ValueError(f"friction coefficient mu must be finite and >= 0, got {mu}")
+    r = fingertip.resolve_radius(radius)
+    kwargs = {} if fingertip_settings is None else {"settings": fingertip_settings}
+    space = fingertip.fingertip_space(cloud, r, **kwargs)
+    tree = hierarchy.build_hierarchy(space, levels=levels, top=top, eta=eta)
+    manifold = _reach.load_or_build_manifold(
+        hand, _reach.ReachabilitySettings() if manifold_settings is None else manifold_settings,
+        verbose=progress)
+    if manifold.num_fingers != hand.num_fingers:
+        raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
+    data = _search_data(tree.packed(), cloud, mu, manifold)
+    return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
+
+
+def _search_data(packed, cloud, mu: float, manifold) -> SearchData:
+    f32, i32 = jnp.float32, jnp.int32
+    if np.any(np.asarray(packed.size) < 1):
+        raise ValueError(f"the hierarchy has an empty level: level sizes {np.asarray(packed.size).tolist()}")
+    return SearchData(
+        positions=jnp.asarray(packed.positions, f32),
+        normals=-jnp.asarray(packed.normals, f32),  # the hierarchy stores outward normals
+        size=jnp.asarray(packed.size, i32),
+        child_start=jnp.asarray(packed.child_start, i32),
+        child_count=jnp.asarray(packed.child_count, i32),
+        nbr_start=jnp.asarray(packed.nbr_start, i32),
+        nbr_count=jnp.asarray(packed.nbr_count, i32),
+        center=jnp.asarray(cloud.centroid, f32),
+        mu=f32(mu),
+        torque_scale=f32(cloud.radius),
+        reach=manifold,
+    )
+
+
+def final_check(problem: Problem, units: np.ndarray, params: Params, collision_check: Optional[Callable] = None):
+    """The final check of Sec. V-A on level-0 unit tuples ``units (C, K)``.
+
+    Returns a dict of named arrays: ``positions``, ``normals`` (inward), exact ``quality`` and
+    ``residual``, nearest manifold ``sample`` and its ``joints``, ``reason`` (0 = passed).
+    Q is the exact L1 quality (qhull); R the exact nearest neighbour of Eq. (5).
+    """
+    units = np.asarray(units)
+    packed_pos = np.asarray(problem.data.positions[0], np.float64)
+    packed_nrm = np.asarray(problem.data.normals[0], np.float64)
+    positions, normals = packed_pos[units], packed_nrm[units]
+    residual, joints, sample = _reach.query_grasps(
+        problem.manifold, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32))
+    residual, joints, sample = np.asarray(residual, np.float64), np.asarray(joints), np.asarray(sample)
+    reach_ok = residual <= float(params.residual_threshold)
+    quality = np.asarray(_quality.l1_quality_exact(
+        positions, normals, center=np.asarray(problem.cloud.centroid), mu=problem.mu,
+        radius=float(problem.cloud.radius), num_edges=problem.num_edges), np.float64)
+    reason = np.where(~reach_ok, UNREACHABLE, np.where(quality > 0, ACCEPTED, UNSTABLE)).astype(np.int8)
+    if collision_check is not None and (reason == ACCEPTED).any():
+        ok = reason == ACCEPTED
+        free = np.ones(len(units), bool)
+        free[ok] = np.asarray(collision_check(problem, positions[ok], normals[ok], sample[ok]))
+        reason = np.where(ok & ~free, COLLIDING, reason).astype(np.int8)
+    return dict(positions=positions, normals=normals, quality=quality, residual=residual,
+                sample=sample.astype(np.int32), joints=joints, reason=reason)
+
+
+def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
+               settings: SearchSettings = SearchSettings(), *, max_rounds: int = 10,
+               collision_check: Optional[Callable] = None, progress: bool = False) -> GraspBatch:
+    """Synthesise ``num_chains`` grasps: Alg. 1 on every chain, the final check, restarts.
+
+    Every round runs all C chains in one jitted call (one compile per shape); chains whose
+    hypothesis fails the final check of Sec. V-A (exact Q <= 0, residual above
+    ``params.residual_threshold``, or ``collision_check`` reporting a collision) take the
+    next round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per
+    chain (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
+    ``accepted = False`` and the ``reason`` code of its failure (see ``REASONS``).
+    """
+    if int(num_chains) < 1:
+        raise ValueError(f"num_chains must be >= 1, got {num_chains}")
+    if max_rounds < 1:
+        raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
+    params = Params.default() if params is None else params
+    if not float(params.zeta) > 0:
+        raise ValueError(f"zeta must be > 0, got {float(params.zeta)}")
+    if problem.manifold.num_fingers != problem.num_fingers:
+        raise ValueError("hierarchy problem and hand have different finger counts")
+    settings = dataclasses.replace(settings, num_edges=problem.num_edges)
+    num_fingers = problem.num_fingers
+    num_chains = int(num_chains)
+    result = None
+    rounds = np.zeros(num_chains, np.int32)
+    pending = np.arange(num_chains)
+    times = {"search": 0.0, "check": 0.0}
+    for round_index in range(max_rounds):
+        keys = jax.random.split(jax.random.fold_in(key, round_index), num_chains)
+        t0 = time.perf_counter()
+        state, _ = run_chains(keys, problem.data, params, settings, num_fingers)
+        units = np.asarray(jax.block_until_ready(state.units))
+        theta = np.asarray(state.theta)
+        t1 = time.perf_counter()
+        checked = final_check(problem, units[pending], params, collision_check)
+        times["search"] += t1 - t0
+        times["check"] += time.perf_counter() - t1
+        checked["units"], checked["theta"] = units[pending], theta[pending]
+        if result is None:
+            result = {k: np.zeros((num_chains,) + v.shape[1:], v.dtype) for k, v in checked.items()}
+            result["reason"][:] = NOT_RUN
+        for name, value in checked.items():
+            result[name][pending] = value
+        rounds[pending] += 1
+        pending = pending[checked["reason"] != ACCEPTED]
+        if progress:
+            print(f"round {round_index + 1}: {num_chains - len(pending)}/{num_chains} accepted")
+        if len(pending) == 0:
+            break
+    evals = evaluations_per_chain(settings, problem.data.num_levels)
+    return GraspBatch(
+        units=result["units"].astype(np.int32), positions=result["positions"], normals=result["normals"],
+        quality=result["quality"], residual=result["residual"], theta=result["theta"],
+        sample=result["sample"], joints=result["joints"], accepted=result["reason"] == ACCEPTED,
+        rounds=rounds, reason=result["reason"], object_name=getattr(problem.cloud, "name", ""),
+        stats=dict(time_search=times["search"], time_check=times["check"], rounds_run=round_index + 1,
+                   evaluations_per_run=evals),
+    )

@@ -1,0 +1,188 @@
+"""The search kernel (Alg. 1) against a sequential numpy reference, and its invariants."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import search_reference as ref
+from fsjax import reachability, search
+
+# One static setting for the whole file: every distinct setting is another (slow) compile.
+SETTINGS = search.SearchSettings(max_iter=12, max_children=16, trace=True)
+CHAINS = 16  # likewise one batch size
+
+
+@pytest.fixture(scope="module")
+def problem(small_manifold_settings):
+    return search.prepare("bunny", radius="r2", manifold_settings=small_manifold_settings)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return search.Params.default(zeta=0.01)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(name, **static):
+    return jax.jit(functools.partial(getattr(search, name), **static))
+
+
+def _theta_oracle(problem, params):
+    obj = jax.jit(lambda p, n: search.objective(problem.data, params, p, n, SETTINGS.num_edges)[0])
+    pos = np.asarray(problem.data.positions)
+    nrm = np.asarray(problem.data.normals)
+    return lambda level, units: float(obj(pos[level][list(units)], nrm[level][list(units)]))
+
+
+def test_kernel_matches_sequential_reference(problem, params):
+    """Same random numbers, same θ: the jitted vmapped kernel and plain Alg. 1 agree step by step."""
+    settings = SETTINGS
+    keys = jax.random.split(jax.random.PRNGKey(3), CHAINS)
+    state, info = search.run_chains(keys, problem.data, params, settings, problem.num_fingers)
+    theta_fn = _theta_oracle(problem, params)
+    for c in range(4):
+        uniforms = ref.chain_uniforms(keys[c], problem.data.num_levels, settings, problem.num_fingers)
+        units, trace = ref.alg1(problem.data, theta_fn, uniforms, settings, problem.num_fingers,
+                                float(params.zeta))
+        np.testing.assert_array_equal(np.asarray(state.units[c]), units)
+        # batched and single evaluations of Q round differently in float32
+        np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
+
+
+def test_extension_is_true_argmax(problem, params):
+    """Extension returns the best of all child combinations when they fit the bound."""
+    data = problem.data
+    level = data.num_levels - 2
+    theta_fn = _theta_oracle(problem, params)
+    cs, cc = np.asarray(data.child_start[level + 1]), np.asarray(data.child_count[level + 1])
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(40):
+        parent = rng.integers(0, int(data.size[level + 1]), problem.num_fingers)
+        counts = cc[parent]
+        if np.prod(counts) > 64:
+            continue
+        th = theta_fn(level + 1, parent)
+        state = search.State(jnp.asarray(parent, jnp.int32), jnp.float32(th), jnp.float32(0), jnp.float32(0))
+        out = _jitted("extend", level=level, max_children=64, num_edges=SETTINGS.num_edges)(
+            jax.random.PRNGKey(0), state, data, params)
+        grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
+        combos = np.stack([g.ravel() for g in grids], 1) + cs[parent][None, :]
+        thetas = np.array([theta_fn(level, u) for u in combos])
+        assert float(out.theta) == pytest.approx(thetas.max(), abs=1e-4)
+        assert tuple(np.asarray(out.units)) in {tuple(u) for u in combos}
+        # every child really is a child of its finger's parent
+        for k in range(problem.num_fingers):
+            assert cs[parent[k]] <= int(out.units[k]) < cs[parent[k]] + counts[k]
+        checked += 1
+    assert checked >= 10
+
+
+def test_proposals_are_valid_neighbours(problem, params):
+    """Every state visited on every level is a valid node; each move is to a G_Φ neighbour."""
+    settings = SETTINGS
+    data = problem.data
+    state = _jitted("init", level=1, num_fingers=problem.num_fingers, num_edges=settings.num_edges)(
+        jax.random.PRNGKey(1), data, params)
+    step = _jitted("step", level=1, num_edges=settings.num_edges)
+    ns, nc = np.asarray(data.nbr_start[1]), np.asarray(data.nbr_count[1])
+    prev = np.asarray(state.units)
+    for k in jax.random.split(jax.random.PRNGKey(2), 60):
+        state, _ = step(k, state, data, params)
+        cur = np.asarray(state.units)
+        assert np.all((cur >= 0) & (cur < int(data.size[1])))
+        moved = np.flatnonzero(cur != prev)
+        assert len(moved) <= 1
+        for f in moved:
+            assert ns[prev[f]] <= cur[f] < ns[prev[f]] + nc[prev[f]]
+            assert problem.hierarchy.neighbours(1, int(prev[f])).tolist().count(int(cur[f])) == 1
+        prev = cur
+
+
+def test_acceptance_limits(problem):
+    """ζ -> 0 is hill climbing (θ never falls); large ζ is a random walk (accepts about half)."""
+    data = problem.data
+    keys = jax.random.split(jax.random.PRNGKey(5), CHAINS)
+    settings = SETTINGS
+    cold = search.Params.default(zeta=1e-7)
+    _, info = search.run_chains(keys, data, cold, settings, problem.num_fingers)
+    theta = np.asarray(info.theta)
+    per_level = theta.reshape(len(keys), data.num_levels, settings.max_iter)
+    assert np.all(np.diff(per_level, axis=2) >= -1e-7)
+    hot = search.Params.default(zeta=1e4)
+    _, info = search.run_chains(keys, data, hot, settings, problem.num_fingers)
+    rate = float(np.mean(np.asarray(info.accepted)))
+    assert 0.45 < rate < 0.55, rate  # sigmoid(~0) = 1/2
+
+
+def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
+    keys = jax.random.split(jax.random.PRNGKey(11), CHAINS)
+    batched, _ = search.run_chains(keys, problem.data, params, SETTINGS, problem.num_fingers)
+    looped = _jitted("run_chain", settings=SETTINGS, num_fingers=problem.num_fingers)
+    for c in range(3):
+        single, _ = looped(keys[c], problem.data, params)
+        np.testing.assert_array_equal(np.asarray(single.units), np.asarray(batched.units[c]))
+        np.testing.assert_allclose(float(single.theta), float(batched.theta[c]), atol=1e-4)
+    # un-jitted equals jitted, on one refinement step (a whole eager chain takes minutes)
+    state = search.State(batched.units[0], batched.theta[0], batched.quality[0], batched.residual[0])
+    key = jax.random.PRNGKey(9)
+    jitted, _ = _jitted("step", level=0, num_edges=SETTINGS.num_edges)(key, state, problem.data, params)
+    with jax.disable_jit():
+        eager, _ = search.step(key, state, problem.data, params, level=0, num_edges=SETTINGS.num_edges)
+    np.testing.assert_array_equal(np.asarray(eager.units), np.asarray(jitted.units))
+    np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
+
+
+def test_sweep_is_a_vmap_over_params(problem):
+    keys = jax.random.split(jax.random.PRNGKey(4), CHAINS)
+    zetas = jnp.asarray([1e-3, 1e-2, 1e-1], jnp.float32)
+    swept = search.Params(zeta=zetas, alpha=jnp.full(3, 0.4), residual_threshold=jnp.full(3, 0.03))
+    out, _ = search.sweep(keys, problem.data, swept, SETTINGS, problem.num_fingers)
+    for i, z in enumerate(np.asarray(zetas)):
+        single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=float(z)), SETTINGS,
+                                      problem.num_fingers)
+        np.testing.assert_array_equal(np.asarray(out.units[i]), np.asarray(single.units))
+
+
+def test_synthesize_final_check_and_restarts(problem, params):
+    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, params, SETTINGS, max_rounds=3)
+    assert len(batch) == CHAINS and batch.positions.shape == (32, problem.num_fingers, 3)
+    assert np.all((batch.rounds >= 1) & (batch.rounds <= 3))
+    acc = batch.accepted
+    assert acc.any(), "no grasp found on the bunny at r2 in 3 rounds"
+    # accepted grasps satisfy the final check with exact quantities
+    assert np.all(batch.quality[acc] > 0)
+    assert np.all(batch.residual[acc] <= float(params.residual_threshold))
+    # rejected chains used all rounds and carry a reason
+    assert np.all(batch.rounds[~acc] == 3) and np.all(batch.reason[~acc] > 0)
+    # contacts are the level-0 units, normals inward unit vectors
+    pos0 = problem.hierarchy.positions[0] if hasattr(problem.hierarchy, "positions") else None
+    if pos0 is not None:
+        np.testing.assert_allclose(batch.positions, np.asarray(pos0)[batch.units], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(batch.normals, axis=-1), 1.0, atol=1e-5)
+    # the exact residual and joints belong to the reported manifold sample
+    codes = reachability.encode(jnp.asarray(batch.positions, jnp.float32), jnp.asarray(batch.normals, jnp.float32))
+    d = np.linalg.norm(np.asarray(codes) - np.asarray(problem.manifold.codes)[batch.sample], axis=-1)
+    np.testing.assert_allclose(d, batch.residual, atol=1e-5)
+
+
+def test_bad_input(problem, params):
+    with pytest.raises(ValueError, match="num_chains"):
+        search.synthesize(problem, jax.random.PRNGKey(0), 0, params)
+    with pytest.raises(ValueError, match="zeta"):
+        search.synthesize(problem, jax.random.PRNGKey(0), 4, search.Params.default(zeta=0.0))
+    with pytest.raises(ValueError, match="mu"):
+        search.prepare("bunny", radius="r2", mu=-1.0)
+
+
+def test_no_grasp_found_is_explicit(problem):
+    """An impossible residual threshold: nothing passes, and every chain says why."""
+    strict = search.Params.default(residual_threshold=-1.0)
+    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, strict, SETTINGS, max_rounds=2)
+    assert not batch.accepted.any()
+    assert np.all(batch.reason == search.UNREACHABLE)
