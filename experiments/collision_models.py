@@ -190,12 +190,13 @@ def main():
     ap.add_argument("--out", default="experiments/results")
     ap.add_argument("--quick", action="store_true", help="bunny only, fewer variants, tiny MJX batch")
     ap.add_argument("--objects", nargs="*", default=None)
+    ap.add_argument("--hull-mjx", action="store_true", help="also time MJX on the convex hull (slow)")
     args = ap.parse_args()
     import jax
 
     objects = args.objects or (["bunny"] if args.quick else ["bunny", "cup", "plane"])
     counts = [64, 192] if args.quick else [64, 128, 192, 256, 512]
-    mjx_batch, mjx_steps = (16, 20) if args.quick else (64, 50)
+    mjx_batch, mjx_steps = (16, 20)
     hand = barrett()
     rows = []
     for name in objects:
@@ -211,7 +212,8 @@ def main():
         ol = _obj_like(name, np.zeros((1, 3)), np.ones(1) * 0.01, cloud)
         mm = model_with_geoms(hand, ol, "hull", hull)
         r["mj_steps_per_s"], r["ncon"] = time_mujoco(mm, 2000)
-        if name == objects[0]:
+        if name == objects[0] and args.hull_mjx:
+            # 1.5k hull vertices: MJX steps at ~4/s on the CPU, so only on request
             r["mjx_steps_per_s"], r["mjx_compile_s"] = time_mjx(mm, mjx_batch, mjx_steps)
         rows.append(r)
         print(r)

@@ -38,6 +38,20 @@ from fsjax.quality import QualitySettings
 from fsjax.quality import l1_quality
 from fsjax.quality import l1_quality_exact
 from fsjax.quality import l1_quality_unchecked
+from fsjax.scene import ObjectModel
+from fsjax.scene import ObjectSettings
+from fsjax.scene import SceneSettings
+from fsjax.scene import object_model
+from fsjax.realisation import REASONS
+from fsjax.realisation import DynamicScene
+from fsjax.realisation import DynamicSettings
+from fsjax.realisation import RealisationSettings
+from fsjax.realisation import Realiser
+from fsjax.realisation import dynamic_test
+from fsjax.realisation import make_collision_check
+from fsjax.realisation import positioning_tolerance
+from fsjax.realisation import realise
+from fsjax.realisation import replay
 
 __all__ = [
     "enable_compilation_cache",
@@ -71,4 +85,18 @@ __all__ = [
     "l1_quality",
     "l1_quality_exact",
     "l1_quality_unchecked",
+    "ObjectModel",
+    "ObjectSettings",
+    "SceneSettings",
+    "object_model",
+    "REASONS",
+    "DynamicScene",
+    "DynamicSettings",
+    "RealisationSettings",
+    "Realiser",
+    "dynamic_test",
+    "make_collision_check",
+    "positioning_tolerance",
+    "realise",
+    "replay",
 ]

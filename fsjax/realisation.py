@@ -13,9 +13,11 @@ sample's fingertips and joints Joint_g^):
    object's sphere union (:mod:`fsjax.scene`).  No dynamics is integrated here; the simulated
    contacts C_g+ are the points where the links first touch.
 3. ``optimise``: gradient descent (optax Adam) on Pose_g and the non-flexion joints (the
-   Barrett spread) to minimise rho = ||C_g+ - C_g*||, the gradient taken numerically (central
-   differences, batched on the device), as in the paper (see ``experiments/results/realisation.md``
-   for the comparison with forward-mode autodiff).
+   Barrett spread) to minimise rho = ||C_g+ - C_g*||.  Default gradient: autodiff of one
+   closure with the first-contact joints differentiated by the implicit function theorem
+   (exact for the piecewise-smooth closure, about 12x cheaper); the paper's numerical
+   gradient (central differences, 2n + 1 closures per step, batched) is ``gradient="fd"``.
+   The two agree (cosine ~0.999 at h = 1 mm); see ``experiments/results/realisation.md``.
 4. ``verdict``: reject if the hand touches the object anywhere but at the fingertip pads (the
    collision check of Sec. V-A), or if a finger misses the object; the paper's verdict is the
    exact L1 quality Q_mu of the realised contacts (positions and normals from the simulation).
@@ -35,7 +37,7 @@ the hand frame is the frame of the hand's MJCF world (its base fixed at the orig
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,12 +49,22 @@ from mujoco import mjx
 from fsjax.scene import ObjectModel
 
 __all__ = [
+    "REASONS",
+    "DynamicScene",
+    "DynamicSettings",
     "RealisationSettings",
     "Realiser",
-    "REASONS",
+    "SceneFiles",
+    "dynamic_test",
+    "dynamic_test_mujoco",
     "kabsch",
     "make_collision_check",
+    "make_dynamic_kernel",
+    "make_realise_kernel",
+    "positioning_tolerance",
     "realise",
+    "replay",
+    "size_problem",
 ]
 
 # Reason codes of a realised grasp (int8); the first failing check wins, in this order.
@@ -89,6 +101,7 @@ class RealisationSettings:
     pos_scale: float = 0.01  # m per unit of the translation variables
     rot_scale: float = 0.1  # rad per unit of the rotation variables
     joint_scale: float = 0.1  # rad per unit of the non-flexion joint variables
+    gradient: str = "implicit"  # "implicit" (autodiff + implicit function) or "fd" (central)
     fd_step: float = 0.1  # central-difference step, scaled units (1 mm, 0.01 rad)
     mu: float = 0.5  # Coulomb friction coefficient of the paper's Q verdict
 
@@ -119,13 +132,13 @@ def kabsch(src: jax.Array, dst: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
 
 
 def _rotvec(w: jax.Array) -> jax.Array:
-    """Rotation matrix of a rotation vector (Rodrigues), smooth at 0."""
+    """Rotation matrix of a rotation vector (Rodrigues); smooth, with finite gradients, at 0."""
     th2 = jnp.sum(w * w)
-    th = jnp.sqrt(th2 + 1e-24)
-    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], w.dtype)
     small = th2 < 1e-8
+    th = jnp.sqrt(jnp.where(small, 1.0, th2))  # the untaken branch must not make NaN gradients
+    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], w.dtype)
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / (th2 + 1e-24))
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / jnp.where(small, 1.0, th2))
     return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
 
 
@@ -424,6 +437,10 @@ class Closure(NamedTuple):
     missed: jax.Array  # (K,) finger closed to its limit without a distal contact
     breakaway: jax.Array  # (K,) proximal link stopped on the object, distal closed on
     palm_phi: jax.Array  # () distance of the palm/knuckle geoms to the object
+    flex: jax.Array  # (K,) flexion where phase 0 stopped (first contact, or the upper limit)
+    hit: jax.Array  # (K,) phase 0 found a contact
+    dist: jax.Array  # (K,) distal joint value at the end (breakaway fingers: phase 1's result)
+    hit_dist: jax.Array  # (K,) phase 1 found a distal contact
 
 
 def _pose_apply(rot, trans, centre, z, rz: Realiser):
@@ -545,7 +562,8 @@ def _close(rz: Realiser, q0: jax.Array, centres_h: jax.Array) -> Closure:
     phi, sphere = _geom_phi(rz, xpos, xmat, centres_h)
     palm_phi = jnp.min(jnp.where(palm, phi, jnp.inf))
     return Closure(qpos=qpos, phi=phi, sphere=sphere, geom_xpos=xpos, geom_xmat=xmat,
-                   site=site, blocked=blocked, missed=missed, breakaway=breakaway, palm_phi=palm_phi)
+                   site=site, blocked=blocked, missed=missed, breakaway=breakaway, palm_phi=palm_phi,
+                   flex=a_c, hit=any_hit, dist=dist_f, hit_dist=founds[1])
 
 
 class Contacts(NamedTuple):
@@ -642,6 +660,62 @@ def _closure_at(rz: Realiser, p: Problem, st: State, z: jax.Array):
     return rho2, c, ct
 
 
+def _rho2_implicit(rz: Realiser, p: Problem, st: State, z: jax.Array, c: Closure) -> jax.Array:
+    """rho^2 at z, differentiable: the closure's first-contact joints by the implicit function.
+
+    ``c`` is the closure computed at (a stop-gradient copy of) z.  Where finger k stopped at a
+    contact, phi_k(x_k, z) = 0 defines its joint x_k(z) (phase 0: the flexion; breakaway: then
+    the distal joint); one Newton step x = x* - (phi(x*, z) - [phi(x*, z)]) / [dphi/dx] with
+    [.] = stop_gradient has value x* and derivative dx/dz = -(dphi/dz) / (dphi/dx), so forward
+    or reverse autodiff of rho^2 gives the exact gradient of the piecewise-smooth closure.  The
+    searches themselves are not differentiated.
+    """
+    sg = jax.lax.stop_gradient
+    hand = rz.hand
+    r, t, q = _perturbed(rz, p, st, z)
+    centres_h = (rz.centres - t) @ r
+    dtype = centres_h.dtype
+    K = rz.num_fingers
+    m_fin = jnp.asarray(rz._mask([_PAD, _DISTAL, _PROXIMAL]))
+    m_dist = jnp.asarray(rz._mask([_PAD, _DISTAL]))
+    prox_r = jnp.asarray(rz.prox_ratio, dtype)
+    dist_r = jnp.asarray(rz.dist_ratio, dtype)
+    dist_up = jnp.asarray(rz.dist_upper, dtype)
+    base = hand.qpos(q)
+    pj, dj = rz.prox_joint, rz.dist_joint
+    finger_geoms = np.nonzero(rz.geom_finger >= 0)[0]
+
+    def qpos_of(prox, dist):
+        return base.at[pj].set(prox).at[dj].set(jnp.minimum(dist, dist_up))
+
+    def masked(phi, mask):
+        return jnp.min(jnp.where(mask, phi[None], jnp.inf), axis=1)
+
+    def phis(qpos):
+        xpos, xmat, _ = _kinematics(rz, qpos)
+        return _geom_phi(rz, xpos, xmat, centres_h, finger_geoms)[0]
+
+    def newton(fun, x, active):
+        val, slope = jax.jvp(fun, (x,), (jnp.ones(K, dtype),))
+        slope = sg(slope)
+        ok = active & (jnp.abs(slope) > 1e-4)  # grazing contact: no usable sensitivity
+        step = (val - sg(val)) / jnp.where(ok, slope, 1.0)
+        return jnp.where(ok, x - step, x)
+
+    a = newton(lambda a_: masked(phis(qpos_of(prox_r * a_, dist_r * a_)), m_fin), sg(c.flex), c.hit)
+    prox = prox_r * a
+    brk = c.breakaway & c.hit_dist
+    d = newton(lambda d_: masked(phis(qpos_of(prox, d_)), m_dist), sg(c.dist), brk)
+    dist = jnp.where(c.breakaway, d, jnp.minimum(dist_r * a, dist_up))
+    qpos = qpos_of(prox, dist)
+    xpos, xmat, site = _kinematics(rz, qpos)
+    phi, sphere = _geom_phi(rz, xpos, xmat, centres_h)
+    c2 = c._replace(qpos=qpos, phi=phi, sphere=sg(sphere), geom_xpos=xpos, geom_xmat=xmat, site=site)
+    ct = _contacts(rz, c2, centres_h)
+    realised = ct.positions @ r.T + t
+    return jnp.sum((realised - p.targets) ** 2)
+
+
 def _num_vars(rz: Realiser) -> int:
     return 6 + int(rz.shape_coords.size)
 
@@ -656,14 +730,19 @@ def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Conta
     """Stages 2-3: open-and-close, then minimise rho = ||C_g+ - C_g*|| (Sec. IV-D).
 
     Variables: the pose (rotation about the contacts' centroid, translation) and the
-    non-flexion joints (the Barrett spread); the flexions follow from closing.  The gradient
-    is numerical, as in the paper: central differences in every variable, i.e. 2n + 1
-    closures per step evaluated as one vmap (probe 0 is the current point); optax Adam.
+    non-flexion joints (the Barrett spread); the flexions follow from closing.  Gradient:
+    ``settings.gradient == "implicit"`` (default) is reverse-mode autodiff of rho^2 through
+    one closure whose first-contact joints are differentiated implicitly
+    (:func:`_rho2_implicit`); ``"fd"`` is the paper's numerical gradient, central differences
+    in every variable, 2n + 1 closures per step as one vmap (probe 0 is the current point).
+    optax Adam either way.
     The best evaluated iterate (clean pad grasps first, then lowest rho) is kept, so the
     optimisation never returns a worse grasp than the plain alignment.  The closure is
     traced once (one vmapped call inside one scan), which keeps the compile short.
     """
     s = rz.settings
+    if s.gradient not in ("implicit", "fd"):
+        raise ValueError(f"gradient must be 'implicit' or 'fd', got {s.gradient!r}")
     n = _num_vars(rz)
     dtype = p.targets.dtype
     h = s.fd_step
@@ -673,6 +752,10 @@ def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Conta
     steps = max(s.opt_steps, 0) + 1  # the last round only evaluates
 
     def evaluate(z):
+        if s.opt_steps > 0 and s.gradient == "implicit":
+            rho2, c, ct = _closure_at(rz, p, st, jax.lax.stop_gradient(z))
+            grad = jax.grad(lambda zz: _rho2_implicit(rz, p, st, zz, c))(z)
+            return (rho2, c, ct), grad
         if s.opt_steps > 0:
             rho2, c, ct = jax.vmap(lambda dz: _closure_at(rz, p, st, z + dz))(probes)
             grad = (rho2[1:n + 1] - rho2[n + 1:]) / (2.0 * h)
@@ -1171,3 +1254,68 @@ def replay(folder, *, use_mjx: bool = False):
             d_, r_, s_ = dynamic_test_mujoco(ds, *args)
         disp[idx], rot[idx], stable[idx] = d_, r_, s_
     return disp, rot, stable
+
+
+# ----------------------------------------------------------------------------------------
+# Positioning-error tolerance (Sec. V-C, Fig. 9)
+# ----------------------------------------------------------------------------------------
+
+
+def positioning_tolerance(positions, cloud_points, cloud_normals, unit_radius, *, center, mu,
+                          torque_radius, factors=(1.0, 2.0), samples: int = 32, seed: int = 0,
+                          exact: bool = True) -> dict:
+    """Share of perturbed grasps that stay force closed (the paper's Fig. 9).
+
+    Each contact of a grasp is moved, independently, to a cloud point drawn uniformly among
+    those within ``factor * unit_radius`` of it (one and two fingertip unit sizes; the unit
+    size is the unit's radius r, Sec. III-A), with the cloud's normal there (made inward);
+    the perturbed grasp is stable if its exact Q_mu > 0.
+
+    Args:
+        positions: (C, K, 3) contacts (the synthesised C_g*, object frame).
+        cloud_points, cloud_normals: (N, 3) the object's cloud and OUTWARD unit normals.
+        unit_radius: fingertip unit radius r (m).
+        center, mu, torque_radius: as for :func:`fsjax.quality.l1_quality_exact`.
+        factors: error limits in units of r.
+        samples: perturbed grasps per grasp and factor.
+        exact: use the exact Q (host); False uses the batched JAX Q (an upper bound).
+
+    Returns:
+        {factor: (C,) share in [0, 1]}.
+    """
+    from scipy.spatial import cKDTree
+
+    from fsjax import quality as _quality
+
+    pos = np.asarray(positions, np.float64)
+    pts = np.asarray(cloud_points, np.float64)
+    nrm = np.asarray(cloud_normals, np.float64)
+    if pos.ndim != 3 or pos.shape[-1] != 3:
+        raise ValueError(f"positions must be (C, K, 3), got {pos.shape}")
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
+        raise ValueError(f"cloud points/normals must be (N, 3), got {pts.shape}, {nrm.shape}")
+    if not np.isfinite(pos).all():
+        raise ValueError("positions contain non-finite values")
+    if not unit_radius > 0 or samples < 1:
+        raise ValueError(f"unit_radius must be > 0 and samples >= 1, got {unit_radius}, {samples}")
+    C, K, _ = pos.shape
+    tree = cKDTree(pts)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for f in factors:
+        choice = np.empty((C, samples, K), np.int64)
+        for c in range(C):
+            for k in range(K):
+                near = tree.query_ball_point(pos[c, k], float(f) * unit_radius)
+                if not near:  # the contact is farther than the limit from the cloud: itself
+                    near = [int(tree.query(pos[c, k])[1])]
+                choice[c, :, k] = rng.choice(near, size=samples)
+        p = pts[choice]  # (C, S, K, 3)
+        n = -nrm[choice]
+        args = dict(center=center, mu=mu, radius=torque_radius)
+        if exact:
+            q = _quality.l1_quality_exact(p.reshape(-1, K, 3), n.reshape(-1, K, 3), **args)
+        else:
+            q = np.asarray(_quality.l1_quality(p.reshape(-1, K, 3), n.reshape(-1, K, 3), **args))
+        out[float(f)] = (q.reshape(C, samples) > 0).mean(axis=1)
+    return out
