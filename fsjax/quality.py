@@ -342,39 +342,47 @@ def _polar_walk(
     return jnp.where(done, _unit(jnp.where(jnp.isfinite(ys), ys, 0.0)), _unit(y))
 
 
-def _candidate_table(num_contacts: int, num_edges: int) -> np.ndarray:
-    """(C, 6) wrench indices spanning every generic facet of a K = 3 grasp hull.
+def _candidate_groups(num_edges: int):
+    """The candidate facets of a K = 3 grasp hull, as groups of 6-wrench patterns.
 
     With w_kj = L_k f_kj, the E wrenches of one contact lie on a 2-flat, so a facet (5-flat)
     meets contact k in a vertex, an edge or the whole E-gon, and 6 affinely independent
     points of it come in one of three patterns:
-      (2, 2, 2): an edge of every contact, E^3 candidates;
+      (2, 2, 2): an edge of every contact, E^3 candidates (one group, grid (E, E, E));
       (3, 2, 1): the whole E-gon of k (3 well-spread edges 0, E/3, 2E/3 stand for it), an edge
-        of k2 and a vertex of k3, 6 E^2 candidates;
+        of k2 and a vertex of k3, E^2 candidates for each of the 6 orders (grids (E, E));
       (3, 3, 0): two whole E-gons; their span is a linear 5-space through the origin
         (two contacts cannot resist torque about the line through them), so such a facet
-        has offset 0 and is left out (Q > 0 never needs it).
-    Row k*E + j of the wrench array is w_kj.
+        has offset 0 and is left out (Q > 0 never needs it; :func:`_pair_normals`).
+    Each row of a pattern is (contact, offset, grid axis): the wrenches w_{k, (g + offset) % E}
+    along that grid axis g, or the single wrench w_{k, offset} when the axis is None.
+
+    Returns:
+        A list of (grid shape, 6 row specs, (C_g, 6) int32 wrench indices in grid order).
     """
-    K, E = num_contacts, num_edges
-    assert K == 3
-    rows = []
-    for j1 in range(E):
-        for j2 in range(E):
-            for j3 in range(E):
-                rows.append([j1, (j1 + 1) % E, E + j2, E + (j2 + 1) % E, 2 * E + j3,
-                             2 * E + (j3 + 1) % E])
-    spread = [0, E // 3, (2 * E) // 3]
+    E = num_edges
+    specs = [((E, E, E), [(0, 0, 0), (0, 1, 0), (1, 0, 1), (1, 1, 1), (2, 0, 2), (2, 1, 2)])]
     for k in range(3):
         for k2 in range(3):
             k3 = 3 - k - k2
-            if k2 == k or k3 == k or k3 == k2:
+            if len({k, k2, k3}) < 3:
                 continue
-            for j in range(E):
-                for i in range(E):
-                    rows.append([k * E + s for s in spread]
-                                + [k2 * E + j, k2 * E + (j + 1) % E, k3 * E + i])
-    return np.asarray(rows, np.int32)
+            specs.append(((E, E), [(k, 0, None), (k, E // 3, None), (k, (2 * E) // 3, None),
+                                   (k2, 0, 0), (k2, 1, 0), (k3, 0, 1)]))
+    groups = []
+    for shape, rows in specs:
+        grid = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, len(shape))
+        zero = np.zeros(len(grid), np.int64)
+        idx = np.stack([k * E + ((grid[:, ax] if ax is not None else zero) + off) % E
+                        for k, off, ax in rows], -1)
+        groups.append((shape, rows, idx.astype(np.int32)))
+    return groups
+
+
+def _candidate_table(num_contacts: int, num_edges: int) -> np.ndarray:
+    """(C, 6) wrench indices of all candidate facets of a K = 3 hull (:func:`_candidate_groups`)."""
+    assert num_contacts == 3
+    return np.concatenate([g[2] for g in _candidate_groups(num_edges)])
 
 
 def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
@@ -408,22 +416,36 @@ def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
     return y
 
 
-def _enumerated_quality(W: jax.Array, table: np.ndarray) -> jax.Array:
-    """min over the candidate facets of h(y/|y|), y the polar vertex W_S y = 1 (K = 3).
+def _enumerated_quality(W: jax.Array, num_edges: int, return_separating: bool = False):
+    """min over the candidate facets of h(±y/|y|), y the polar vertex W_S y = 1 (K = 3).
 
     Exact for a full-dimensional K = 3 hull with the origin inside (the least facet offset
-    is attained by a candidate); an upper bound of Q in every case.
+    is attained by a candidate); an upper bound of Q in every case.  The candidates' rows are
+    gathered with constant indices; the solve and the evaluation are one elementwise
+    expression over the C candidates.  With ``return_separating`` also the (6,) wrench
+    indices of the candidate whose hyperplane lies farthest on the origin's far side (the
+    min-norm part's warm start).
     """
+    table = _candidate_table(3, num_edges)
+    N = W.shape[0]
     M = [[W[table[:, r], c] for c in range(6)] for r in range(6)]  # each (C,)
     y = _solve6_soa(M)
     norm2 = sum(v * v for v in y)
-    hmax = None
-    for i in range(W.shape[0]):
+    hmax = hmin = None
+    for i in range(N):
         s = sum(W[i, c] * y[c] for c in range(6))
         hmax = s if hmax is None else jnp.maximum(hmax, s)
-    ok = jnp.isfinite(hmax) & jnp.isfinite(norm2) & (norm2 > 0)
-    val = jnp.where(ok, hmax * jax.lax.rsqrt(jnp.where(ok, norm2, 1.0)), jnp.inf)
-    return jnp.min(val)
+        hmin = s if hmin is None else jnp.minimum(hmin, s)
+    ok = jnp.isfinite(hmax) & jnp.isfinite(hmin) & jnp.isfinite(norm2) & (norm2 > 0)
+    # u = +y/|y| (the facet's outward normal when the origin is inside) and u = -y/|y| (when
+    # the facet separates the origin from W: h(u) = -(its distance), a force-closure
+    # certificate without the min-norm part).
+    rs = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
+    outer = jnp.where(ok, -hmin * rs, jnp.inf)
+    q = jnp.min(jnp.where(ok, jnp.minimum(hmax * rs, outer), jnp.inf))
+    if not return_separating:
+        return q
+    return q, jnp.asarray(table)[jnp.argmin(outer)]
 
 
 def _corral_geometry(W: jax.Array, idx: jax.Array):
@@ -475,7 +497,7 @@ def _corral_geometry(W: jax.Array, idx: jax.Array):
     return x, jnp.where(active, alpha, 0.0), Q
 
 
-def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
+def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
     """u ~ -x*/|x*| for x* the min-norm point of conv(W): Wolfe's algorithm (1976), batched.
 
     The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
@@ -484,6 +506,8 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
     (:func:`_corral_geometry`); accept it when all weights are positive, otherwise move to
     the boundary of the simplex and drop the wrench whose weight hits zero (a minor cycle).
     It freezes once the Frank-Wolfe gap |x|^2 - min <w, x> is below a relative tolerance.
+    ``start`` (6,) wrench indices of an affinely independent set (the best separating facet
+    of the enumeration) warm-starts the corral at their centroid; else the least-norm wrench.
 
     Float32: x is tiny near the boundary, and a direction error with a component along the
     corral's face moves h(u) to first order.  So u is finally projected orthogonal to the
@@ -513,7 +537,7 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
         r = r - (Qc @ r) @ Qc
         dependent = jnp.linalg.norm(r) <= 1e-5 * jnp.sqrt(scale)
         stop = major & (
-            (gap <= 1e-4 * (x @ x) + 1e-11 * scale)
+            (gap <= 1e-5 * (x @ x) + 1e-11 * scale)
             | jnp.any(idx == j)
             | jnp.all(active)
             | dependent
@@ -548,7 +572,12 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
         )
 
     Q0 = jnp.zeros((m, 6), dt)
-    init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
+    if start is None:
+        init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
+    else:  # a feasible convex combination of the corral; the first cycle is a minor one
+        idx = jnp.concatenate([jnp.asarray(start, jnp.int32), jnp.full(m - 6, -1, jnp.int32)])
+        lam = jnp.concatenate([jnp.full(6, 1.0 / 6.0, dt), jnp.zeros(m - 6, dt)])
+        init = (idx, lam, lam @ W[jnp.maximum(idx, 0)], Q0, jnp.asarray(False), jnp.asarray(False))
     idx, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
     u = _unit(-x)
     return _unit(u - (Qc @ u) @ Qc)
@@ -585,13 +614,15 @@ def _hull_quality_one(
     if method == "sample":
         return jnp.min(h)
     cand = [jnp.min(h)]
+    start = None
     if levers is not None:
         cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
     if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
         if method == "enumerate":
             if K != 3:
                 raise ValueError(f"method='enumerate' needs K = 3 contacts, got K = {K}")
-            cand.append(_enumerated_quality(W, _candidate_table(K, num_edges)))
+            q_enum, start = _enumerated_quality(W, num_edges, True)
+            cand.append(q_enum)
         else:
             S = settings.num_starts
             m = -jnp.mean(W, axis=0)
@@ -606,7 +637,7 @@ def _hull_quality_one(
                 lambda u: _polar_walk(W, u, rhs, settings.walk_steps, settings.lp_steps)
             )(U)  # (S, 6)
             cand.append(jnp.min(jnp.max(a @ W.T, axis=1)))
-    u = _min_norm_direction(W, settings.min_norm_steps)
+    u = _min_norm_direction(W, settings.min_norm_steps, start)
     cand.append(jnp.max(W @ u))
     return jnp.min(jnp.stack(cand))
 
