@@ -62,8 +62,10 @@ __all__ = [
     "make_dynamic_kernel",
     "make_realise_kernel",
     "positioning_tolerance",
+    "prepare",
     "realise",
     "replay",
+    "search_collision_check",
     "size_problem",
 ]
 
@@ -1319,3 +1321,57 @@ def positioning_tolerance(positions, cloud_points, cloud_normals, unit_radius, *
             q = np.asarray(_quality.l1_quality(p.reshape(-1, K, 3), n.reshape(-1, K, 3), **args))
         out[float(f)] = (q.reshape(C, samples) > 0).mean(axis=1)
     return out
+
+
+# ----------------------------------------------------------------------------------------
+# Glue for the search and the CLI
+# ----------------------------------------------------------------------------------------
+
+
+def prepare(cloud, hand, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
+            mesh=None, scale: float = 1.0) -> Realiser:
+    """Object model (cached sphere fit) of ``cloud`` (a PointCloud, outward normals) + hand.
+
+    ``settings.mu`` is made the object's friction too when ``object_settings`` is not given.
+    """
+    from fsjax.scene import ObjectSettings, object_model
+
+    if object_settings is None:
+        object_settings = ObjectSettings(mu=settings.mu)
+    obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
+                       mesh=mesh, scale=scale)
+    return Realiser.build(hand, obj, settings)
+
+
+def search_collision_check(rz: Realiser, chunk: int = 1024):
+    """Restart rule (c) in the form :func:`fsjax.search.synthesize` takes (``collision_check``).
+
+    Returns ``fn(problem, positions (n,K,3), normals (n,K,3), sample (n,)) -> (n,) bool``,
+    True where the hand aligned on the sample's fingertips touches the object only at its pads
+    (see :func:`make_collision_check`); the sample's fingertips and joints are read from
+    ``problem.manifold``.  One compiled shape (``chunk``), padded.
+    """
+    check = jax.jit(make_collision_check(rz))
+
+    def fn(problem, positions, normals, sample):
+        del normals  # the pads' push directions come from the aligned hand itself
+        man = problem.manifold
+        tips = np.asarray(man.positions)[np.asarray(sample)]
+        q = np.asarray(man.joints)[np.asarray(sample)]
+        pos = np.asarray(positions, np.float32)
+        n = len(pos)
+        out = np.zeros(n, bool)
+        for s in range(0, n, chunk):
+            m = min(chunk, n - s)
+            pad = chunk - m
+
+            def padded(x):
+                x = x[s:s + m]
+                return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
+
+            r = check(jnp.asarray(padded(pos), jnp.float32), jnp.asarray(padded(tips), jnp.float32),
+                      jnp.asarray(padded(q), jnp.float32))
+            out[s:s + m] = np.asarray(r)[:m]
+        return out
+
+    return fn

@@ -223,7 +223,7 @@ def test_collision_check_sees_non_pad_contact(ball_rz, consistent):
 
 @pytest.fixture(scope="module")
 def dynamic_case(hand):
-    obj = _block(spheres=24)
+    obj = _block(zc=0.13, spheres=24)  # closing from open lands the pads on its top edges
     rz = R.Realiser.build(hand, obj, R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3))
     c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.0, 0.0, 0.0]))
     held = np.asarray(c.qpos, float)
@@ -240,8 +240,8 @@ def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     rz, ds, b = dynamic_case
     mj = R.dynamic_test(b, rz, ds, use_mjx=False).realised
     mx = R.dynamic_test(b, rz, ds, use_mjx=True, chunk=2).realised
-    print("dynamic", mj["displacement"], mj["rotation"], mj["dynamic_stable"], mx["displacement"], mx["dynamic_stable"])
-    # grasp 1 is an open hand: the object leaves under the first force
+    # grasp 0 holds the block; grasp 1 is an open hand: the object leaves under the first force
+    assert mj["dynamic_stable"][0] and mj["displacement"][0] < ds.settings.max_displacement
     assert not mj["dynamic_stable"][1] and mj["displacement"][1] > ds.settings.max_displacement
     np.testing.assert_array_equal(mj["dynamic_stable"], mx["dynamic_stable"])
     np.testing.assert_allclose(mx["displacement"][0], mj["displacement"][0], atol=3e-3)
@@ -254,3 +254,44 @@ def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     disp, rot, stable = R.replay(tmp_path)
     np.testing.assert_array_equal(stable, mj["dynamic_stable"])
     np.testing.assert_allclose(disp, mj["displacement"], atol=1e-6)
+
+
+def test_implicit_gradient_matches_central_differences(ball_rz, consistent):
+    targets, tips, qa = consistent
+    rng = np.random.default_rng(5)
+    prob = R.Problem(jnp.asarray(targets + rng.normal(scale=0.003, size=(3, 3)), jnp.float32),
+                     jnp.asarray(tips, jnp.float32), jnp.asarray(qa, jnp.float32))
+    st = R.align(ball_rz, prob)
+    n = R._num_vars(ball_rz)
+    h = 0.1  # scaled units: 1 mm, 0.01 rad
+
+    @jax.jit
+    def both(z):
+        c = R._closure_at(ball_rz, prob, st, z)[1]
+        g = jax.grad(lambda zz: R._rho2_implicit(ball_rz, prob, st, zz, c))(z)
+        e = jnp.eye(n, dtype=jnp.float32) * h
+        f = jax.vmap(lambda dz: R._closure_at(ball_rz, prob, st, z + dz)[0])
+        return g, (f(e) - f(-e)) / (2 * h)
+
+    g_imp, g_fd = [np.asarray(x) for x in both(jnp.zeros(n, jnp.float32))]
+    assert np.all(np.isfinite(g_imp))
+    cos = g_imp @ g_fd / (np.linalg.norm(g_imp) * np.linalg.norm(g_fd))
+    assert cos > 0.99
+
+
+def test_positioning_tolerance_counts_force_closed_neighbours():
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(4000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    ang = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
+    good = 0.03 * np.stack([np.cos(ang), np.sin(ang), 0 * ang], 1)  # 120 deg on the equator
+    bad = 0.03 * np.stack([np.cos(0.3 * ang), np.sin(0.3 * ang), 0 * ang], 1)  # all on one side
+    args = dict(center=np.zeros(3), mu=0.5, torque_radius=0.03)
+    share = R.positioning_tolerance(np.stack([good, bad]), 0.03 * u, u, 0.004, samples=16, **args)
+    np.testing.assert_array_equal(share[1.0], [1.0, 0.0])
+    np.testing.assert_array_equal(share[2.0], [1.0, 0.0])
+    # a limit far beyond the object: the contacts are anywhere, some grasps fail
+    wide = R.positioning_tolerance(good[None], 0.03 * u, u, 0.06, factors=(1.0,), samples=64, **args)
+    assert 0.0 < wide[1.0][0] < 1.0
+    with pytest.raises(ValueError):
+        R.positioning_tolerance(good, 0.03 * u, u, 0.004, **args)
