@@ -830,8 +830,12 @@ def make_realise_kernel(rz: Realiser):
     return jax.jit(jax.vmap(lambda a, b, c: realise_one(rz, Problem(a, b, c))))
 
 
-def make_collision_check(rz: Realiser):
+def make_collision_check(rz: Realiser, which: str = "all"):
     """Restart rule (c) of Sec. V-A as a pure, jittable function for the search.
+
+    ``which = "all"`` (the paper's rule): every geom but the pads must be clear of the object.
+    ``which = "palm"``: only the palm and knuckle geoms (what opening the fingers in
+    realisation cannot cure).
 
     Returns ``check(targets (..., K, 3), tips (..., K, 3), q (..., A)) -> (...,) bool``: True
     when the hand, aligned by Kabsch (sample fingertips ``tips`` in the hand frame onto the
@@ -841,7 +845,9 @@ def make_collision_check(rz: Realiser):
     link within that tolerance).  Cost: one kinematics and G x S box distances per grasp.
     """
     tol = rz.settings.contact_tol
-    non_pad = jnp.asarray(rz.geom_role != _PAD)
+    if which not in ("all", "palm"):
+        raise ValueError(f"which must be 'all' or 'palm', got {which!r}")
+    non_pad = jnp.asarray(rz.geom_role != _PAD if which == "all" else rz.geom_role == _PALM)
 
     def one(targets, tips, q):
         r, t, rms, cond = kabsch(tips, targets)
@@ -1343,7 +1349,7 @@ def prepare(cloud, hand, *, object_settings=None, settings: RealisationSettings 
     return Realiser.build(hand, obj, settings)
 
 
-def search_collision_check(rz: Realiser, chunk: int = 1024):
+def search_collision_check(rz: Realiser, chunk: int = 1024, which: str = "all"):
     """Restart rule (c) in the form :func:`fsjax.search.synthesize` takes (``collision_check``).
 
     Returns ``fn(problem, positions (n,K,3), normals (n,K,3), sample (n,)) -> (n,) bool``,
@@ -1351,7 +1357,7 @@ def search_collision_check(rz: Realiser, chunk: int = 1024):
     (see :func:`make_collision_check`); the sample's fingertips and joints are read from
     ``problem.manifold``.  One compiled shape (``chunk``), padded.
     """
-    check = jax.jit(make_collision_check(rz))
+    check = jax.jit(make_collision_check(rz, which))
 
     def fn(problem, positions, normals, sample):
         del normals  # the pads' push directions come from the aligned hand itself
