@@ -57,6 +57,7 @@ __all__ = [
     "SceneFiles",
     "dynamic_test",
     "dynamic_test_mujoco",
+    "hand_boxes",
     "kabsch",
     "make_collision_check",
     "make_dynamic_kernel",
@@ -925,7 +926,9 @@ def realise(batch, rz: Realiser, manifold_positions: np.ndarray, *, chunk: int =
 
     hand = rz.hand
     pos = np.asarray(batch.positions, np.float64)
-    C = pos.shape[0]
+    C = pos.shape[0] if pos.ndim else 0
+    if C == 0:
+        raise ValueError("realise needs a non-empty batch")
     K, A = rz.num_fingers, hand.num_actuated
     if pos.shape != (C, K, 3):
         raise ValueError(f"batch.positions must be (C, {K}, 3) for hand {hand.name!r}, got {pos.shape}")
@@ -961,8 +964,8 @@ def realise(batch, rz: Realiser, manifold_positions: np.ndarray, *, chunk: int =
     reason = o.reason.astype(np.int8)
     reason = np.where(bad_row, OFF_OBJECT, np.where(bad_sample & (reason == OK), ALIGN_FAILED, reason))
     problem = size_problem(rz)
-    if problem:
-        reason = np.where(reason == OK, SIZE, reason)
+    if problem:  # no grasp of this object can work: overrides every later check
+        reason = np.where(reason > ALIGN_FAILED, SIZE, np.where(reason == OK, SIZE, reason))
     reason = reason.astype(np.int8)
     realised_ok = reason == OK
     quality = np.full(C, np.nan)
@@ -1381,3 +1384,18 @@ def search_collision_check(rz: Realiser, chunk: int = 1024, which: str = "all"):
         return out
 
     return fn
+
+
+def hand_boxes(rz: Realiser, rot, trans, qpos) -> np.ndarray:
+    """Corners (G, 8, 3) of every hand box in the object frame, for drawing a realised grasp.
+
+    Args:
+        rot: (3, 3) hand base orientation, trans: (3,) position (``realised["hand_rot"][i]``,
+            ``["hand_pos"][i]``), qpos: (J,) hand joints (``["hand_qpos"][i]``).
+    """
+    xpos, xmat, _ = _kinematics(rz, jnp.asarray(qpos, jnp.float32))
+    xpos, xmat = np.asarray(xpos, np.float64), np.asarray(xmat, np.float64)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    local = signs[None] * rz.geom_size[:, None, :]  # (G, 8, 3) box corners (boxes only drawn exactly)
+    world_h = xpos[:, None] + np.einsum("gij,gcj->gci", xmat, local)
+    return world_h @ np.asarray(rot, np.float64).T + np.asarray(trans, np.float64)

@@ -295,3 +295,19 @@ def test_positioning_tolerance_counts_force_closed_neighbours():
     assert 0.0 < wide[1.0][0] < 1.0
     with pytest.raises(ValueError):
         R.positioning_tolerance(good, 0.03 * u, u, 0.004, **args)
+
+
+def test_hand_boxes_match_mujoco_geom_frames(hand, ball_rz):
+    rng = np.random.default_rng(2)
+    m = hand.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = rng.uniform(m.jnt_range[:, 0], m.jnt_range[:, 1])
+    mujoco.mj_kinematics(m, d)
+    rot, t = _random_rotation(rng), rng.normal(size=3) * 0.1
+    corners = R.hand_boxes(ball_rz, rot, t, d.qpos)
+    # the corners' mean is the geom centre, moved by the hand pose
+    np.testing.assert_allclose(corners.mean(axis=1), d.geom_xpos @ rot.T + t, atol=ATOL)
+    # the edge from corner 0 to corner 4 is 2 * size_x along the geom's x axis
+    edge = corners[:, 4] - corners[:, 0]
+    ref = 2 * m.geom_size[:, :1] * (d.geom_xmat.reshape(-1, 3, 3)[:, :, 0] @ rot.T)
+    np.testing.assert_allclose(edge, ref, atol=ATOL)
