@@ -105,11 +105,16 @@ def main():
     # numerical gradient (central differences) instead of the implicit-function gradient
     import dataclasses
 
+    # (on a subset: central differences hold 2n + 1 closures in memory per grasp)
+    Bs = min(B, 512)
+    rows["comparison_batch"] = Bs
+    rows["rho_mean_m_implicit_subset"] = float(np.mean(np.asarray(out.rho)[:Bs]))
+    Ts, Ps, Qs = T[:Bs], P[:Bs], Q0[:Bs]
     for label, change in (("no_opt", dict(opt_steps=0)), ("fd", dict(gradient="fd"))):
         rz_x = R.Realiser.build(hand, obj, dataclasses.replace(rz.settings, **change))
         kernel_x = R.make_realise_kernel(rz_x)
-        d_x, out_x = timed(lambda: kernel_x(T, P, Q0), 1)
-        rows[f"realise_{label}_per_s"] = B / d_x
+        d_x, out_x = timed(lambda: kernel_x(Ts, Ps, Qs), 1)
+        rows[f"realise_{label}_per_s"] = Bs / d_x
         rows[f"rho_mean_m_{label}"] = float(np.mean(np.asarray(out_x.rho)))
 
     # gradient agreement at the aligned pose: implicit vs central differences (h = 1 mm / 0.01 rad)
@@ -127,7 +132,8 @@ def main():
         g_f = (f(e) - f(-e)) / (2 * h)
         return g_i, g_f
 
-    g_i, g_f = [np.asarray(x) for x in jax.jit(jax.vmap(grads))(T, P, Q0)]
+    ng = min(B, 64)
+    g_i, g_f = [np.asarray(x) for x in jax.jit(jax.vmap(grads))(T[:ng], P[:ng], Q0[:ng])]
     nz = (np.linalg.norm(g_i, axis=1) > 0) & (np.linalg.norm(g_f, axis=1) > 0)
     cos = np.sum(g_i * g_f, axis=1)[nz] / (np.linalg.norm(g_i, axis=1) * np.linalg.norm(g_f, axis=1))[nz]
     rows["grad_cosine_implicit_vs_fd_median"] = float(np.median(cos)) if cos.size else float("nan")
