@@ -170,6 +170,10 @@ def main(argv=None):
     ap.add_argument("--num", type=int, default=None, help="grasps per set (default 10000)")
     ap.add_argument("--mu", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--settings", nargs="*", default=None, choices=list(curve_settings()),
+                    help="run only these settings (default: all)")
+    ap.add_argument("--merge", action="store_true",
+                    help="update the entries of an existing JSON in --out instead of replacing it")
     args = ap.parse_args(argv)
     num = args.num or (500 if args.quick else 10_000)
 
@@ -199,7 +203,8 @@ def main(argv=None):
     hdr = (f"{'setting':<24}{'µs/eval':>9}  " + "  ".join(
         f"{s + ' verd':>11}{'rel p50':>9}{'rel p99':>9}{'rel max':>9}{'>2%':>6}" for s in sets))
     print(hdr)
-    for name, st in curve_settings().items():
+    chosen = {k: v for k, v in curve_settings().items() if args.settings is None or k in args.settings}
+    for name, st in chosen.items():
         us = cost_per_eval(st, args.mu) * 1e6
         row = dict(settings=repr(st), us_per_eval_cpu=us, metrics={})
         line = f"{name:<24}{us:>9.1f}  "
@@ -214,6 +219,14 @@ def main(argv=None):
 
     args.out.mkdir(parents=True, exist_ok=True)
     tag = "_quick" if args.quick else ""
+    old_path = args.out / f"quality_accuracy{tag}.json"
+    if args.merge and old_path.exists():
+        old = json.loads(old_path.read_text())
+        for name, row in result["settings"].items():
+            row["rerun"] = dict(commit=result["commit"], date=result["date"],
+                                load_average_at_start=result["load_average_at_start"])
+        old["settings"].update(result["settings"])
+        result = old
     (args.out / f"quality_accuracy{tag}.json").write_text(json.dumps(result, indent=1))
     plot(result, args.out / f"quality_cost_accuracy{tag}.png")
     print(f"wrote {args.out / f'quality_accuracy{tag}.json'} and the plot")

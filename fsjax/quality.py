@@ -330,14 +330,11 @@ def _polar_walk(
     )
     state, _ = jax.lax.scan(pivot, state, (jnp.asarray(schedule), jnp.asarray(crash_linear)))
     basis, binv, y, _, stuck = state
-    # Rebuild the facet from the basis wrenches: W_S y = 1 by two rounds of iterative
-    # refinement on the kept inverse.  If the crash did not finish (origin not interior),
-    # fall back to the current point's direction: still a valid u.
+    # Rebuild the facet from the basis wrenches: solve W_S y = 1 afresh (the rank-one
+    # updated inverse drifts in float32).  If the crash did not finish (origin not
+    # interior), fall back to the current point's direction: still a valid u.
     rows = W[jnp.maximum(basis, 0)]  # (6, 6)
-    ones = jnp.ones(6, dtype)
-    ys = binv @ ones
-    ys = ys + binv @ (ones - rows @ ys)
-    ys = ys + binv @ (ones - rows @ ys)
+    ys = jnp.stack(_solve6_soa([[rows[r, c] for c in range(6)] for r in range(6)]))
     done = ~stuck & jnp.all(basis >= 0) & jnp.all(jnp.isfinite(ys))
     return jnp.where(done, _unit(jnp.where(jnp.isfinite(ys), ys, 0.0)), _unit(y))
 
@@ -416,36 +413,31 @@ def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
     return y
 
 
-def _enumerated_quality(W: jax.Array, num_edges: int, return_separating: bool = False):
+def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
     """min over the candidate facets of h(±y/|y|), y the polar vertex W_S y = 1 (K = 3).
 
     Exact for a full-dimensional K = 3 hull with the origin inside (the least facet offset
     is attained by a candidate); an upper bound of Q in every case.  The candidates' rows are
     gathered with constant indices; the solve and the evaluation are one elementwise
-    expression over the C candidates.  With ``return_separating`` also the (6,) wrench
-    indices of the candidate whose hyperplane lies farthest on the origin's far side (the
-    min-norm part's warm start).
+    expression over the C candidates.
     """
     table = _candidate_table(3, num_edges)
-    N = W.shape[0]
     M = [[W[table[:, r], c] for c in range(6)] for r in range(6)]  # each (C,)
     y = _solve6_soa(M)
     norm2 = sum(v * v for v in y)
     hmax = hmin = None
-    for i in range(N):
+    for i in range(W.shape[0]):
         s = sum(W[i, c] * y[c] for c in range(6))
         hmax = s if hmax is None else jnp.maximum(hmax, s)
         hmin = s if hmin is None else jnp.minimum(hmin, s)
     ok = jnp.isfinite(hmax) & jnp.isfinite(hmin) & jnp.isfinite(norm2) & (norm2 > 0)
+    rs = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
     # u = +y/|y| (the facet's outward normal when the origin is inside) and u = -y/|y| (when
     # the facet separates the origin from W: h(u) = -(its distance), a force-closure
     # certificate without the min-norm part).
-    rs = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
-    outer = jnp.where(ok, -hmin * rs, jnp.inf)
-    q = jnp.min(jnp.where(ok, jnp.minimum(hmax * rs, outer), jnp.inf))
-    if not return_separating:
-        return q
-    return q, jnp.asarray(table)[jnp.argmin(outer)]
+    # (A second output of this expression, e.g. the argmin of the separating candidates to
+    # warm-start the min-norm part, made XLA's CPU code 50x slower: keep one reduction.)
+    return jnp.min(jnp.where(ok, jnp.minimum(hmax, -hmin) * rs, jnp.inf))
 
 
 def _corral_geometry(W: jax.Array, idx: jax.Array):
@@ -497,7 +489,7 @@ def _corral_geometry(W: jax.Array, idx: jax.Array):
     return x, jnp.where(active, alpha, 0.0), Q
 
 
-def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
+def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
     """u ~ -x*/|x*| for x* the min-norm point of conv(W): Wolfe's algorithm (1976), batched.
 
     The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
@@ -506,8 +498,6 @@ def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
     (:func:`_corral_geometry`); accept it when all weights are positive, otherwise move to
     the boundary of the simplex and drop the wrench whose weight hits zero (a minor cycle).
     It freezes once the Frank-Wolfe gap |x|^2 - min <w, x> is below a relative tolerance.
-    ``start`` (6,) wrench indices of an affinely independent set (the best separating facet
-    of the enumeration) warm-starts the corral at their centroid; else the least-norm wrench.
 
     Float32: x is tiny near the boundary, and a direction error with a component along the
     corral's face moves h(u) to first order.  So u is finally projected orthogonal to the
@@ -572,12 +562,7 @@ def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
         )
 
     Q0 = jnp.zeros((m, 6), dt)
-    if start is None:
-        init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
-    else:  # a feasible convex combination of the corral; the first cycle is a minor one
-        idx = jnp.concatenate([jnp.asarray(start, jnp.int32), jnp.full(m - 6, -1, jnp.int32)])
-        lam = jnp.concatenate([jnp.full(6, 1.0 / 6.0, dt), jnp.zeros(m - 6, dt)])
-        init = (idx, lam, lam @ W[jnp.maximum(idx, 0)], Q0, jnp.asarray(False), jnp.asarray(False))
+    init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
     idx, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
     u = _unit(-x)
     return _unit(u - (Qc @ u) @ Qc)
@@ -614,15 +599,13 @@ def _hull_quality_one(
     if method == "sample":
         return jnp.min(h)
     cand = [jnp.min(h)]
-    start = None
     if levers is not None:
         cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
     if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
         if method == "enumerate":
             if K != 3:
                 raise ValueError(f"method='enumerate' needs K = 3 contacts, got K = {K}")
-            q_enum, start = _enumerated_quality(W, num_edges, True)
-            cand.append(q_enum)
+            cand.append(_enumerated_quality(W, num_edges))
         else:
             S = settings.num_starts
             m = -jnp.mean(W, axis=0)
@@ -637,7 +620,7 @@ def _hull_quality_one(
                 lambda u: _polar_walk(W, u, rhs, settings.walk_steps, settings.lp_steps)
             )(U)  # (S, 6)
             cand.append(jnp.min(jnp.max(a @ W.T, axis=1)))
-    u = _min_norm_direction(W, settings.min_norm_steps, start)
+    u = _min_norm_direction(W, settings.min_norm_steps)
     cand.append(jnp.max(W @ u))
     return jnp.min(jnp.stack(cand))
 
@@ -656,6 +639,11 @@ def hull_quality(
     """
     if wrenches.shape[-2] % num_edges:
         raise ValueError(f"{wrenches.shape[-2]} wrenches are not K groups of E = {num_edges}")
+    with jax.default_matmul_precision("highest"):  # no TF32 / bf16 passes for float32 dots
+        return _hull_quality(wrenches, num_edges, settings, levers)
+
+
+def _hull_quality(wrenches, num_edges, settings, levers):
     dirs = jnp.asarray(_sample_directions(settings), wrenches.dtype)
     batch = wrenches.shape[:-2]
     flat = wrenches.reshape((-1,) + wrenches.shape[-2:])
