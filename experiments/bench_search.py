@@ -11,6 +11,7 @@ Alg. 1 (tests/search_reference.py) on a few chains in the same run, as a ratio.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import subprocess
@@ -26,6 +27,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import fsjax  # noqa: E402
 from fsjax import search  # noqa: E402
+from fsjax.quality import QualitySettings  # noqa: E402
 
 
 def _commit() -> str:
@@ -44,37 +46,61 @@ def main(argv=None):
     ap.add_argument("--chains", type=int, nargs="*", default=None)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--reference-chains", type=int, default=None)
+    ap.add_argument("--chain-block", type=int, default=None, help="SearchSettings.chain_block")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
 
     t0 = time.perf_counter()
     problem = search.prepare(args.object, radius=args.radius)
     t_prepare = time.perf_counter() - t0
-    settings = search.SearchSettings()
+    base = search.SearchSettings(chain_block=args.chain_block)
+    # Q inside the search: the default (E = 8, the full kernel of fsjax.quality), the kernel
+    # without its min-norm part (cheaper, batch-dependent where not force closed), and a
+    # 4-edge cone (cheaper, coarser).
+    variants = {
+        "default": base,
+        "no_min_norm": dataclasses.replace(base, quality=QualitySettings(min_norm_steps=0)),
+        "edges4": dataclasses.replace(base, num_edges=4),
+    }
+    if args.quick:
+        variants = {"default": base}
+    settings = base
     params = search.Params.default()
-    chain_counts = args.chains or ([256, 1024, 4096] if args.quick else [10_000, 100_000])
+    chain_counts = args.chains or ([256, 1024] if args.quick else [10_000, 100_000])
     device = jax.devices()[0]
     rows = []
-    for c in chain_counts:
-        keys = jax.random.split(jax.random.PRNGKey(0), c)
-        t0 = time.perf_counter()
-        jax.block_until_ready(search.run_chains(keys, problem.data, params, settings, problem.num_fingers))
-        t_compile = time.perf_counter() - t0
-        times = []
-        for r in range(args.repeats):
-            keys = jax.random.split(jax.random.PRNGKey(r + 1), c)
+    for name, st in variants.items():
+        for c in chain_counts:
+            if name != "default" and c != chain_counts[-1]:
+                continue
+            keys = jax.random.split(jax.random.PRNGKey(0), c)
             t0 = time.perf_counter()
-            jax.block_until_ready(search.run_chains(keys, problem.data, params, settings, problem.num_fingers))
-            times.append(time.perf_counter() - t0)
-        best = min(times)
-        rows.append(dict(chains=c, seconds=best, chains_per_s=c / best, first_call_s=t_compile,
-                         theta_evals_per_s=c * search.evaluations_per_chain(settings, problem.data.num_levels) / best))
-        print(f"chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s; first call {t_compile:.1f} s)")
+            try:
+                jax.block_until_ready(search.run_chains(keys, problem.data, params, st, problem.num_fingers))
+            except Exception as error:  # e.g. out of device memory: record it, go on
+                print(f"{name:>9} chains {c:>7}: failed: {type(error).__name__}: {str(error)[:120]}")
+                rows.append(dict(variant=name, chains=c, error=str(error)[:300]))
+                continue
+            t_compile = time.perf_counter() - t0
+            times = []
+            for r in range(args.repeats):
+                keys = jax.random.split(jax.random.PRNGKey(r + 1), c)
+                t0 = time.perf_counter()
+                jax.block_until_ready(search.run_chains(keys, problem.data, params, st, problem.num_fingers))
+                times.append(time.perf_counter() - t0)
+            best = min(times)
+            evals = search.evaluations_per_chain(st, problem.data.num_levels)
+            rows.append(dict(variant=name, chains=c, seconds=best, chains_per_s=c / best, first_call_s=t_compile,
+                             num_edges=st.num_edges, min_norm_steps=st.quality.min_norm_steps,
+                             theta_evals_per_s=c * evals / best))
+            print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
+                  f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")
 
     # The sequential numpy reference of Alg. 1, same θ oracle, a few chains.
     import search_reference as ref
 
-    obj = jax.jit(lambda lv_pos, lv_nrm: search.objective(problem.data, params, lv_pos, lv_nrm, settings.num_edges))
+    obj = jax.jit(lambda lv_pos, lv_nrm: search.objective(problem.data, params, lv_pos, lv_nrm, settings.num_edges,
+                                                           settings.quality))
     pos0 = [np.asarray(problem.data.positions[i]) for i in range(problem.data.num_levels)]
     nrm0 = [np.asarray(problem.data.normals[i]) for i in range(problem.data.num_levels)]
 
@@ -95,7 +121,7 @@ def main(argv=None):
         radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
         settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels),
         kernel=rows, reference_s_per_chain=t_ref,
-        speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows],
+        speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
     )
     args.out.mkdir(parents=True, exist_ok=True)
     name = f"search_{device.platform}{'_quick' if args.quick else ''}.json"

@@ -20,6 +20,6 @@ export FSJAX_CACHE_DIR=$PWD/.cache/gpu
 for b in "${benches[@]}"; do
   echo "=== bench_$b $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
-  python3 "experiments/bench_$b.py" --out "$out" 2>&1 | tee -a "$log"
+  timeout "${BENCH_TIMEOUT:-300}" python3 "experiments/bench_$b.py" --out "$out" 2>&1 | tee -a "$log"
   echo "=== bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done

@@ -105,26 +105,20 @@ def _run_units(args) -> int:
     return 0
 
 
-def _add_demo(subparsers):
-    parser = subparsers.add_parser(
-        "demo", help="the main job on a bundled object: fingertip space and hierarchy")
-    _common_object_args(parser)
-    parser.add_argument("--out", default="out/demo", help="folder for the outputs")
-    parser.set_defaults(func=_run_demo)
-
-
-def _run_demo(args) -> int:
-    out = Path(args.out)
-    results = _units_and_hierarchy(args, out, f"fingertip_space_{Path(args.object).stem}")
-    _print_summary(*results)
-    return 0
 
 
 def _add_synthesize(subparsers):
     parser = subparsers.add_parser(
         "synthesize", help="synthesise precision grasps with multilevel refinement (Alg. 1)")
+    _search_args(parser, chains=4096)
+    parser.add_argument("--no-realise", action="store_true",
+                        help="stop after synthesis (no realisation, no stability verdicts)")
+    parser.set_defaults(func=_run_synthesize)
+
+
+def _search_args(parser, chains: int):
     _common_object_args(parser)
-    parser.add_argument("--chains", type=int, default=4096, help="parallel chains C")
+    parser.add_argument("--chains", type=int, default=chains, help="parallel chains C")
     parser.add_argument("--rounds", type=int, default=10, help="most runs of Alg. 1 per chain")
     parser.add_argument("--zeta", type=float, default=None, help="ζ of Eq. (6)")
     parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR")
@@ -132,8 +126,7 @@ def _add_synthesize(subparsers):
     parser.add_argument("--mu", type=float, default=0.5, help="friction coefficient μ")
     parser.add_argument("--iters", type=int, default=100, help="maxIter of Alg. 1")
     parser.add_argument("--key", type=int, default=0, help="PRNG seed of the search")
-    parser.add_argument("--out", default=None, help="folder to write the batch to")
-    parser.set_defaults(func=_run_synthesize)
+    parser.add_argument("--out", default=None, help="folder to write the batch and figures to")
 
 
 def _search_params(args):
@@ -193,6 +186,8 @@ def _run_synthesize(args) -> int:
 
     from fsjax import search
 
+    if not args.no_realise:
+        return _run_pipeline(args, Path(args.out or "out/synthesize"))
     problem = _prepare_problem(args)
     params = _search_params(args)
     settings = search.SearchSettings(max_iter=args.iters)
@@ -203,6 +198,59 @@ def _run_synthesize(args) -> int:
     if args.out:
         path = batch.save(Path(args.out))
         print(f"wrote        {path}")
+    return 0 if batch.accepted.any() else 1
+
+
+def _add_demo(subparsers):
+    parser = subparsers.add_parser(
+        "demo", help="the main job: fingertip space, hierarchy, synthesis, realisation, verdicts")
+    _search_args(parser, chains=256)
+    parser.set_defaults(func=_run_demo, out="out/demo")
+
+
+def _run_demo(args) -> int:
+    out = Path(args.out or "out/demo")
+    results = _units_and_hierarchy(args, out, f"fingertip_space_{Path(args.object).stem}")
+    _print_summary(*results)
+    print()
+    return _run_pipeline(args, out)
+
+
+def _run_pipeline(args, out: Path) -> int:
+    """Synthesis, realisation and the three verdicts; summary, picture and saved batch."""
+    import jax
+    import numpy as np
+
+    from fsjax import evaluation, search
+    from fsjax.plotting import plot_grasps
+
+    problem = _prepare_problem(args)
+    params = _search_params(args)
+    settings = search.SearchSettings(max_iter=args.iters)
+    t0 = time.perf_counter()
+    result = evaluation.run_pipeline(problem, jax.random.PRNGKey(args.key), args.chains, params=params,
+                                     settings=settings, max_rounds=args.rounds, progress=True)
+    batch = result.batch
+    _print_search_summary(problem, batch, time.perf_counter() - t0)
+    print()
+    for line in evaluation.summary_lines(result):
+        print(line)
+    out.mkdir(parents=True, exist_ok=True)
+    path = batch.save(out / "grasps")
+    print(f"wrote        {path}")
+    r = batch.realised
+    if r is not None:
+        good = np.flatnonzero(np.asarray(r["force_closed"]))
+        if good.size:
+            best = good[np.argsort(-np.asarray(r["quality"])[good])][:3]
+            grasps = [dict(hand_rot=r["hand_rot"][i], hand_pos=r["hand_pos"][i], hand_qpos=r["hand_qpos"][i],
+                           planned=batch.positions[i], realised=r["contacts"][i]) for i in best]
+            titles = [f"Q planned {batch.quality[i]:.3f}, realised {r['quality'][i]:.3f}"
+                      + (", dynamic ok" if r.get("dynamic_stable") is not None and r["dynamic_stable"][i] else "")
+                      for i in best]
+            fig = plot_grasps(problem.cloud, result.realiser, grasps, out / "best_grasps.png", titles=titles,
+                              suptitle=f"{problem.cloud.name}: best realised grasps (r = {problem.radius * 1e3:.1f} mm)")
+            print(f"figure       {fig}")
     return 0 if batch.accepted.any() else 1
 
 

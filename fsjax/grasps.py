@@ -23,7 +23,7 @@ class GraspBatch:
     units: np.ndarray  # (C, K) int32, level-0 node index of each contact in the hierarchy
     positions: np.ndarray  # (C, K, 3) planned contact positions C_g*
     normals: np.ndarray  # (C, K, 3) planned inward contact normals
-    quality: np.ndarray  # (C,) exact L1 quality Q_mu of the planned contacts
+    quality: np.ndarray  # (C,) exact L1 quality Q_mu of the planned contacts (NaN: not needed, see final_check)
     residual: np.ndarray  # (C,) exact reachability residual R of Eq. (5)
     theta: np.ndarray  # (C,) objective theta = Q + alpha R of the final solution
     sample: np.ndarray  # (C,) int32, nearest manifold sample

@@ -93,3 +93,66 @@ def plot_fingertip_space(space, hierarchy=None, path=None, *, cloud=None, top_le
         path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
     return fig
+
+
+_QUADS = np.array([[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4], [1, 3, 7, 5]])
+
+
+def plot_grasps(cloud, rz, grasps, path, *, titles=None, max_points: int = 6000, suptitle=None):
+    """A row of 3-D views, one per grasp: the object's points, the hand's boxes, the contacts.
+
+    Args:
+      cloud: the object (:class:`fsjax.PointCloud`).
+      rz: the :class:`fsjax.realisation.Realiser` (hand geometry and kinematics).
+      grasps: a list of dicts with ``hand_rot (3, 3)``, ``hand_pos (3,)``, ``hand_qpos (J,)``,
+        ``planned (K, 3)`` and optionally ``realised (K, 3)`` (all in the object frame).
+      path: PNG to write.
+    """
+    from fsjax.realisation import hand_boxes
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    n = max(1, len(grasps))
+    fig = plt.figure(figsize=(4.2 * n, 4.4))
+    rng = np.random.default_rng(0)
+    pts = cloud.points
+    if len(pts) > max_points:
+        pts = pts[rng.choice(len(pts), max_points, replace=False)]
+    for i, g in enumerate(grasps):
+        ax = fig.add_subplot(1, n, i + 1, projection="3d")
+        ax.scatter(*pts.T, s=0.6, c="0.55", alpha=0.35, depthshade=False)
+        corners = hand_boxes(rz, g["hand_rot"], g["hand_pos"], g["hand_qpos"])  # (G, 8, 3)
+        pads = set(np.asarray(rz.pad_geom).tolist())
+        for gi, box in enumerate(corners):
+            is_pad = gi in pads
+            poly = Poly3DCollection(box[_QUADS], facecolor=("tab:orange" if is_pad else "tab:blue"),
+                                    edgecolor="k", linewidths=0.2, alpha=0.8 if is_pad else 0.3)
+            ax.add_collection3d(poly)
+        planned = np.asarray(g["planned"])
+        ax.scatter(*planned.T, s=40, c="red", marker="o", depthshade=False, label="planned $C_g^*$")
+        if g.get("realised") is not None:
+            ax.scatter(*np.asarray(g["realised"]).T, s=40, c="lime", marker="^", depthshade=False,
+                       label="realised $C_g^+$")
+        centre = cloud.centroid
+        span = 0.6 * max(np.ptp(cloud.points, axis=0).max(), 0.15)
+        ax.set_xlim(centre[0] - span, centre[0] + span)
+        ax.set_ylim(centre[1] - span, centre[1] + span)
+        ax.set_zlim(centre[2] - span, centre[2] + span)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_axis_off()
+        if titles is not None:
+            ax.set_title(titles[i], fontsize=9)
+        if i == 0:
+            ax.legend(loc="lower left", fontsize=7)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

@@ -80,7 +80,20 @@ class SearchSettings:
     max_children: int = 64  # bound on child combinations evaluated in an extension
     num_edges: int = 8  # friction-cone edges E of Q_mu
     trace: bool = False  # record θ, Q, R per iteration in Info (Fig. 13)
-    levels: Optional[int] = None  # search levels used, from the top; None: all
+    levels: Optional[int] = None  # use levels 0..levels-1 only (start lower); None: all
+    # Q inside the search: the batched kernel of fsjax.quality (for K = 3 its facet
+    # enumeration, exact where force closed, and its min-norm part, exact where not).
+    # Dropping the min-norm part (QualitySettings(min_norm_steps=0)) is 3x cheaper but leaves
+    # grasps that are not force closed with an upper bound that depends on float32 rounding
+    # of near-singular candidate facets, so θ would change with the batch it is computed in;
+    # the default keeps θ a function of the grasp alone.  The final check is exact (qhull).
+    quality: _quality.QualitySettings = _quality.QualitySettings()
+    extend_chunk: int = 8  # child combinations evaluated at once (memory: chunk x chains)
+    chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
+
+
+PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units
+CODE_POSITION_WEIGHT = 5.0  # the authors' weight of code distances, per metre
 
 
 @jax.tree_util.register_dataclass
@@ -89,11 +102,21 @@ class Params:
     """Swept hyperparameters, a dynamic pytree: a sweep is a ``vmap``, not a recompile."""
 
     zeta: jax.Array  # ζ of Eq. (6), the acceptance temperature
-    alpha: jax.Array  # α, the weight of the reachability penalty in θ = Q - αR
+    alpha: jax.Array  # α, the weight of the reachability penalty in θ = Q - αR (R in metres)
     residual_threshold: jax.Array  # final check (b): largest accepted exact residual
 
     @staticmethod
-    def default(zeta: float = 0.01, alpha: float = 0.4, residual_threshold: float = 0.03) -> "Params":
+    def default(zeta: float = 0.01, alpha: float = PAPER_ALPHA * CODE_POSITION_WEIGHT,
+                residual_threshold: float = 0.03) -> "Params":
+        """The defaults: ζ from the sweep (experiments/search_experiments.py), the paper's α.
+
+        The paper's α = 0.4 weights R measured in the authors' code, whose fingertip
+        distances carry a weight of 5 per metre (``code_position_weight: 5.0`` in
+        kth-ros-pkg/hfts_grasp_planner, models/barrett/hand_config.yaml).  Our code keeps
+        distances in metres (:mod:`fsjax.reachability`), so the same trade-off is
+        α = 0.4 x 5 = 2.0 here.  The residual threshold, which the paper does not give, is
+        30 mm of code distance.
+        """
         f = jnp.float32
         return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold))
 
@@ -143,19 +166,20 @@ class Info(NamedTuple):
 # ----------------------------------------------------------------------------------------
 
 
-def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int):
+def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int,
+              quality: _quality.QualitySettings = SearchSettings.quality):
     """θ, Q and R for one grasp: ``positions`` and inward ``normals`` (K, 3)."""
     q = _quality.l1_quality_unchecked(
-        positions, normals, center=data.center, mu=data.mu, radius=data.torque_scale, num_edges=num_edges
-    )
+        positions, normals, center=data.center, mu=data.mu, radius=data.torque_scale, num_edges=num_edges,
+        settings=quality)
     r = _reach.query_fast(data.reach, data.reach.encode(positions, normals))
     return q - params.alpha * r, q, r
 
 
-def _evaluate(data, params, level: int, units, num_edges: int):
+def _evaluate(data, params, level: int, units, settings: SearchSettings):
     pos = data.positions[level][units]
     nrm = data.normals[level][units]
-    return objective(data, params, pos, nrm, num_edges)
+    return objective(data, params, pos, nrm, settings.num_edges, settings.quality)
 
 
 # ----------------------------------------------------------------------------------------
@@ -195,18 +219,24 @@ def _level_keys(key, num_levels: int, max_iter: int):
 # ----------------------------------------------------------------------------------------
 
 
-def init(key, data: SearchData, params: Params, *, level: int, num_fingers: int, num_edges: int) -> State:
+def init(key, data: SearchData, params: Params, *, level: int, num_fingers: int,
+         settings: SearchSettings) -> State:
     """Alg. 1 line 3: K nodes uniformly at random from level ``level``."""
     u = _draw_init(key, num_fingers)
     units = _uniform_index(u, jnp.broadcast_to(data.size[level], (num_fingers,)))
-    theta, q, r = _evaluate(data, params, level, units, num_edges)
+    theta, q, r = _evaluate(data, params, level, units, settings)
     return State(units, theta, q, r)
 
 
-def extend(key, state: State, data: SearchData, params: Params, *, level: int, max_children: int,
-           num_edges: int) -> State:
-    """Alg. 1 line 5: the best child combination, one level down from ``level + 1``."""
+def extend(key, state: State, data: SearchData, params: Params, *, level: int,
+           settings: SearchSettings) -> State:
+    """Alg. 1 line 5: the best child combination, one level down from ``level + 1``.
+
+    The (at most ``max_children``) combinations are scored ``extend_chunk`` at a time in a
+    scan that keeps the first best, which bounds the memory to chunk x chains evaluations.
+    """
     num_fingers = state.units.shape[0]
+    max_children = settings.max_children
     start = data.child_start[level + 1][state.units]  # (K,)
     count = data.child_count[level + 1][state.units]  # (K,)
     # Saturating product of the counts, so it cannot overflow for large cells.
@@ -224,12 +254,27 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int, m
     digits = jnp.where(exhaustive, enumerated, sampled)
     valid = jnp.where(exhaustive, combo[:, 0] < total, True)
     children = start[None, :] + digits  # (B, K) nodes of `level`
-    theta, q, r = jax.vmap(lambda u: _evaluate(data, params, level, u, num_edges))(children)
-    best = jnp.argmax(jnp.where(valid, theta, -jnp.inf))
-    return State(children[best], theta[best], q[best], r[best])
+    chunk = max(1, min(settings.extend_chunk, max_children))
+    pad = -max_children % chunk
+    if pad:
+        children = jnp.concatenate([children, jnp.broadcast_to(children[:1], (pad, num_fingers))])
+        valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
+    blocks = (children.reshape(-1, chunk, num_fingers), valid.reshape(-1, chunk))
+
+    def body(best, block):
+        units, ok = block
+        theta, q, r = jax.vmap(lambda u: _evaluate(data, params, level, u, settings))(units)
+        theta = jnp.where(ok, theta, -jnp.inf)
+        i = jnp.argmax(theta)
+        better = theta[i] > best.theta  # strict: the first best combination wins, as argmax
+        cand = State(units[i], theta[i], q[i], r[i])
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), cand, best), None
+
+    first = State(children[0], jnp.float32(-jnp.inf), jnp.float32(0), jnp.float32(0))
+    return jax.lax.scan(body, first, blocks)[0]
 
 
-def step(key, state: State, data: SearchData, params: Params, *, level: int, num_edges: int):
+def step(key, state: State, data: SearchData, params: Params, *, level: int, settings: SearchSettings):
     """Alg. 1 lines 8-11: propose a neighbour, accept it with the probability of Eq. (6)."""
     num_fingers = state.units.shape[0]
     u = _draw_step(key)
@@ -243,7 +288,7 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, num
     candidate = jnp.where(candidate >= node, candidate + 1, candidate)
     candidate = jnp.where(count > 1, candidate, node)
     units = state.units.at[finger].set(candidate)
-    theta, q, r = _evaluate(data, params, level, units, num_edges)
+    theta, q, r = _evaluate(data, params, level, units, settings)
     # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.
     prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
     accept = prob >= u[2]
@@ -266,13 +311,12 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
     for level in range(top, -1, -1):
         k_ext, k_steps = per_level[level]
         if level == top:
-            state = init(k_init, data, params, level=level, num_fingers=num_fingers, num_edges=settings.num_edges)
+            state = init(k_init, data, params, level=level, num_fingers=num_fingers, settings=settings)
         else:
-            state = extend(k_ext, state, data, params, level=level, max_children=settings.max_children,
-                           num_edges=settings.num_edges)
+            state = extend(k_ext, state, data, params, level=level, settings=settings)
 
         def body(s, k, level=level):
-            s, info = step(k, s, data, params, level=level, num_edges=settings.num_edges)
+            s, info = step(k, s, data, params, level=level, settings=settings)
             return s, (info if settings.trace else None)
 
         state, info = jax.lax.scan(body, state, k_steps)
@@ -286,8 +330,15 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
 
 @functools.partial(jax.jit, static_argnames=("settings", "num_fingers"))
 def run_chains(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
-    """Alg. 1 for C chains at once: ``keys (C, 2)``; returns State and Info with a chain axis."""
-    return jax.vmap(lambda k: run_chain(k, data, params, settings, num_fingers))(keys)
+    """Alg. 1 for C chains at once: ``keys (C, 2)``; returns State and Info with a chain axis.
+
+    With ``settings.chain_block`` the chains run in blocks of that many (``lax.map``), which
+    bounds device memory for very large C.
+    """
+    one = lambda k: run_chain(k, data, params, settings, num_fingers)  # noqa: E731
+    if settings.chain_block is None or settings.chain_block >= keys.shape[0]:
+        return jax.vmap(one)(keys)
+    return jax.lax.map(one, keys, batch_size=settings.chain_block)
 
 
 def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:
@@ -306,26 +357,28 @@ def sweep(keys, data: SearchData, params: Params, settings: SearchSettings, num_
 # ----------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("num_iter", "num_fingers", "num_edges"))
-def run_flat(keys, data: SearchData, params: Params, num_iter: int, num_fingers: int, num_edges: int = 8):
+@functools.partial(jax.jit, static_argnames=("num_iter", "num_fingers", "settings"))
+def run_flat(keys, data: SearchData, params: Params, num_iter: int, num_fingers: int,
+             settings: SearchSettings = SearchSettings()):
     """Baseline: stochastic hill climbing on level 0 alone (no hierarchy), ``num_iter`` steps."""
 
     def chain(key):
         k_init, k_steps = jax.random.split(key)
-        state = init(k_init, data, params, level=0, num_fingers=num_fingers, num_edges=num_edges)
+        state = init(k_init, data, params, level=0, num_fingers=num_fingers, settings=settings)
 
         def body(s, k):
-            return step(k, s, data, params, level=0, num_edges=num_edges)[0], None
+            return step(k, s, data, params, level=0, settings=settings)[0], None
 
         return jax.lax.scan(body, state, jax.random.split(k_steps, num_iter))[0]
 
     return jax.vmap(chain)(keys)
 
 
-@functools.partial(jax.jit, static_argnames=("num_fingers", "num_edges"))
-def run_random(keys, data: SearchData, params: Params, num_fingers: int, num_edges: int = 8):
+@functools.partial(jax.jit, static_argnames=("num_fingers", "settings"))
+def run_random(keys, data: SearchData, params: Params, num_fingers: int,
+               settings: SearchSettings = SearchSettings()):
     """Baseline: one uniformly random contact tuple of level 0 per key (sampling planners)."""
-    return jax.vmap(lambda k: init(k, data, params, level=0, num_fingers=num_fingers, num_edges=num_edges))(keys)
+    return jax.vmap(lambda k: init(k, data, params, level=0, num_fingers=num_fingers, settings=settings))(keys)
 
 
 # ----------------------------------------------------------------------------------------
@@ -411,12 +464,16 @@ def _search_data(packed, cloud, mu: float, manifold) -> SearchData:
     )
 
 
-def final_check(problem: Problem, units: np.ndarray, params: Params, collision_check: Optional[Callable] = None):
+def final_check(problem: Problem, units: np.ndarray, params: Params, collision_check: Optional[Callable] = None,
+                quality_bound: Optional[np.ndarray] = None):
     """The final check of Sec. V-A on level-0 unit tuples ``units (C, K)``.
 
     Returns a dict of named arrays: ``positions``, ``normals`` (inward), exact ``quality`` and
     ``residual``, nearest manifold ``sample`` and its ``joints``, ``reason`` (0 = passed).
-    Q is the exact L1 quality (qhull); R the exact nearest neighbour of Eq. (5).
+    R is the exact nearest neighbour of Eq. (5); Q the exact L1 quality (qhull), computed
+    only where it decides: not where the residual already fails, nor where
+    ``quality_bound`` (an upper bound of Q, such as the search's own Q, which is one-sided)
+    is already <= -1e-4; there ``quality`` is NaN ("not needed").
     """
     units = np.asarray(units)
     packed_pos = np.asarray(problem.data.positions[0], np.float64)
@@ -426,10 +483,16 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, collision_c
         problem.manifold, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32))
     residual, joints, sample = np.asarray(residual, np.float64), np.asarray(joints), np.asarray(sample)
     reach_ok = residual <= float(params.residual_threshold)
-    quality = np.asarray(_quality.l1_quality_exact(
-        positions, normals, center=np.asarray(problem.cloud.centroid), mu=problem.mu,
-        radius=float(problem.cloud.radius), num_edges=problem.num_edges), np.float64)
-    reason = np.where(~reach_ok, UNREACHABLE, np.where(quality > 0, ACCEPTED, UNSTABLE)).astype(np.int8)
+    need = reach_ok.copy()
+    if quality_bound is not None:
+        need &= np.asarray(quality_bound) > -1e-4
+    quality = np.full(len(units), np.nan)
+    if need.any():
+        quality[need] = _quality.l1_quality_exact(
+            positions[need], normals[need], center=np.asarray(problem.cloud.centroid), mu=problem.mu,
+            radius=float(problem.cloud.radius), num_edges=problem.num_edges)
+    stable = need & (np.nan_to_num(quality, nan=-1.0) > 0)
+    reason = np.where(~reach_ok, UNREACHABLE, np.where(stable, ACCEPTED, UNSTABLE)).astype(np.int8)
     if collision_check is not None and (reason == ACCEPTED).any():
         ok = reason == ACCEPTED
         free = np.ones(len(units), bool)
@@ -472,9 +535,9 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
         t0 = time.perf_counter()
         state, _ = run_chains(keys, problem.data, params, settings, num_fingers)
         units = np.asarray(jax.block_until_ready(state.units))
-        theta = np.asarray(state.theta)
+        theta, bound = np.asarray(state.theta), np.asarray(state.quality)
         t1 = time.perf_counter()
-        checked = final_check(problem, units[pending], params, collision_check)
+        checked = final_check(problem, units[pending], params, collision_check, bound[pending])
         times["search"] += t1 - t0
         times["check"] += time.perf_counter() - t1
         checked["units"], checked["theta"] = units[pending], theta[pending]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -33,7 +34,8 @@ def _jitted(name, **static):
 
 
 def _theta_oracle(problem, params):
-    obj = jax.jit(lambda p, n: search.objective(problem.data, params, p, n, SETTINGS.num_edges)[0])
+    obj = jax.jit(lambda p, n: search.objective(problem.data, params, p, n, SETTINGS.num_edges,
+                                                  SETTINGS.quality)[0])
     pos = np.asarray(problem.data.positions)
     nrm = np.asarray(problem.data.normals)
     return lambda level, units: float(obj(pos[level][list(units)], nrm[level][list(units)]))
@@ -69,7 +71,7 @@ def test_extension_is_true_argmax(problem, params):
             continue
         th = theta_fn(level + 1, parent)
         state = search.State(jnp.asarray(parent, jnp.int32), jnp.float32(th), jnp.float32(0), jnp.float32(0))
-        out = _jitted("extend", level=level, max_children=64, num_edges=SETTINGS.num_edges)(
+        out = _jitted("extend", level=level, settings=dataclasses.replace(SETTINGS, max_children=64))(
             jax.random.PRNGKey(0), state, data, params)
         grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
         combos = np.stack([g.ravel() for g in grids], 1) + cs[parent][None, :]
@@ -87,9 +89,9 @@ def test_proposals_are_valid_neighbours(problem, params):
     """Every state visited on every level is a valid node; each move is to a G_Φ neighbour."""
     settings = SETTINGS
     data = problem.data
-    state = _jitted("init", level=1, num_fingers=problem.num_fingers, num_edges=settings.num_edges)(
+    state = _jitted("init", level=1, num_fingers=problem.num_fingers, settings=settings)(
         jax.random.PRNGKey(1), data, params)
-    step = _jitted("step", level=1, num_edges=settings.num_edges)
+    step = _jitted("step", level=1, settings=settings)
     ns, nc = np.asarray(data.nbr_start[1]), np.asarray(data.nbr_count[1])
     prev = np.asarray(state.units)
     for k in jax.random.split(jax.random.PRNGKey(2), 60):
@@ -131,9 +133,9 @@ def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
     # un-jitted equals jitted, on one refinement step (a whole eager chain takes minutes)
     state = search.State(batched.units[0], batched.theta[0], batched.quality[0], batched.residual[0])
     key = jax.random.PRNGKey(9)
-    jitted, _ = _jitted("step", level=0, num_edges=SETTINGS.num_edges)(key, state, problem.data, params)
+    jitted, _ = _jitted("step", level=0, settings=SETTINGS)(key, state, problem.data, params)
     with jax.disable_jit():
-        eager, _ = search.step(key, state, problem.data, params, level=0, num_edges=SETTINGS.num_edges)
+        eager, _ = search.step(key, state, problem.data, params, level=0, settings=SETTINGS)
     np.testing.assert_array_equal(np.asarray(eager.units), np.asarray(jitted.units))
     np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
 
@@ -141,7 +143,7 @@ def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
 def test_sweep_is_a_vmap_over_params(problem):
     keys = jax.random.split(jax.random.PRNGKey(4), CHAINS)
     zetas = jnp.asarray([1e-3, 1e-2, 1e-1], jnp.float32)
-    swept = search.Params(zeta=zetas, alpha=jnp.full(3, 0.4), residual_threshold=jnp.full(3, 0.03))
+    swept = search.Params(zeta=zetas, alpha=jnp.full(3, 2.0), residual_threshold=jnp.full(3, 0.03))
     out, _ = search.sweep(keys, problem.data, swept, SETTINGS, problem.num_fingers)
     for i, z in enumerate(np.asarray(zetas)):
         single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=float(z)), SETTINGS,
@@ -151,7 +153,7 @@ def test_sweep_is_a_vmap_over_params(problem):
 
 def test_synthesize_final_check_and_restarts(problem, params):
     batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, params, SETTINGS, max_rounds=3)
-    assert len(batch) == CHAINS and batch.positions.shape == (32, problem.num_fingers, 3)
+    assert len(batch) == CHAINS and batch.positions.shape == (CHAINS, problem.num_fingers, 3)
     assert np.all((batch.rounds >= 1) & (batch.rounds <= 3))
     acc = batch.accepted
     assert acc.any(), "no grasp found on the bunny at r2 in 3 rounds"
