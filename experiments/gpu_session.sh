@@ -17,9 +17,12 @@ export FSJAX_CACHE_DIR=$PWD/.cache/gpu
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
   python3 -c "import jax, numpy, scipy, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'numpy', numpy.__version__, 'scipy', scipy.__version__, 'mujoco', mujoco.__version__)"
 } 2>&1 | tee -a "$log"
+declare -A BENCH_ARGS=([search]="--chain-block 25000")
 for b in "${benches[@]}"; do
   echo "=== bench_$b $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
-  timeout "${BENCH_TIMEOUT:-300}" python3 "experiments/bench_$b.py" --out "$out" 2>&1 | tee -a "$log"
+  script="experiments/bench_$b.py"; [ -f "$script" ] || script="experiments/$b.py"
+  # shellcheck disable=SC2086
+  timeout "${BENCH_TIMEOUT:-300}" python3 "$script" --out "$out" ${BENCH_ARGS[$b]:-} 2>&1 | tee -a "$log"
   echo "=== bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done
