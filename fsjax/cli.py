@@ -204,7 +204,7 @@ def _run_synthesize(args) -> int:
 def _add_demo(subparsers):
     parser = subparsers.add_parser(
         "demo", help="the main job: fingertip space, hierarchy, synthesis, realisation, verdicts")
-    _search_args(parser, chains=256)
+    _search_args(parser, chains=128)
     parser.set_defaults(func=_run_demo, out="out/demo")
 
 

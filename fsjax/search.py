@@ -106,7 +106,7 @@ class Params:
     residual_threshold: jax.Array  # final check (b): largest accepted exact residual
 
     @staticmethod
-    def default(zeta: float = 0.01, alpha: float = PAPER_ALPHA * CODE_POSITION_WEIGHT,
+    def default(zeta: float = 3e-3, alpha: float = PAPER_ALPHA * CODE_POSITION_WEIGHT,
                 residual_threshold: float = 0.03) -> "Params":
         """The defaults: ζ from the sweep (experiments/search_experiments.py), the paper's α.
 
