@@ -127,6 +127,8 @@ def _search_args(parser, chains: int):
     parser.add_argument("--iters", type=int, default=100, help="maxIter of Alg. 1")
     parser.add_argument("--key", type=int, default=0, help="PRNG seed of the search")
     parser.add_argument("--out", default=None, help="folder to write the batch and figures to")
+    parser.add_argument("--manifold-samples", type=int, default=None,
+                        help="reachability manifold size (default: ReachabilitySettings)")
 
 
 def _search_params(args):
@@ -151,9 +153,12 @@ def _prepare_problem(args):
     except ValueError:
         pass
     cloud = load_object(args.object, num_points=args.num_points or DEFAULT_NUM_POINTS, seed=args.seed)
+    from fsjax.reachability import ReachabilitySettings
+
     settings = None if args.lam is None else FingertipSettings(lam=args.lam)
+    manifold = None if args.manifold_samples is None else ReachabilitySettings(num_samples=args.manifold_samples)
     return search.prepare(cloud, radius=radius, levels=args.levels, top=args.top, eta=args.eta,
-                          mu=args.mu, fingertip_settings=settings, progress=True)
+                          mu=args.mu, fingertip_settings=settings, manifold_settings=manifold, progress=True)
 
 
 def _print_search_summary(problem, batch, seconds):
@@ -186,6 +191,8 @@ def _run_synthesize(args) -> int:
 
     from fsjax import search
 
+    if args.chains < 1:  # before the (slow) preparation
+        raise ValueError(f"num_chains must be >= 1, got {args.chains}")
     if not args.no_realise:
         return _run_pipeline(args, Path(args.out or "out/synthesize"))
     problem = _prepare_problem(args)

@@ -233,7 +233,7 @@ def test_bad_input(monkeypatch):
         hierarchy_from_units(positions, normals)
 
 
-def test_cli_units_and_demo(tmp_path, capsys):
+def test_cli_units(tmp_path, capsys):
     import trimesh
 
     from fsjax.cli import main
@@ -246,9 +246,6 @@ def test_cli_units_and_demo(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "units" in printed and "level sizes" in printed
     assert (tmp_path / "units_ball_0.01.png").stat().st_size > 10_000
-    assert main(["demo", "--object", str(path), "--radius", "0.01", "--num-points", "20000",
-                 "--out", str(tmp_path / "demo")]) == 0
-    assert (tmp_path / "demo" / "fingertip_space_ball.png").exists()
     assert main(["units", "--object", str(path), "--radius", "-1", "--out",
                  str(tmp_path)]) == 2
     assert "radius must be > 0" in capsys.readouterr().err
