@@ -97,8 +97,13 @@ def _axis_rotation(axis: np.ndarray, angle: jax.Array) -> jax.Array:
     return jnp.eye(3, dtype=dtype) + s * kx + (1.0 - c) * (kx @ kx)
 
 
-def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """MuJoCo's mj_kinematics for one qpos (J,): fingertip site positions and z-axes (K,3)."""
+def body_frames(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """MuJoCo's mj_kinematics of a fixed-base hinge tree for one qpos (J,).
+
+    Returns the world rotations (B, 3, 3) and positions (B, 3) of every body (body 0 the
+    world), written out over the static tree: pure, jittable, and a far smaller graph than
+    ``mjx.kinematics``.  Shared by the hand's fingertip poses and realisation's geom frames.
+    """
     dtype = qpos.dtype
     rots = [jnp.eye(3, dtype=dtype)]
     poss = [jnp.zeros(3, dtype)]
@@ -113,6 +118,13 @@ def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array
             p = world_anchor - r @ anchor_j
         rots.append(r)
         poss.append(p)
+    return jnp.stack(rots), jnp.stack(poss)
+
+
+def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """MuJoCo's mj_kinematics for one qpos (J,): fingertip site positions and z-axes (K,3)."""
+    dtype = qpos.dtype
+    rots, poss = body_frames(kin, qpos)
     positions, normals = [], []
     for k, b in enumerate(kin.site_body):
         positions.append(poss[b] + rots[b] @ jnp.asarray(kin.site_pos[k], dtype))
@@ -153,6 +165,11 @@ class Hand:
     @cached_property
     def _kin(self) -> _Kinematics:
         return _Kinematics.from_model(self.model, self.site_names)
+
+    @property
+    def kinematics(self) -> _Kinematics:
+        """The static kinematic tree (numpy tables) that :func:`body_frames` walks."""
+        return self._kin
 
     @property
     def num_actuated(self) -> int:

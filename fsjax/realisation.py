@@ -185,13 +185,9 @@ _SDF = {
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Tree:
-    """A fixed-base tree of hinge joints read from an MjModel (numpy, static)."""
+    """Where the hand's geoms and fingertip sites sit on its bodies (numpy, static); the
+    body frames themselves come from :func:`fsjax.hand.body_frames`."""
 
-    parent: tuple  # (B,) parent body of each body, body 0 = world
-    body_rot: np.ndarray  # (B, 3, 3) body frame in its parent
-    body_pos: np.ndarray  # (B, 3)
-    joints: tuple  # per body: ((qpos address, axis (3,), anchor (3,)), ...)
-    qpos0: np.ndarray  # (J,)
     geom_body: np.ndarray  # (G,)
     geom_rot: np.ndarray  # (G, 3, 3)
     geom_pos: np.ndarray  # (G, 3)
@@ -205,21 +201,7 @@ class _Tree:
             mujoco.mju_quat2Mat(out, q)
             return out.reshape(3, 3)
 
-        joints = []
-        for b in range(model.nbody):
-            js = []
-            for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-                if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
-                    raise ValueError(f"hand joint {model.joint(j).name!r} is not a hinge")
-                js.append((int(model.jnt_qposadr[j]), np.array(model.jnt_axis[j], float),
-                           np.array(model.jnt_pos[j], float)))
-            joints.append(tuple(js))
         return _Tree(
-            parent=tuple(int(p) for p in model.body_parentid),
-            body_rot=np.stack([mat(model.body_quat[b]) for b in range(model.nbody)]),
-            body_pos=np.array(model.body_pos, float),
-            joints=tuple(joints),
-            qpos0=np.array(model.qpos0, float),
             geom_body=np.array(model.geom_bodyid),
             geom_rot=np.stack([mat(model.geom_quat[g]) for g in range(model.ngeom)]),
             geom_pos=np.array(model.geom_pos, float),
@@ -316,6 +298,7 @@ class Realiser:
         tips = np.asarray(jax.vmap(lambda q: hand.fingertip_poses(q)[0])(jnp.asarray(qs, jnp.float32)))
         span = float(np.max(np.linalg.norm(tips[:, :, None] - tips[:, None], axis=-1)))
 
+        hand.kinematics  # raises unless the hand is a fixed-base tree of hinges
         return Realiser(
             hand=hand, obj=obj, settings=settings, tree=_Tree.from_model(model, site_id),
             geom_type=gtype, geom_size=np.asarray(model.geom_size, np.float64), geom_role=role,
@@ -342,13 +325,6 @@ class Realiser:
 # ----------------------------------------------------------------------------------------
 
 
-def _axis_rot(axis: np.ndarray, angle: jax.Array) -> jax.Array:
-    """Rotation about a fixed unit axis by a traced angle (Rodrigues)."""
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    k = jnp.asarray(k, angle.dtype)
-    return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
-
-
 def _kinematics(rz: Realiser, qpos: jax.Array):
     """Forward kinematics of the hand for one qpos (J,): geom frames (G,3), (G,3,3), sites (K,3).
 
@@ -357,23 +333,11 @@ def _kinematics(rz: Realiser, qpos: jax.Array):
     than ``mjx.kinematics`` (which also fills every other Data field), so the many closing
     evaluations compile in seconds instead of minutes.
     """
+    from fsjax.hand import body_frames
+
     t = rz.tree
     dtype = qpos.dtype
-    rots = [jnp.eye(3, dtype=dtype)]
-    poss = [jnp.zeros(3, dtype)]
-    for b in range(1, len(t.parent)):
-        rp, pp = rots[t.parent[b]], poss[t.parent[b]]
-        r = rp @ jnp.asarray(t.body_rot[b], dtype)
-        p = pp + rp @ jnp.asarray(t.body_pos[b], dtype)
-        for adr, axis, anchor in t.joints[b]:
-            anchor_j = jnp.asarray(anchor, dtype)
-            world_anchor = r @ anchor_j + p
-            r = r @ _axis_rot(axis, qpos[adr] - t.qpos0[adr])
-            p = world_anchor - r @ anchor_j
-        rots.append(r)
-        poss.append(p)
-    rot_b = jnp.stack(rots)
-    pos_b = jnp.stack(poss)
+    rot_b, pos_b = body_frames(rz.hand.kinematics, qpos)
     gb = t.geom_body
     geom_xmat = rot_b[gb] @ jnp.asarray(t.geom_rot, dtype)
     geom_xpos = pos_b[gb] + jnp.einsum("gij,gj->gi", rot_b[gb], jnp.asarray(t.geom_pos, dtype))
