@@ -8,6 +8,7 @@ Shapes: C grasps, K fingers, A actuated hand coordinates.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import ClassVar, Optional
 
 import numpy as np
@@ -46,7 +47,7 @@ class GraspBatch:
     _CONTACT_FIELDS: ClassVar[tuple] = ("units", "positions", "normals", "quality", "residual", "theta", "sample",
                        "joints", "accepted", "rounds", "reason")
 
-    def save(self, folder) -> "Path":
+    def save(self, folder) -> Path:
         """Write ``grasps.npz`` (named arrays) and, once realised, ``scene.xml`` + mesh assets.
 
         npz keys (C grasps, K fingers, J hand joints, U actuators; object frame, metres):
@@ -61,8 +62,6 @@ class GraspBatch:
         ``fsjax.realisation.REASONS``), ``displacement``/``rotation (C,)``, and the scalars
         ``object_name``, ``object_scale``, ``friction``.
         """
-        from pathlib import Path
-
         out = Path(folder)
         out.mkdir(parents=True, exist_ok=True)
         arrays = {f: np.asarray(getattr(self, f)) for f in self._CONTACT_FIELDS}
