@@ -16,7 +16,6 @@ import json
 import os
 import platform
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 from tqdm import tqdm
 
 from fsjax.fingertip import FINGERTIP_RADII, FingertipSettings, fingertip_space
@@ -95,11 +96,7 @@ def unit_counts():
 
 
 def git_commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    return provenance.commit()
 
 
 def main(argv=None):

@@ -19,13 +19,14 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 
 from fsjax import quality as Q
 
@@ -49,14 +50,7 @@ def sphere_grasps(batch: int, num_contacts: int = 3, seed: int = 0):
 
 
 def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent.parent, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "fsjax/quality.py"],
-                               capture_output=True, text=True, cwd=Path(__file__).parent.parent).stdout
-        return out.stdout.strip() + ("+dirty" if dirty.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    return provenance.commit("fsjax/quality.py")
 
 
 def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int) -> dict:

@@ -21,13 +21,14 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:
@@ -164,11 +165,7 @@ def main(argv=None) -> dict:
               f"|err| mean {es['mean_abs'] * 1e3:.2f} mm, p95 {es['p95_abs'] * 1e3:.2f} mm, "
               f"max {es['max_abs'] * 1e3:.2f} mm, spearman {es['spearman']:.3f}", flush=True)
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = provenance.commit()
     result.update({
         "what": "reachability benchmark (experiments/bench_reachability.py)",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

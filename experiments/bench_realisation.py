@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -26,6 +25,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 from scipy.spatial import cKDTree
 
 from fsjax import quality as Q
@@ -168,10 +169,7 @@ def main():
     rows["dynamic_compared"] = nm
 
     dev = jax.devices()[0]
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
-    except Exception:
-        commit = "unknown"
+    commit = provenance.commit()
     meta = dict(platform=dev.platform, device=str(dev.device_kind), commit=commit,
                 date=datetime.now(timezone.utc).isoformat(timespec="seconds"), batch=B, dyn_batch=BD,
                 spheres=obj.num_spheres, settings=str(rz.settings), dynamic=str(ds.settings),

@@ -14,7 +14,6 @@ import argparse
 import dataclasses
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,19 +21,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+import provenance  # noqa: E402  (experiments/provenance.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import fsjax  # noqa: E402
 from fsjax import search  # noqa: E402
 from fsjax.quality import QualitySettings  # noqa: E402
-
-
-def _commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
-    except Exception:
-        return "unknown"
 
 
 def main(argv=None):
@@ -116,7 +110,7 @@ def main(argv=None):
     print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
 
     result = dict(
-        benchmark="search", date=time.strftime("%Y-%m-%d"), commit=_commit(), platform=device.platform,
+        benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(), platform=device.platform,
         device=str(getattr(device, "device_kind", device)), host=platform.node(), object=args.object,
         radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
         settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels),

@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -255,10 +256,7 @@ def main():
         print(r)
 
     dev = jax.devices()[0]
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
-    except Exception:
-        commit = "unknown"
+    commit = provenance.commit()
     meta = {"platform": dev.platform, "device": str(dev.device_kind), "cpu": platform.processor() or platform.machine(),
             "commit": commit, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "mjx_batch": mjx_batch, "mjx_steps": mjx_steps, "quick": args.quick}

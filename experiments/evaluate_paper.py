@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import time
 from pathlib import Path
 
 import jax
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 
 import fsjax
 from fsjax import evaluation, search
@@ -38,10 +39,7 @@ def main(argv=None):
     device = jax.devices()[0]
     chains = args.chains or (32 if args.quick else 1024)
     settings = search.SearchSettings(max_iter=30 if args.quick else 100)
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
-    except Exception:
-        commit = "unknown"
+    commit = provenance.commit()
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"fig6_{device.platform}{'_quick' if args.quick else ''}.json"
     result = dict(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=commit, platform=device.platform,

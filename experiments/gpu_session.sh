@@ -3,6 +3,8 @@
 #   bash experiments/gpu_session.sh "$OUT" [bench ...]       (default: every bench script)
 # Installs the wheels carried in .whl (see ../shared/device/wheels.sh), then runs each
 # experiments/bench_<name>.py --out "$OUT", logging to "$OUT/gpu_session.log".
+# The device's copy of the tree has no .git: name the commit in the command, e.g.
+#   FSJAX_COMMIT=<git rev-parse --short HEAD, composed here> bash experiments/gpu_session.sh "$OUT"
 set -uo pipefail
 out=${1:?usage: gpu_session.sh OUT [bench ...]}; shift
 benches=("$@"); [ ${#benches[@]} -gt 0 ] || benches=(quality reachability search realisation)
@@ -13,7 +15,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1
 export FSJAX_CACHE_DIR=$PWD/.cache/gpu
 {
-  date -u; git rev-parse --short HEAD 2>/dev/null || true
+  date -u; echo "commit ${FSJAX_COMMIT:-unknown (set FSJAX_COMMIT)}"
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
   python3 -c "import jax, numpy, scipy, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'numpy', numpy.__version__, 'scipy', scipy.__version__, 'mujoco', mujoco.__version__)"
 } 2>&1 | tee -a "$log"

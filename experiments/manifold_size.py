@@ -22,12 +22,13 @@ import dataclasses
 import datetime
 import json
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 
 
 def sphere_grasps(rng: np.random.Generator, n: int, radius: float, k: int = 3):
@@ -118,11 +119,7 @@ def main(argv=None) -> dict:
             f"{k} {f[k]['mean'] * 100:5.1f}/{f[k]['p10'] * 100:5.1f}%" for k in (*objects, "held_out")))
     print(f"smallest M from which every object set's mean and p10 R fall < 2 % per doubling: {chosen}")
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = provenance.commit()
     result = {
         "what": "reachability manifold size study (experiments/manifold_size.py)",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

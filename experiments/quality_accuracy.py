@@ -23,13 +23,14 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import provenance  # noqa: E402  (experiments/provenance.py)
 
 from fsjax import quality as Q
 
@@ -115,15 +116,7 @@ def metrics(qa, qe):
 
 
 def git_commit() -> str:
-    root = Path(__file__).parent.parent
-    try:
-        c = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                           cwd=root, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "fsjax/quality.py"],
-                               capture_output=True, text=True, cwd=root).stdout.strip()
-        return c + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    return provenance.commit("fsjax/quality.py")
 
 
 def plot(result, path):

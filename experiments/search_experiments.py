@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import time
 from pathlib import Path
 
@@ -30,17 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import provenance  # noqa: E402  (experiments/provenance.py)
+
 import fsjax
 from fsjax import search
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
-    except Exception:
-        return "unknown"
 
 
 def _timed(fn, *args):
@@ -129,7 +123,7 @@ def main(argv=None):
     zetas = [1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, 1.0]
     print(f"# {args.object} {args.radius}: levels {problem.level_sizes}, {chains} chains, device {device}")
     result = dict(
-        experiment="search", date=time.strftime("%Y-%m-%d"), commit=_commit(), platform=device.platform,
+        experiment="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(), platform=device.platform,
         device=str(getattr(device, "device_kind", device)), object=args.object, radius=args.radius,
         level_sizes=list(problem.level_sizes), max_iter=settings.max_iter,
         alpha=float(params.alpha), residual_threshold=float(params.residual_threshold),
