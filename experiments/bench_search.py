@@ -41,6 +41,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--reference-chains", type=int, default=None)
     ap.add_argument("--chain-block", type=int, default=None, help="SearchSettings.chain_block")
+    ap.add_argument("--variants", nargs="*", default=None,
+                    help="subset of the Q variants (default, no_min_norm, edges4)")
+    ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
 
@@ -58,6 +61,8 @@ def main(argv=None):
     }
     if args.quick:
         variants = {"default": base}
+    if args.variants:
+        variants = {k: v for k, v in variants.items() if k in args.variants}
     settings = base
     params = search.Params.default()
     chain_counts = args.chains or ([256, 1024] if args.quick else [10_000, 100_000])
@@ -113,12 +118,13 @@ def main(argv=None):
         benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(), platform=device.platform,
         device=str(getattr(device, "device_kind", device)), host=platform.node(), object=args.object,
         radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
-        settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels),
+        settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels,
+                      chain_block=settings.chain_block),
         kernel=rows, reference_s_per_chain=t_ref,
         speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    name = f"search_{device.platform}{'_quick' if args.quick else ''}.json"
+    name = f"search_{device.platform}{'_quick' if args.quick else ''}{args.tag}.json"
     (args.out / name).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out / name}")
 

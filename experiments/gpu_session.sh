@@ -5,6 +5,10 @@
 # experiments/bench_<name>.py --out "$OUT", logging to "$OUT/gpu_session.log".
 # The device's copy of the tree has no .git: name the commit in the command, e.g.
 #   FSJAX_COMMIT=<git rev-parse --short HEAD, composed here> bash experiments/gpu_session.sh "$OUT"
+# A same-run baseline: export an older tree here (git archive <rev> fsjax experiments tests |
+# tar -x -C .baseline), carry .baseline, and name its benches:
+#   BASELINE=.baseline BASELINE_COMMIT=<rev> BASELINE_BENCHES="quality search" bash ...
+# They run first, from that tree, into "$OUT/baseline" (each with its own BENCH_ARGS).
 set -uo pipefail
 out=${1:?usage: gpu_session.sh OUT [bench ...]}; shift
 benches=("$@"); [ ${#benches[@]} -gt 0 ] || benches=(quality reachability search realisation)
@@ -20,11 +24,27 @@ export FSJAX_CACHE_DIR=$PWD/.cache/gpu
   python3 -c "import jax, numpy, scipy, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'numpy', numpy.__version__, 'scipy', scipy.__version__, 'mujoco', mujoco.__version__)"
 } 2>&1 | tee -a "$log"
 declare -A BENCH_ARGS=([search]="--chain-block 25000")
+# per-bench arguments of the baseline runs, e.g. BASELINE_ARGS_search="--chains 100000 --repeats 1"
+declare -A BASELINE_ARGS=()
+for b in ${BASELINE_BENCHES:-}; do
+  v="BASELINE_ARGS_$b"; [ -n "${!v:-}" ] && BASELINE_ARGS[$b]="${!v}"
+done
+for b in ${BASELINE_BENCHES:-}; do
+  echo "=== baseline bench_$b ($BASELINE, commit ${BASELINE_COMMIT:-unknown}) $(date -u +%T)" | tee -a "$log"
+  t0=$(date +%s)
+  mkdir -p "$out/baseline"
+  # shellcheck disable=SC2086
+  (root=$PWD; cd "$BASELINE" && FSJAX_COMMIT=${BASELINE_COMMIT:-unknown} PYTHONPATH=$root/.site:$PWD \
+     timeout "${BENCH_TIMEOUT:-300}" python3 "experiments/bench_$b.py" --out "$out/baseline" \
+     ${BASELINE_ARGS[$b]:-${BENCH_ARGS[$b]:-}}) 2>&1 | tee -a "$log"
+  echo "=== baseline bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
+done
 for b in "${benches[@]}"; do
   echo "=== bench_$b $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
   script="experiments/bench_$b.py"; [ -f "$script" ] || script="experiments/$b.py"
+  v="BENCH_ARGS_$b"; extra=${!v:-${BENCH_ARGS[$b]:-}}
   # shellcheck disable=SC2086
-  timeout "${BENCH_TIMEOUT:-300}" python3 "$script" --out "$out" ${BENCH_ARGS[$b]:-} 2>&1 | tee -a "$log"
+  timeout "${BENCH_TIMEOUT:-300}" python3 "$script" --out "$out" $extra 2>&1 | tee -a "$log"
   echo "=== bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done

@@ -28,10 +28,15 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
 * Inside part (Q > 0: the least facet offset).
   - K = 3 (``method="enumerate"``, the default there): the E wrenches of one contact lie on a
     2-flat, so a facet meets each contact in a vertex, an edge or its whole E-gon and is
-    spanned by one of E^3 + 6 E^2 patterns of 6 wrenches (:func:`_candidate_table`).  For each
-    pattern S the polar vertex y = W_S^{-1} 1 is solved by a 6x6 elimination written as one
-    elementwise expression, and h(y/|y|) evaluated.  The optimal facet is among them, so the
-    result is exact for every full-dimensional K = 3 hull (896 solves for E = 8).
+    spanned by one of E^3 + 6 E^2 patterns of 6 wrenches (:func:`_candidate_groups`).  For
+    each pattern S the polar vertex y = W_S^{-1} 1 is found and h(y/|y|) evaluated; the
+    optimal facet is among them, so the result is exact for every full-dimensional K = 3
+    hull (896 candidates for E = 8).  The 6 x 6 system of a pattern is reduced to a 3 x 3 one
+    on per-grasp tables (:func:`_reduced_tables`): writing w_kj = A_k g_j with
+    g_j = (1, cos a_j, sin a_j), each contact's share b_k = A_k^T y is e0 plus the pattern's
+    free directions, and b must satisfy three linear conditions known in closed form (one
+    per pair of contacts), so a candidate costs about 150 flops instead of about 800
+    (``method="enumerate6"`` keeps the direct pivoted 6 x 6 solve as the reference).
   - Any K (``method="walk"``, the default for K >= 4): a multi-start vertex walk on the polar
     P° = {y : <w_i, y> <= 1}, whose vertices y = a/b are the facets (normal a, offset b), so
     Q = 1 / max |y|: a ray-shooting LP along a start direction (simplex pivots on max <u, y>:
@@ -41,6 +46,8 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
     the best sampled direction of several groups guard against that; not exact.
 * Outside part (Q <= 0: -dist(0, W)): the min-norm point x* of W by Wolfe's algorithm in
   fixed slots, with a Gram-Schmidt corral solve (:func:`_min_norm_direction`); u = -x*/|x*|.
+  It is written as a structure of arrays (every small vector a list of scalars) so that one
+  Wolfe cycle is one fused elementwise kernel over the batch.
 * Degenerate hulls: the normals of the 5-spaces holding two contacts' wrenches
   (:func:`_pair_normals`) certify Q <= 0 where the min-norm point is the origin (K = 2,
   coincident contacts).
@@ -55,6 +62,7 @@ treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -74,7 +82,7 @@ __all__ = [
 ]
 
 
-METHODS = ("auto", "enumerate", "walk", "sample")
+METHODS = ("auto", "enumerate", "enumerate6", "walk", "sample")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,8 +91,9 @@ class QualitySettings:
 
     Attributes:
         method: "auto" (= "enumerate" for K = 3 contacts, "walk" otherwise); "enumerate"
-            (every generic facet of a K = 3 hull, exact); "walk" (multi-start polar vertex
-            walk, any K); "sample" (the naive baseline: least h over ``num_directions``
+            (every generic facet of a K = 3 hull, exact, by 3 x 3 reduced solves);
+            "enumerate6" (the same candidates by direct 6 x 6 solves: the reference);
+            "walk" (multi-start polar vertex walk, any K); "sample" (the naive baseline: least h over ``num_directions``
             fixed directions, no min-norm part; for the cost-accuracy study only).
         num_starts: starts of the polar vertex walk ("walk" only).
         walk_steps: vertex-walk pivots on the facet offset, per start ("walk" only).
@@ -413,8 +422,11 @@ def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
     return y
 
 
-def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
+def _enumerated_quality_6x6(W: jax.Array, num_edges: int) -> jax.Array:
     """min over the candidate facets of h(±y/|y|), y the polar vertex W_S y = 1 (K = 3).
+
+    The direct form (``method="enumerate6"``): one pivoted 6 x 6 solve per candidate; kept
+    as the reference of :func:`_enumerated_quality` and as the benchmark's baseline.
 
     Exact for a full-dimensional K = 3 hull with the origin inside (the least facet offset
     is attained by a candidate); an upper bound of Q in every case.  The candidates' rows are
@@ -440,53 +452,250 @@ def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
     return jnp.min(jnp.where(ok, jnp.minimum(hmax, -hmin) * rs, jnp.inf))
 
 
-def _corral_geometry(W: jax.Array, idx: jax.Array):
-    """Affine min-norm point of a corral by Gram-Schmidt (no squared conditioning).
+# --- The reduced enumeration (K = 3): 3x3 solves on per-grasp tables ------------------------
 
-    Classical Gram-Schmidt with re-orthogonalisation (CGS2, as stable as modified GS) of the
-    corral's difference vectors, one slot per ``fori_loop`` step.
 
-    Args:
-        W: (N, 6) wrenches.
-        idx: (7,) int32 corral slots, -1 where empty; at least one slot is filled.
+def _cone_directions(num_edges: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant directions in a contact's 3-D "cone coordinates" (see :func:`_reduced_tables`).
+
+    With g_j = (1, cos a_j, sin a_j), every b with g_j . b = 1 for the wrenches a pattern puts
+    on the contact is e0 + (a combination of these):
+      edge (j, j+1): d_j = (cos(π/E), -cos m_j, -sin m_j), m_j = (a_j + a_{j+1})/2
+        (orthogonal to g_j and g_{j+1});
+      vertex i: v1_i = (0, -sin a_i, cos a_i) and v2_i = (-1, cos a_i, sin a_i)
+        (orthogonal to g_i);
+      whole E-gon: nothing free (b = e0).
+    Returns (E, 3) arrays d, v1, v2 (float64).
+    """
+    E = num_edges
+    a = 2.0 * math.pi * np.arange(E) / E
+    m = a + math.pi / E
+    d = np.stack([np.full(E, math.cos(math.pi / E)), -np.cos(m), -np.sin(m)], -1)
+    v1 = np.stack([np.zeros(E), -np.sin(a), np.cos(a)], -1)
+    v2 = np.stack([-np.ones(E), np.cos(a), np.sin(a)], -1)
+    return d, v1, v2
+
+
+def _inv3(F: jax.Array) -> jax.Array:
+    """Inverse of (..., 3, 3) matrices by the adjugate (non-finite where singular)."""
+    c0, c1, c2 = F[..., :, 0], F[..., :, 1], F[..., :, 2]
+    r0, r1, r2 = jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)
+    det = jnp.sum(c0 * r0, axis=-1)
+    return jnp.stack([r0, r1, r2], axis=-2) / det[..., None, None]
+
+
+def _reduced_tables(W: jax.Array, num_edges: int):
+    """Per-grasp tables of the reduced K = 3 facet enumeration (:func:`_enumerated_quality`).
+
+    Contact k's wrenches are w_kj = A_k g_j, g_j = (1, cos a_j, sin a_j), A_k = [a0 a1 a2]
+    (6 x 3: the wrenches of n_k, μ t1_k, μ t2_k), recovered from W by the E-gon's discrete
+    Fourier sums.  For y in R^6 let b_k = A_k^T y, so <w_kj, y> = g_j . b_k: a pattern's
+    equations W_S y = 1 fix b_k up to its free directions (:func:`_cone_directions`),
+    b_k = e0 + Σ t δ, and b = (b_0, b_1, b_2) must lie in the 6-space range(M),
+    M = [A_0^T; A_1^T; A_2^T].  That space is cut out by 3 linear equations known in closed
+    form: A_k = [F_k; [r_k]x F_k] (force part F_k, lever r_k), so with s_k = F_k^{-T} b_k,
+    b = M y for y = (y_f, y_t) iff s_k = y_f + y_t x r_k, i.e. iff
+    (r_a - r_b) . (s_a - s_b) = 0 for the pairs (0,1), (1,2), (2,0).  Each pattern is then
+    a 3 x 3 solve for its t, and y follows from b by a fixed left inverse L of M
+    (y_t from the differences s_0 - s_1, s_0 - s_2; y_f = s_0 - y_t x r_0).
 
     Returns:
-        x (6,) the min-norm point of the corral's affine hull, alpha (7,) its affine weights
-        (0 in empty slots), Q (7, 6) orthonormal rows spanning the corral's difference
-        vectors (zero rows where a slot adds no new direction).
+        A (3, 6, 3); nu (3,) the constraints' value at b = (e0, e0, e0); y0 (6,) = L (e0, e0, e0);
+        and for each direction family (d, v1, v2) a pair (c, v) of (3, E, 3) constraint
+        columns and (3, E, 6) y-directions, indexed [contact, j].
     """
-    m = idx.shape[0]
+    E = num_edges
     dt = W.dtype
-    active = idx >= 0
-    anchor = jnp.argmax(active)
-    P = W[jnp.maximum(idx, 0)]  # (7, 6)
-    p0 = P[anchor]
-    use = active & (jnp.arange(m) != anchor)
-    D = jnp.where(use[:, None], P - p0, 0.0)
-    tol = 1e-6 * jnp.max(jnp.abs(W))
+    ang = 2.0 * math.pi * np.arange(E) / E
+    cos = jnp.asarray(np.cos(ang), dt)
+    sin = jnp.asarray(np.sin(ang), dt)
+    W3 = W.reshape(3, E, 6)
+    a0 = jnp.mean(W3, axis=1)
+    a1 = (2.0 / E) * jnp.einsum("j,kjc->kc", cos, W3)
+    a2 = (2.0 / E) * jnp.einsum("j,kjc->kc", sin, W3)
+    A = jnp.stack([a0, a1, a2], axis=-1)  # (3, 6, 3)
+    F, T = A[:, :3, :], A[:, 3:, :]
+    Finv = _inv3(F)  # (3, 3, 3)
+    X = T @ Finv  # [r_k]x
+    r = 0.5 * jnp.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0],
+                         X[:, 1, 0] - X[:, 0, 1]], axis=-1)  # (3, 3) levers
+    FinvT = jnp.swapaxes(Finv, -1, -2)
+    pairs = ((0, 1), (1, 2), (2, 0))
+    dpair = jnp.stack([r[a] - r[b] for a, b in pairs])  # (3, 3)
+    # constraint i on b: Σ_k N[k, i] . b_k = 0 with N[a, i] = F_a^{-1} d_i, N[b, i] = -F_b^{-1} d_i
+    N = jnp.zeros((3, 3, 3), dt)
+    for i, (a, b) in enumerate(pairs):
+        N = N.at[a, i].set(Finv[a] @ dpair[i]).at[b, i].set(-(Finv[b] @ dpair[i]))
+    d1, d2 = r[0] - r[1], r[0] - r[2]
+    n = jnp.cross(d1, d2)
+    nn = n @ n
+    nd1 = jnp.cross(n, d1)
+    gam_scale = 1.0 / (nn * (d1 @ d1))
 
-    def gs(i, carry):
-        Q, R = carry
-        v = D[i]
-        c1 = Q @ v
-        v = v - c1 @ Q
-        c2 = Q @ v
-        v = v - c2 @ Q
-        rii = jnp.linalg.norm(v)
+    def left_inverse(b):  # b (..., 3, 3) [contact, coordinate] -> y (..., 6)
+        s = jnp.einsum("kij,...kj->...ki", FinvT, b)
+        e1, e2 = s[..., 0, :] - s[..., 1, :], s[..., 0, :] - s[..., 2, :]
+        yt = ((e2 @ n)[..., None] * d1 - (e1 @ n)[..., None] * d2) / nn \
+            + ((e1 @ nd1) * gam_scale)[..., None] * n
+        yf = s[..., 0, :] - jnp.cross(yt, jnp.broadcast_to(r[0], yt.shape))
+        return jnp.concatenate([yf, yt], axis=-1)
+
+    e0 = jnp.zeros((3, 3), dt).at[:, 0].set(1.0)
+    nu = jnp.einsum("kic,kc->i", N, e0)
+    y0 = left_inverse(e0)
+    eye3 = jnp.eye(3, dtype=dt)
+    families = []
+    for dirs in _cone_directions(E):
+        dirs = jnp.asarray(dirs, dt)  # (E, 3)
+        c = jnp.einsum("kic,jc->kji", N, dirs)  # (3, E, 3)
+        # direction j placed in block k: b[m] = δ_mk dirs[j]
+        b = eye3[:, None, :, None] * dirs[None, :, None, :]  # (3 k, E, 3 m, 3)
+        families.append((c, left_inverse(b)))
+    return A, nu, y0, families
+
+
+def _cross_l(a, b):
+    """Cross product of 3-vectors held as lists of arrays (structure of arrays)."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot_l(a, b):
+    return functools.reduce(lambda x, y: x + y, [u * v for u, v in zip(a, b)])
+
+
+def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
+    """min(h(y/|y|), -h(-y/|y|)) of broadcast patterns from their 3 free directions.
+
+    Structure of arrays: cols are 3 lists of 3 broadcastable arrays (the constraint columns),
+    vdirs 3 lists of 6 (the y-directions); A (3, 6, 3), nu (3,) and y0 (6,) are per-grasp
+    scalars.  Solves C t = -nu by Cramer's rule, y = y0 + Σ t_a v_a, then evaluates
+    <w_kj, y> = g_j . (A_k^T y) from y itself (not from the solve), so every value is an
+    honest bound whatever the solve's accuracy.  Everything is elementwise: XLA fuses the
+    whole candidate evaluation and the min over candidates into one kernel.
+    """
+    (ca, cb, cc), (va, vb, vc) = cols, vdirs
+    nu = [nu[i] for i in range(3)]
+    xbc = _cross_l(cb, cc)
+    inv = 1.0 / _dot_l(ca, xbc)
+    ta = -_dot_l(nu, xbc) * inv
+    tb = -_dot_l(nu, _cross_l(cc, ca)) * inv
+    tc = -_dot_l(nu, _cross_l(ca, cb)) * inv
+    y = [y0[c] + ta * va[c] + tb * vb[c] + tc * vc[c] for c in range(6)]
+    norm2 = _dot_l(y, y)
+    E = num_edges
+    ang = 2.0 * math.pi * np.arange(E) / E
+    hmax = hmin = None
+    for k in range(3):
+        beta = [_dot_l([A[k, c, i] for c in range(6)], y) for i in range(3)]  # A_k^T y
+        if E % 2 == 0:  # the E-gon is centrally symmetric: max_j |.| over half of it
+            m = functools.reduce(jnp.maximum, [
+                jnp.abs(float(np.cos(a)) * beta[1] + float(np.sin(a)) * beta[2])
+                for a in ang[: E // 2]])
+            hi, lo = beta[0] + m, beta[0] - m
+        else:
+            vals = [float(np.cos(a)) * beta[1] + float(np.sin(a)) * beta[2] for a in ang]
+            hi = beta[0] + functools.reduce(jnp.maximum, vals)
+            lo = beta[0] + functools.reduce(jnp.minimum, vals)
+        hmax = hi if hmax is None else jnp.maximum(hmax, hi)
+        hmin = lo if hmin is None else jnp.minimum(hmin, lo)
+    ok = jnp.isfinite(hmax) & jnp.isfinite(hmin) & jnp.isfinite(norm2) & (norm2 > 0)
+    rs = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
+    return jnp.where(ok, jnp.minimum(hmax, -hmin) * rs, jnp.inf)
+
+
+def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
+    """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
+
+    The candidates are those of :func:`_candidate_groups` (E^3 edge-edge-edge patterns and
+    6 E^2 gon-edge-vertex ones); :func:`_reduced_tables` turns each pattern's 6 x 6 system
+    W_S y = 1 into a 3 x 3 one on per-grasp tables, so a candidate costs about 150 flops
+    instead of about 800.  Exact for a full-dimensional K = 3 hull with the origin inside; an
+    upper bound of Q in every case (h is evaluated at the y obtained, whatever its error).
+    """
+    E = num_edges
+    A, nu, y0, ((cd, vd), (c1, v1), (c2, v2)) = _reduced_tables(W, E)
+
+    def comps(x, k, shape):  # (3, E, n) table -> list of n arrays of a broadcast shape
+        return [x[k, :, i].reshape(shape) for i in range(x.shape[-1])]
+
+    # edge - edge - edge: grid (j0, j1, j2)
+    shapes = ((E, 1, 1), (1, E, 1), (1, 1, E))
+    cols = tuple(comps(cd, k, shapes[k]) for k in range(3))
+    vdirs = tuple(comps(vd, k, shapes[k]) for k in range(3))
+    best = jnp.min(_pattern_values(A, nu, cols, vdirs, y0, E))
+    # gon at k, edge j at k2 (grid axis 0), vertex i at k3 (grid axis 1)
+    for k2 in range(3):
+        for k3 in range(3):
+            if k2 == k3:
+                continue
+            cols = (comps(cd, k2, (E, 1)), comps(c1, k3, (1, E)), comps(c2, k3, (1, E)))
+            vdirs = (comps(vd, k2, (E, 1)), comps(v1, k3, (1, E)), comps(v2, k3, (1, E)))
+            best = jnp.minimum(best, jnp.min(_pattern_values(A, nu, cols, vdirs, y0, E)))
+    return best
+
+
+def _first_true_l(flags):
+    """One-hot list marking the first True of a list of booleans (all False if none)."""
+    seen = jnp.zeros_like(flags[0])
+    out = []
+    for f in flags:
+        out.append(f & ~seen)
+        seen = seen | f
+    return out
+
+
+def _corral_geometry_l(P, active, tol):
+    """Affine min-norm point of a corral, structure of arrays (:func:`_min_norm_direction`).
+
+    Classical Gram-Schmidt with re-orthogonalisation (CGS2, as stable as modified GS) of the
+    corral's difference vectors from its first active slot (the anchor), unrolled over the
+    slots; every quantity is a list of scalars so that the whole solve is elementwise.
+
+    Args:
+        P: m lists of 6 scalars, the corral's points (stale where a slot is empty).
+        active: m booleans.
+        tol: length below which a difference vector adds no direction.
+
+    Returns:
+        x (6 scalars) the min-norm point of the corral's affine hull, alpha (m) its affine
+        weights (0 in empty slots), Q (m lists of 6) orthonormal rows spanning the corral's
+        difference vectors (zero rows where a slot adds no new direction).
+    """
+    m = len(P)
+    anchor = _first_true_l(active)
+    p0 = [functools.reduce(lambda a, b: a + b, [jnp.where(anchor[s], P[s][c], 0.0) for s in range(m)])
+          for c in range(6)]
+    use = [active[s] & ~anchor[s] for s in range(m)]
+    q_rows = []
+    R = [[None] * m for _ in range(m)]  # R[r][i], r <= i: upper triangle
+    for i in range(m):
+        v = [jnp.where(use[i], P[i][c] - p0[c], 0.0) for c in range(6)]
+        c1 = [_dot_l(q, v) for q in q_rows]
+        v = [v[c] - sum(cr * q[c] for cr, q in zip(c1, q_rows)) for c in range(6)] if q_rows else v
+        c2 = [_dot_l(q, v) for q in q_rows]
+        v = [v[c] - sum(cr * q[c] for cr, q in zip(c2, q_rows)) for c in range(6)] if q_rows else v
+        rii = jnp.sqrt(_dot_l(v, v))
         ok = use[i] & (rii > tol)
-        Q = Q.at[i].set(jnp.where(ok, v / jnp.where(ok, rii, 1.0), 0.0))
-        R = R.at[:, i].set((c1 + c2).at[i].set(jnp.where(ok, rii, 1.0)))
-        return Q, R
-
-    Q, R = jax.lax.fori_loop(0, m, gs, (jnp.zeros((m, 6), dt), jnp.zeros((m, m), dt)))
-    c = Q @ p0  # (7,)
-    x = p0 - c @ Q
+        inv = jnp.where(ok, 1.0 / jnp.where(ok, rii, 1.0), 0.0)
+        q_rows.append([vc * inv for vc in v])
+        for r in range(i):
+            R[r][i] = c1[r] + c2[r]
+        R[i][i] = jnp.where(ok, rii, 1.0)
+    c = [_dot_l(q, p0) for q in q_rows]
+    x = [p0[k] - sum(c[r] * q_rows[r][k] for r in range(m)) for k in range(6)]
     # Project twice ("twice is enough"): Q's loss of orthogonality otherwise leaves a part of
     # x along the corral's face, which float32 shows as spurious Frank-Wolfe gaps.
-    x = x - (Q @ x) @ Q
-    beta = jax.lax.linalg.triangular_solve(R, -c[:, None], left_side=True, lower=False)[:, 0]
-    alpha = beta.at[anchor].set(1.0 - jnp.sum(beta))
-    return x, jnp.where(active, alpha, 0.0), Q
+    cx = [_dot_l(q, x) for q in q_rows]
+    x = [x[k] - sum(cx[r] * q_rows[r][k] for r in range(m)) for k in range(6)]
+    beta = [None] * m  # back substitution of R beta = -c
+    for r in range(m - 1, -1, -1):
+        acc = -c[r]
+        for i in range(r + 1, m):
+            acc = acc - R[r][i] * beta[i]
+        beta[r] = acc / R[r][r]
+    total = sum(beta)
+    alpha = [jnp.where(active[s], jnp.where(anchor[s], 1.0 - total, beta[s]), 0.0) for s in range(m)]
+    return x, alpha, q_rows
 
 
 def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
@@ -495,9 +704,15 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
     The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
     in 7 fixed slots.  Each step is one Wolfe cycle: after an accepted affine solution, add
     the wrench minimising <w, x> (a major cycle); compute the corral's affine min-norm point
-    (:func:`_corral_geometry`); accept it when all weights are positive, otherwise move to
+    (:func:`_corral_geometry_l`); accept it when all weights are positive, otherwise move to
     the boundary of the simplex and drop the wrench whose weight hits zero (a minor cycle).
     It freezes once the Frank-Wolfe gap |x|^2 - min <w, x> is below a relative tolerance.
+
+    Written as a structure of arrays: every vector of the state (the corral's slots, weights
+    and points, x, the corral's orthonormal frame) is a list of scalars, every reduction a
+    python-unrolled sum or compare-and-select tree, so that under ``vmap`` one Wolfe cycle is
+    a single elementwise expression over the batch (XLA fuses it into one kernel; with small
+    per-grasp arrays it was dozens of kernels per cycle and dominated the GPU time).
 
     Float32: x is tiny near the boundary, and a direction error with a component along the
     corral's face moves h(u) to first order.  So u is finally projected orthogonal to the
@@ -505,67 +720,83 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
     interior, x -> 0 and u is a harmless extra candidate (h(u) >= Q for every unit u).
     """
     m = 7
-    dt = W.dtype
-    sq = jnp.sum(W * W, axis=1)
-    scale = jnp.max(sq)
-    i0 = jnp.argmin(sq).astype(jnp.int32)
-    slots = jnp.arange(m)
-    idx = jnp.full(m, -1, jnp.int32).at[0].set(i0)
-    lam = jnp.zeros(m, dt).at[0].set(1.0)
+    scale = jnp.max(jnp.sum(W * W, axis=1))
+    tol = 1e-6 * jnp.max(jnp.abs(W))
+    # Indices come from one argmin op and rows from one gather: a compare-and-select tree
+    # carrying the rows would be recomputed in several fusions, and with tied values (the
+    # E-gon's wrenches often have equal norms) their roundings could disagree.
+    i0 = jnp.argmin(jnp.sum(W * W, axis=1)).astype(jnp.int32)
+    w0 = [W[i0, c] for c in range(6)]
+    zero = jnp.zeros_like(W[0, 0])
+    idx = [i0] + [jnp.full_like(i0, -1)] * (m - 1)
+    lam = [jnp.ones_like(zero)] + [zero] * (m - 1)
+    P = [list(w0)] + [[zero] * 6 for _ in range(m - 1)]
+    Qc = [[zero] * 6 for _ in range(m)]
+
+    def sel(keep, a, b):  # where over matching nested lists
+        if isinstance(a, list):
+            return [sel(keep, u, v) for u, v in zip(a, b)]
+        return jnp.where(keep, a, b)
 
     def body(_, carry):
-        idx, lam, x, Qc, major, done = carry
-        s_ = W @ x
+        idx, lam, P, x, Qc, major, done = carry
+        s_ = W @ jnp.stack(x)
         j = jnp.argmin(s_).astype(jnp.int32)
-        gap = x @ x - s_[j]
-        active = idx >= 0
-        empty = jnp.argmin(active)  # first free slot
+        s_j = s_[j]
+        wj = [W[j, c] for c in range(6)]
+        xx = _dot_l(x, x)
+        gap = xx - s_j
+        active = [i >= 0 for i in idx]
+        empty = _first_true_l([~a for a in active])
+        anchor = _first_true_l(active)
         # A best wrench already in the corral's affine hull (e.g. a 4th edge of one contact's
         # E-gon, coplanar with 3 in the corral) has gap 0 in exact arithmetic: stop.
-        anchor = W[idx[jnp.argmax(active)]]
-        r = W[j] - anchor  # Qc spans the corral's face: the last cycle accepted it
-        r = r - (Qc @ r) @ Qc
-        dependent = jnp.linalg.norm(r) <= 1e-5 * jnp.sqrt(scale)
-        stop = major & (
-            (gap <= 1e-5 * (x @ x) + 1e-11 * scale)
-            | jnp.any(idx == j)
-            | jnp.all(active)
-            | dependent
-        )
+        r = [wj[c] - sum(jnp.where(anchor[s], P[s][c], 0.0) for s in range(m)) for c in range(6)]
+        cq = [_dot_l(q, r) for q in Qc]  # Qc spans the corral's face: the last cycle accepted it
+        r = [r[c] - sum(cq[s] * Qc[s][c] for s in range(m)) for c in range(6)]
+        dependent = _dot_l(r, r) <= (1e-5 ** 2) * scale
+        in_corral = functools.reduce(lambda a, b: a | b, [i == j for i in idx])
+        all_active = functools.reduce(lambda a, b: a & b, active)
+        stop = major & ((gap <= 1e-5 * xx + 1e-11 * scale) | in_corral | all_active | dependent)
         done = done | stop
         add = major & ~done
-        idx = jnp.where(add, idx.at[empty].set(j), idx)
-        lam = jnp.where(add, lam.at[empty].set(0.0), lam)
-        active = idx >= 0
-        y, alpha, Qy = _corral_geometry(W, idx)
-        ok = jnp.all(jnp.where(active, alpha > 1e-7, True)) & jnp.all(jnp.isfinite(alpha))
-        neg = active & ~(alpha > 1e-7)
-        den = lam - alpha
-        th = jnp.where(neg & (den > 0), lam / jnp.where(den > 0, den, 1.0), jnp.inf)
-        th = jnp.where(neg & ~(den > 0), 0.0, th)
-        k = jnp.argmin(th)
-        theta = jnp.clip(th[k], 0.0, 1.0)
-        lam_c = jnp.where(slots == k, 0.0, jnp.maximum(theta * alpha + (1.0 - theta) * lam, 0.0))
-        lam_c = lam_c / jnp.sum(lam_c)
-        idx_c = jnp.where(slots == k, -1, idx)
-        lam_n = jnp.where(ok, alpha, lam_c)
-        idx_n = jnp.where(ok, idx, idx_c)
-        x_n = jnp.where(ok, y, lam_c @ W[jnp.maximum(idx_c, 0)])
-        keep = done
-        return (
-            jnp.where(keep, idx, idx_n),
-            jnp.where(keep, lam, lam_n),
-            jnp.where(keep, x, x_n),
-            jnp.where(keep | ~ok, Qc, Qy),
-            jnp.where(keep, major, ok),
-            done,
-        )
+        fill = [add & e for e in empty]
+        idx = [jnp.where(f, j, i) for f, i in zip(fill, idx)]
+        lam = [jnp.where(f, 0.0, v) for f, v in zip(fill, lam)]
+        P = [[jnp.where(f, wc, pc) for wc, pc in zip(wj, p)] for f, p in zip(fill, P)]
+        active = [i >= 0 for i in idx]
+        y, alpha, Qy = _corral_geometry_l(P, active, tol)
+        pos = [jnp.where(a, al > 1e-7, True) for a, al in zip(active, alpha)]
+        ok = functools.reduce(lambda a, b: a & b, pos + [jnp.isfinite(al) for al in alpha])
+        th = []
+        for a, al, lm in zip(active, alpha, lam):
+            neg = a & ~(al > 1e-7)
+            den = lm - al
+            t = jnp.where(neg & (den > 0), lm / jnp.where(den > 0, den, 1.0), jnp.inf)
+            th.append(jnp.where(neg & ~(den > 0), 0.0, t))
+        slot_ids = [jnp.asarray(s, jnp.int32) for s in range(m)]
+        th = jnp.stack(th)
+        k = jnp.argmin(th).astype(jnp.int32)
+        th_k = th[k]
+        theta = jnp.clip(th_k, 0.0, 1.0)
+        lam_c = [jnp.where(k == s, 0.0, jnp.maximum(theta * al + (1.0 - theta) * lm, 0.0))
+                 for s, al, lm in zip(slot_ids, alpha, lam)]
+        tot = sum(lam_c)
+        lam_c = [v / tot for v in lam_c]
+        idx_c = [jnp.where(k == s, -1, i) for s, i in zip(slot_ids, idx)]
+        x_c = [sum(lam_c[s] * P[s][c] for s in range(m)) for c in range(6)]
+        new = (sel(ok, idx, idx_c), sel(ok, alpha, lam_c), P, sel(ok, y, x_c),
+               sel(ok, Qy, Qc), ok, done)
+        old = (idx, lam, P, x, Qc, major, done)
+        return tuple(sel(done, o, nw) for o, nw in zip(old[:5], new[:5])) + (
+            jnp.where(done, major, ok), done)
 
-    Q0 = jnp.zeros((m, 6), dt)
-    init = (idx, lam, W[i0], Q0, jnp.asarray(True), jnp.asarray(False))
-    idx, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    init = (idx, lam, P, list(w0), Qc, jnp.asarray(True), jnp.asarray(False))
+    _, _, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    x = jnp.stack(x)
     u = _unit(-x)
-    return _unit(u - (Qc @ u) @ Qc)
+    Qm = jnp.stack([jnp.stack(q) for q in Qc])
+    return _unit(u - (Qm @ u) @ Qm)
 
 
 def _pair_normals(levers: jax.Array) -> jax.Array:
@@ -602,10 +833,11 @@ def _hull_quality_one(
     if levers is not None:
         cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
     if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
-        if method == "enumerate":
+        if method in ("enumerate", "enumerate6"):
             if K != 3:
-                raise ValueError(f"method='enumerate' needs K = 3 contacts, got K = {K}")
-            cand.append(_enumerated_quality(W, num_edges))
+                raise ValueError(f"method={method!r} needs K = 3 contacts, got K = {K}")
+            enum = _enumerated_quality if method == "enumerate" else _enumerated_quality_6x6
+            cand.append(enum(W, num_edges))
         else:
             S = settings.num_starts
             m = -jnp.mean(W, axis=0)
@@ -766,7 +998,6 @@ def l1_quality(
 
 def _min_norm_point_np(W: np.ndarray, iters: int = 200) -> np.ndarray:
     """Exact min-norm point of conv(W) (N, d), Wolfe's algorithm (1976) in float64."""
-    N = W.shape[0]
     tol = 1e-12 * max(1.0, float(np.max(np.sum(W * W, axis=1))))
     S = [int(np.argmin(np.sum(W * W, axis=1)))]
     lam = np.array([1.0])

@@ -184,6 +184,22 @@ def test_other_edge_counts_match_exact(num_edges):
     assert_close_to_exact(Q.l1_quality(p, n, **args), Q.l1_quality_exact(p, n, **args))
 
 
+@pytest.mark.parametrize("num_edges", [5, 8])
+def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
+    """The 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q (both parts)."""
+    rng = np.random.default_rng(12)
+    p, n = sphere_grasps(rng, 200)
+    pos, nrm, c, rho = bunny_units
+    units = rng.choice(len(pos), size=(200, 3))
+    for pp, nn, args in ((p, n, dict(center=np.zeros(3), mu=0.5, radius=1.0)),
+                         (pos[units], nrm[units], dict(center=c, mu=0.5, radius=rho))):
+        for steps in (0, 24):  # the enumeration alone, and with the min-norm part
+            got, ref = (np.asarray(Q.l1_quality(
+                pp, nn, **args, num_edges=num_edges,
+                settings=Q.QualitySettings(method=m, min_norm_steps=steps))) for m in ("enumerate", "enumerate6"))
+            np.testing.assert_allclose(got, ref, atol=2e-6, rtol=1e-4)
+
+
 def test_two_contacts_never_force_close():
     rng = np.random.default_rng(6)
     p, n = sphere_grasps(rng, 40, 2)
