@@ -1,11 +1,15 @@
 """Benchmark of the reachability residual R (Eq. 5): exact JAX query, cKDTree, fast path.
 
 Runs on whatever JAX platform is present.  Full run (the issue's sizes, meant for one H100):
-10^6 queries against a 10^6-sample Barrett manifold (exact, both tile kernels), the fast
-distance-field path on 2^24 queries (simplex, multilinear and nearest-node lookups), cKDTree on the same
-manifold for a 10^4-query subset (its per-query time on far-off queries grows with M), and
-the fast path's error against the exact R.  ``--quick``: 10^5 samples, 10^4 queries, 10^6
-fast queries (a CPU run).
+10^6 queries against a 10^6-sample Barrett manifold (exact: the pruned default method and
+the brute force with both tile kernels, in the same run), the fast distance-field path on
+2^24 queries (simplex, multilinear and nearest-node lookups), cKDTree on the same manifold
+for a 10^4-query subset (its per-query time on far-off queries grows with M), and the fast
+path's error against the exact R.  ``--quick``: 10^5 samples, 10^4 queries, 10^6 fast
+queries (a CPU run).  ``--brute-modes`` picks the brute-force kernels timed (e.g. ``dot``
+alone on CPU, or none: ``--brute-modes ""``); the first one is the reference of the
+agreement figures.  The pruned entry reports its work: sample distances evaluated (items
+processed x T x L, home and final leaves included) against brute force's Q x M.
 
 Query codes: half are grasps (three random contacts on spheres of radius 30..80 mm and
 random triples of bunny fingertip units, inward normals), half uniform in the field's box.
@@ -87,6 +91,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--queries", type=int, default=None, help="exact-query count Q")
     ap.add_argument("--fast-queries", type=int, default=None, help="fast-path query count")
     ap.add_argument("--kdtree-queries", type=int, default=10_000)
+    ap.add_argument("--brute-modes", default="fused,dot",
+                    help="comma-separated brute-force exact kernels to time (may be empty)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
@@ -118,18 +124,53 @@ def main(argv=None) -> dict:
 
     # -- exact ---------------------------------------------------------------------------------
     exact_r = exact_i = None
-    for mode in ("fused", "dot"):
-        fn = lambda: jax.block_until_ready(reach.query_exact(man, q, mode=mode))  # noqa: E731
+    ref_mode = None
+    brute_pairs = queries * man.size
+    for mode in [m for m in args.brute_modes.split(",") if m]:
+        fn = lambda: jax.block_until_ready(  # noqa: E731
+            reach.query_exact(man, q, method="brute", mode=mode))
         sec, (r, i) = timed(fn, args.repeats)
         qb, mb = reach._blocks(queries, man.size, reach.DEFAULT_BLOCK_BYTES, mode)
-        result["exact"][mode] = {"seconds": sec, "pairs_per_second": queries * man.size / sec,
-                                 "q_block": qb, "m_block": mb}
-        print(f"exact [{mode:5s}] {queries} x {man.size}: {sec:.3f} s "
-              f"({queries * man.size / sec:.3g} pairs/s)", flush=True)
+        result["exact"][mode] = {"seconds": sec, "pairs_per_second": brute_pairs / sec,
+                                 "q_block": qb, "m_block": mb, "pairs_evaluated": brute_pairs}
+        print(f"exact [{mode:6s}] {queries} x {man.size}: {sec:.3f} s "
+              f"({brute_pairs / sec:.3g} pairs/s)", flush=True)
         if exact_r is None:
-            exact_r, exact_i = np.asarray(r), np.asarray(i)
+            exact_r, exact_i, ref_mode = np.asarray(r), np.asarray(i), mode
         else:
-            result["exact"][mode]["same_index_as_fused"] = float(np.mean(np.asarray(i) == exact_i))
+            result["exact"][mode][f"same_index_as_{ref_mode}"] = float(np.mean(np.asarray(i) == exact_i))
+
+    # the pruned default (branch and bound over the leaves of the k-d partition)
+    t = time.perf_counter()
+    reach.build_partition(codes_np)
+    t_part = time.perf_counter() - t
+    fn = lambda: jax.block_until_ready(reach.query_exact(man, q))  # noqa: E731
+    sec, (r, i) = timed(fn, args.repeats)
+    _, _, work = jax.block_until_ready(reach._query_pruned(man, q, reach.DEFAULT_BLOCK_BYTES))
+    evaluated = float(work["distances"])
+    pruned = {"seconds": sec, "pairs_per_second": brute_pairs / sec,  # brute-force equivalent
+              "pairs_evaluated": evaluated, "ratio_to_brute": evaluated / brute_pairs,
+              "candidate_leaf_pairs": int(np.sum(np.asarray(work["pairs"], np.int64))),
+              "candidate_leaves_per_query": float(np.sum(np.asarray(work["pairs"], np.int64)) / queries),
+              "work_items": int(np.sum(np.asarray(work["items"], np.int64))),
+              "while_loop_rounds": int(np.sum(np.asarray(work["rounds"], np.int64))),
+              "blocks": int(np.asarray(work["rounds"]).shape[0]),
+              "block": work["block"], "chunk": work["chunk"], "tile": work["tile"],
+              "leaf_size": work["leaf_size"], "num_leaves": man.partition.num_leaves,
+              "partition_build_seconds": t_part}
+    pruned_r, pruned_i = np.asarray(r), np.asarray(i)
+    if exact_r is None:
+        exact_r, exact_i = pruned_r, pruned_i
+    else:
+        pruned[f"same_index_as_{ref_mode}"] = float(np.mean(np.asarray(i) == exact_i))
+        pruned[f"max_residual_diff_vs_{ref_mode}"] = float(np.max(np.abs(np.asarray(r) - exact_r)))
+        for mode in result["exact"]:
+            pruned[f"speedup_vs_{mode}"] = result["exact"][mode]["seconds"] / sec
+    result["exact"]["pruned"] = pruned
+    print(f"exact [pruned] {queries} x {man.size}: {sec:.3f} s; {evaluated:.3g} distances = "
+          f"{evaluated / brute_pairs * 100:.2f} % of brute force "
+          f"({pruned['candidate_leaves_per_query']:.1f} of {man.partition.num_leaves} leaves per query, "
+          f"{pruned['while_loop_rounds']} rounds)", flush=True)
 
     # -- cKDTree on a subset ---------------------------------------------------------------------
     nk = min(args.kdtree_queries, queries)
@@ -144,6 +185,8 @@ def main(argv=None) -> dict:
                          "extrapolated_seconds_for_all_queries": t_kd * queries / nk,
                          "workers": os.cpu_count(),
                          "same_index_as_exact": float(np.mean(kd_i == exact_i[:nk])),
+                         "same_index_as_pruned": float(np.mean(kd_i == pruned_i[:nk])),
+                         "max_residual_diff_pruned": float(np.max(np.abs(kd_d - pruned_r[:nk]))),
                          "max_residual_diff": float(np.max(np.abs(kd_d - exact_r[:nk])))}
     print(f"cKDTree: build {t_tree:.2f} s, {nk} queries {t_kd:.2f} s "
           f"({nk / t_kd:.3g} q/s, all {queries}: ~{t_kd * queries / nk:.0f} s); "

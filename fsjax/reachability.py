@@ -1,10 +1,12 @@
 """The sampled reachability manifold and the reachability residual R of Eq. (5) (Sec. IV-B).
 
 Host side (numpy, MuJoCo): rejection-sample feasible hand configurations, encode their
-fingertip poses, cache the result on disk.  Device side (JAX): the exact nearest-neighbour
-residual ``R(C_g) = ||m_g - m_ĝ||`` (Eq. 5), chunked brute force, and a fast approximate
-residual for the search's inner loop, read from a distance field on a regular grid over the
-code space.
+fingertip poses, cache the result on disk; partition the codes into the leaves of a
+balanced k-d tree (``build_partition``, rebuilt in a second or so whenever a manifold is
+loaded, not cached).  Device side (JAX): the exact nearest-neighbour residual
+``R(C_g) = ||m_g - m_ĝ||`` (Eq. 5) by branch and bound over those leaves (``query_exact``;
+the tiled brute force stays as ``method="brute"``), and a fast approximate residual for the
+search's inner loop, read from a distance field on a regular grid over the code space.
 
 The code (``encode``): for K fingertips with positions p_k and push (= inward contact)
 normals n_k, in pair order (0,1), (0,2), ..., (K-2,K-1):
@@ -43,12 +45,15 @@ __all__ = [
     "FieldSettings",
     "DistanceField",
     "ReachabilityManifold",
+    "LeafPartition",
     "code_size",
     "encode",
     "encode_np",
     "sample_manifold",
     "build_manifold",
     "build_distance_field",
+    "build_partition",
+    "with_partition",
     "load_or_build_manifold",
     "query_exact",
     "query_fast",
@@ -57,8 +62,10 @@ __all__ = [
 
 NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see module doc)
 MANIFOLD_VERSION = 1  # bump when the sampler or the file layout changes (cache key)
-DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest queries x samples tile held
-SUB_BLOCK = 128  # exact query: samples per recheck group (see _nearest_kernel)
+DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest temporary array held (see _plan)
+SUB_BLOCK = 128  # brute-force exact query: samples per recheck group (see _nearest_kernel)
+LEAF_SIZE = 256  # L: samples per leaf of the exact query's partition (build_partition)
+TILE = 32  # T: queries per (leaf, queries) work item of the pruned exact query
 
 
 # --------------------------------------------------------------------------------------------
@@ -181,7 +188,37 @@ class DistanceField:
 
 
 @partial(jax.tree_util.register_dataclass,
-         data_fields=["codes", "joints", "positions", "normals", "field"],
+         data_fields=["codes", "index", "lo", "hi", "split_axis", "split_value"],
+         meta_fields=["num_samples"])
+@dataclasses.dataclass(frozen=True)
+class LeafPartition:
+    """A balanced k-d partition of the manifold codes into N leaves of at most L samples.
+
+    Built on the host by :func:`build_partition` (median splits along the axis of largest
+    spread); the exact query (:func:`query_exact`) prunes whole leaves with it.  N is a power
+    of two; internal nodes are in heap order (node i has children 2i + 1 and 2i + 2, leaf l
+    is node N - 1 + l), and leaf l holds the samples ``index[l]`` in the order of ``codes[l]``.
+    """
+
+    codes: jax.Array  # (N, L, D) samples in leaf order, +inf in the padding slots
+    index: jax.Array  # (N, L) int32 index of each slot into the manifold's arrays (0 if padding)
+    lo: jax.Array  # (N, D) bounding box of each leaf's samples
+    hi: jax.Array  # (N, D)
+    split_axis: jax.Array  # (N - 1,) int32 split axis of each internal node
+    split_value: jax.Array  # (N - 1,) a query goes right iff its coordinate is > this
+    num_samples: int  # M of the codes it was built from (a stale partition is refused)
+
+    @property
+    def num_leaves(self) -> int:
+        return int(self.codes.shape[0])
+
+    @property
+    def leaf_size(self) -> int:
+        return int(self.codes.shape[1])
+
+
+@partial(jax.tree_util.register_dataclass,
+         data_fields=["codes", "joints", "positions", "normals", "field", "partition"],
          meta_fields=["settings", "hand_name", "num_fingers", "key"])
 @dataclasses.dataclass(frozen=True)
 class ReachabilityManifold:
@@ -196,6 +233,7 @@ class ReachabilityManifold:
     hand_name: str
     num_fingers: int
     key: str  # cache key of the samples
+    partition: LeafPartition | None = None  # exact query's leaves (with_partition); None: none
 
     @property
     def size(self) -> int:
@@ -434,6 +472,77 @@ def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSetti
     return {"values": values.reshape((settings.bins,) * dim), "lo": lo, "step": step}
 
 
+def build_partition(codes: np.ndarray, leaf_size: int = LEAF_SIZE) -> dict[str, np.ndarray]:
+    """Balanced k-d partition of the codes (M, D) for the exact query (host, numpy).
+
+    N = the smallest power of two with N * leaf_size >= M leaves.  Every node splits its
+    samples at the median of the axis of largest spread (the first ceil(n / 2) go left), so
+    after log2(N) levels every leaf holds floor(M / N) or ceil(M / N) samples, at least one
+    and at most ``leaf_size``.  Returns named arrays for :class:`LeafPartition` (float32
+    codes, as on the device: the boxes then bound the device's codes exactly).
+    """
+    codes = np.asarray(codes, np.float32)
+    if codes.ndim != 2 or len(codes) == 0:
+        raise ValueError(f"an empty manifold: codes have shape {codes.shape}")
+    if leaf_size < 2 or leaf_size & (leaf_size - 1):
+        raise ValueError(f"leaf_size must be a power of two >= 2, got {leaf_size}")
+    num, dim = codes.shape
+    num_leaves = 1
+    while num_leaves * leaf_size < num:
+        num_leaves *= 2
+    x = codes.copy()  # kept in the current order: every node is a contiguous slice
+    order = np.arange(num)
+    bounds = [0, num]
+    split_axis = np.zeros(num_leaves - 1, np.int32)
+    split_value = np.zeros(num_leaves - 1, np.float32)
+    node = 0
+    while len(bounds) - 1 < num_leaves:
+        new_bounds = [0]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            seg = x[a:b]
+            axis = int(np.argmax(seg.max(axis=0) - seg.min(axis=0)))
+            left = (b - a + 1) // 2
+            p = np.argpartition(seg[:, axis], left - 1)
+            x[a:b] = seg[p]
+            order[a:b] = order[a:b][p]
+            right_min = x[a + left:b, axis].min() if b > a + left else x[a + left - 1, axis]
+            split_axis[node] = axis
+            split_value[node] = 0.5 * (x[a + left - 1, axis] + right_min)
+            node += 1
+            new_bounds += [a + left, b]
+        bounds = new_bounds
+    starts = np.asarray(bounds[:-1])
+    sizes = np.diff(bounds)
+    leaf = np.repeat(np.arange(num_leaves), sizes)
+    slot = np.arange(num) - starts[leaf]
+    leaf_codes = np.full((num_leaves, leaf_size, dim), np.inf, np.float32)
+    leaf_codes[leaf, slot] = x
+    index = np.zeros((num_leaves, leaf_size), np.int32)
+    index[leaf, slot] = order
+    return {"codes": leaf_codes, "index": index,
+            "lo": np.minimum.reduceat(x, starts, axis=0),
+            "hi": np.maximum.reduceat(x, starts, axis=0),
+            "split_axis": split_axis, "split_value": split_value}
+
+
+def _partition_to_device(codes: np.ndarray, leaf_size: int = LEAF_SIZE) -> LeafPartition:
+    pdata = build_partition(codes, leaf_size)
+    return LeafPartition(**{k: jnp.asarray(v) for k, v in pdata.items()},
+                         num_samples=int(len(codes)))
+
+
+def with_partition(manifold: ReachabilityManifold,
+                   leaf_size: int = LEAF_SIZE) -> ReachabilityManifold:
+    """The manifold with a fresh :class:`LeafPartition` of its codes (host build).
+
+    Manifolds from :func:`build_manifold` / :func:`load_or_build_manifold` already carry one;
+    call this after replacing ``codes`` (e.g. a prefix of the samples) or to change L.
+    """
+    _check_manifold(manifold)
+    part = _partition_to_device(np.asarray(manifold.codes), leaf_size)
+    return dataclasses.replace(manifold, partition=part)
+
+
 def build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
                    field: FieldSettings | None = FieldSettings(), *, verbose: bool = False):
     """Sample M̂ and its distance field (no cache); returns a :class:`ReachabilityManifold`."""
@@ -456,12 +565,14 @@ def _to_device(data, fdata, hand, settings, field_settings, key) -> Reachability
                           step=jnp.asarray(fdata["step"], jnp.float32),
                           bins=int(fdata["values"].shape[0]),
                           lookup=str(field_settings.lookup))
+    codes = np.asarray(codes, np.float32)
     return ReachabilityManifold(
-        codes=jnp.asarray(codes, jnp.float32),
+        codes=jnp.asarray(codes),
         joints=jnp.asarray(data["joints"], jnp.float32),
         positions=jnp.asarray(data["positions"], jnp.float32),
         normals=jnp.asarray(data["normals"], jnp.float32),
-        field=f, settings=settings, hand_name=hand.name, num_fingers=hand.num_fingers, key=key)
+        field=f, settings=settings, hand_name=hand.name, num_fingers=hand.num_fingers, key=key,
+        partition=_partition_to_device(codes))
 
 
 def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
@@ -612,28 +723,239 @@ def _check_manifold(manifold: ReachabilityManifold) -> None:
         raise ValueError("an empty manifold: it has no samples")
 
 
+def _leaf_d2(queries: jax.Array, samples: jax.Array) -> jax.Array:
+    """Squared distances (..., T, L) of queries (..., T, D) to samples (..., L, D).
+
+    Written as differences (not the ||a||^2 - 2 a.b expansion), axis by axis in a fixed order:
+    exact float32 distances, and the same rounding wherever this is called.
+    """
+    d2 = None
+    for d in range(queries.shape[-1]):  # unrolled: one fused elementwise kernel
+        diff = queries[..., :, None, d] - samples[..., None, :, d]
+        d2 = diff * diff if d2 is None else d2 + diff * diff
+    return d2
+
+
+def _descend(part: LeafPartition, queries: jax.Array) -> jax.Array:
+    """The leaf (Q,) whose k-d cell holds each query (Q, D): log2(N) fixed steps."""
+    num_internal = part.split_axis.shape[0]
+    node = jnp.zeros(queries.shape[0], jnp.int32)
+    for _ in range(int(num_internal + 1).bit_length() - 1):
+        axis = part.split_axis[node]
+        x = jnp.take_along_axis(queries, axis[:, None], axis=1)[:, 0]
+        node = 2 * node + 1 + (x > part.split_value[node]).astype(jnp.int32)
+    return node - num_internal
+
+
+def _plan(num_queries: int, part: LeafPartition, budget_bytes: int) -> tuple[int, int, int]:
+    """Queries per block B, work items per chunk P and queries per item T (= TILE).
+
+    B is a power of two >= 32 (candidate bits are packed 32 to a word).  A block's (N, B)
+    box distances and its (B, L, D) home-leaf samples would each take at most
+    ``budget_bytes`` as float32 arrays (XLA fuses the first into the bit packing); so would a
+    chunk's (P, T, L) distances (fused with their minimum over L).  Below 32 queries' worth
+    of budget B stays 32.  Chunks are also capped at 2^20 distances on CPU (cache-sized
+    tiles; larger ones measured no faster) and 2^24 elsewhere (enough for a GPU, while a
+    block's last, partly empty chunk wastes little); blocks at 2^12 queries on CPU and 2^14
+    elsewhere.
+    """
+    num_leaves, leaf_size, dim = part.codes.shape
+    if budget_bytes < 4 * TILE * leaf_size:
+        raise ValueError(f"block budget {budget_bytes} bytes is below one {TILE} x {leaf_size} "
+                         "work item of the pruned exact query")
+    cpu = jax.default_backend() == "cpu"
+    per_query = 4 * max(num_leaves, leaf_size * dim)
+    block = max(32, min(budget_bytes // per_query, 1 << (12 if cpu else 14)))
+    block = 1 << (block.bit_length() - 1)
+    block = max(32, min(block, 1 << max(0, num_queries - 1).bit_length()))  # what is needed
+    item = TILE * leaf_size
+    chunk = max(1, min(budget_bytes // (4 * item), (1 << (20 if cpu else 24)) // item))
+    return block, min(chunk, num_leaves * -(-block // TILE)), TILE
+
+
+@partial(jax.jit, static_argnames=("block", "chunk", "tile"))
+def _pruned_kernel(part: LeafPartition, queries: jax.Array, block: int, chunk: int,
+                   tile: int = TILE):
+    """Exact nearest sample by branch and bound over the leaves of ``part``.
+
+    Queries are sorted by the k-d cell that holds them and cut into blocks of B.  Per block:
+      1. upper bound: each query's exact nearest distance u within its home leaf, the leaf
+         whose box centre is nearest (a better guess than the cell: off the manifold the cells
+         are large);
+      2. candidates: every other leaf whose bounding box is within u of the query (the box
+         distance is a lower bound of the distance to any of its samples, so no leaf holding
+         a nearer sample is dropped);
+      3. work items: each leaf's candidate queries in groups of T (a leaf's k-th candidate
+         found by bisection in the running count of its candidates); a ``while_loop`` takes
+         P items at a time, as many rounds as this block needs, computes the T x L exact
+         distances of each and merges the per-query minima into the best leaf so far
+         (scatter-min, then the winner's leaf);
+      4. the nearest sample within each query's best leaf.
+    Returns the index (Q,) into the manifold's arrays, and per block the number of work items
+    and of candidate (query, leaf) pairs (their T-padding aside, the items hold those).
+    """
+    num_leaves, leaf_size, dim = part.codes.shape
+    num_queries = queries.shape[0]
+    order = jnp.argsort(_descend(part, queries))
+    num_blocks = -(-num_queries // block)
+    pad = num_blocks * block - num_queries
+    x = queries[order]
+    x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad, dim))])  # duplicates, dropped
+    centre = 0.5 * (part.lo + part.hi)
+    leaf_ids = jnp.arange(num_leaves, dtype=jnp.int32)
+    lanes = jnp.arange(tile, dtype=jnp.int32)
+    word_steps = max(1, (block // 32 - 1).bit_length())
+
+    def nearest_in(xb, leaf):  # (B, D), (B,) -> min squared distance, slot in leaf
+        d2 = _leaf_d2(xb[:, None, :], part.codes[leaf])[:, 0, :]
+        return jnp.min(d2, axis=1), jnp.argmin(d2, axis=1).astype(jnp.int32)
+
+    def one_block(xb):  # (B, D)
+        # home leaf: nearest box centre (any leaf gives a valid bound; a matmul finds this one)
+        score = jnp.sum(centre * centre, axis=1)[None, :] - 2.0 * jnp.dot(
+            xb, centre.T, precision="highest")
+        home = jnp.argmin(score, axis=1).astype(jnp.int32)  # (B,)
+        best, _ = nearest_in(xb, home)
+        # box distances in the rounding of _leaf_d2: rounding is monotone, so a sample's
+        # float32 distance is never below its box's, and a leaf with a sample nearer than
+        # ``best`` passes the strict test; the slack covers the two compiling to different
+        # fused multiply-adds
+        xt = xb.T  # (D, B)
+        gap2 = None
+        for d in range(dim):
+            g = jnp.maximum(jnp.maximum(part.lo[:, d, None] - xt[d][None, :],
+                                        xt[d][None, :] - part.hi[:, d, None]), 0.0)
+            gap2 = g * g if gap2 is None else gap2 + g * g
+        cand = (gap2 < best[None, :] * (1.0 + 1e-5)) & (leaf_ids[:, None] != home[None, :])
+        # candidate bits packed 32 to a word (leaf, block / 32): the (N, B) mask never exists
+        words = jnp.sum(cand.reshape(num_leaves, block // 32, 32).astype(jnp.uint32)
+                        << jnp.arange(32, dtype=jnp.uint32), axis=2, dtype=jnp.uint32)
+        per_word = jax.lax.population_count(words).astype(jnp.int32)
+        word_rank = jnp.cumsum(per_word, axis=1)  # candidates of the leaf up to each word
+        count = word_rank[:, -1]
+        items = (count + tile - 1) // tile
+        item_end = jnp.cumsum(items)
+        item_start = item_end - items
+        num_items = item_end[-1]
+
+        def body(carry):
+            start, best, best_leaf = carry
+            j = start + jnp.arange(chunk, dtype=jnp.int32)  # (P,) work items
+            leaf = jnp.minimum(jnp.searchsorted(item_end, j, side="right",
+                                                method="scan_unrolled"),
+                               num_leaves - 1).astype(jnp.int32)
+            k = (j - item_start[leaf])[:, None] * tile + lanes[None, :] + 1  # (P, T)
+            live = (j < num_items)[:, None] & (k <= count[leaf][:, None])
+            # the leaf's k-th candidate: its word by bisection on word_rank, then its bit by
+            # bisection on the popcounts of the word's low bits
+            row = jnp.broadcast_to(leaf[:, None], k.shape)
+            lo = jnp.zeros_like(k)
+            hi = jnp.full_like(k, block // 32 - 1)
+            for _ in range(word_steps):
+                mid = (lo + hi) // 2
+                right = word_rank[row, mid] >= k
+                hi = jnp.where(right, mid, hi)
+                lo = jnp.where(right, lo, mid + 1)
+            w = lo
+            k_in = k - word_rank[row, w] + per_word[row, w]  # 1-based rank within the word
+            word = words[row, w]
+            lo = jnp.zeros_like(k)
+            hi = jnp.full_like(k, 31)
+            for _ in range(5):
+                mid = (lo + hi) // 2
+                low_bits = (jnp.uint32(2) << mid.astype(jnp.uint32)) - jnp.uint32(1)
+                right = jax.lax.population_count(word & low_bits).astype(jnp.int32) >= k_in
+                hi = jnp.where(right, mid, hi)
+                lo = jnp.where(right, lo, mid + 1)
+            q = jnp.where(live, w * 32 + lo, 0)
+            d2 = jnp.min(_leaf_d2(xb[q], part.codes[leaf]), axis=-1)  # (P, T)
+            slot = jnp.where(live, q, block)
+            best = best.at[slot].min(d2, mode="drop")
+            won = live & (d2 == best[q])
+            best_leaf = best_leaf.at[jnp.where(won, q, block)].set(
+                jnp.broadcast_to(leaf[:, None], q.shape), mode="drop")
+            return start + chunk, best, best_leaf
+
+        _, best, best_leaf = jax.lax.while_loop(
+            lambda c: c[0] < num_items, body, (jnp.int32(0), best, home))
+        _, slot = nearest_in(xb, best_leaf)
+        return part.index[best_leaf, slot], num_items, jnp.sum(count)
+
+    index, num_items, num_pairs = jax.lax.map(one_block, x.reshape(num_blocks, block, dim))
+    index = jnp.zeros(num_queries, jnp.int32).at[order].set(index.reshape(-1)[:num_queries])
+    return index, num_items, num_pairs
+
+
+def _query_pruned(manifold: ReachabilityManifold, flat: jax.Array, block_bytes: int):
+    """Pruned exact query of codes (Q, D): residual (Q,), index (Q,), and a dict of work
+    counts (per block: ``items`` processed, candidate ``pairs``; ``distances`` evaluated in
+    all, home and final leaves included)."""
+    part = manifold.partition
+    if part is None or part.num_samples != manifold.size:
+        if isinstance(manifold.codes, jax.core.Tracer):
+            what = "no leaf partition" if part is None else \
+                f"a partition of {part.num_samples} samples, not of its {manifold.size}"
+            raise ValueError(f"the manifold has {what}: call reachability.with_partition on it "
+                             "outside jit, or pass method='brute'")
+        part = with_partition(manifold).partition
+    block, chunk, tile = _plan(flat.shape[0], part, block_bytes)
+    index, num_items, num_pairs = _pruned_kernel(part, flat, block, chunk, tile)
+    residual = jnp.linalg.norm(flat - manifold.codes[index], axis=-1)
+    rounds = (num_items + chunk - 1) // chunk  # while-loop trips per block
+    per_item = float(tile * part.leaf_size)
+    distances = (jnp.sum(rounds.astype(jnp.float32)) * chunk * per_item
+                 + 2.0 * rounds.shape[0] * block * part.leaf_size)  # float: > 2^31 at 10^6
+    work = {"items": num_items, "pairs": num_pairs, "rounds": rounds, "distances": distances,
+            "block": block, "chunk": chunk, "tile": tile, "leaf_size": part.leaf_size}
+    return residual, index, work
+
+
 def query_exact(manifold: ReachabilityManifold, codes, *,
-                block_bytes: int = DEFAULT_BLOCK_BYTES,
+                block_bytes: int = DEFAULT_BLOCK_BYTES, method: str = "pruned",
                 mode: str | None = None) -> tuple[jax.Array, jax.Array]:
     """R of Eq. (5): distance to the nearest manifold code, and that sample's index.
 
+    Two exact methods:
+      * "pruned" (default): branch and bound over the leaves of the manifold's k-d partition
+        (:class:`LeafPartition`, :func:`_pruned_kernel`): an upper bound from each query's
+        home leaf, then only the leaves whose bounding boxes come nearer than that bound, in
+        fixed-size work items inside a ``while_loop`` whose trip count is the work actually
+        left.  The codes lie near a 4-D manifold in 6-D, so most leaves drop out: for the
+        benchmark's grasp / field-box query mix the distances evaluated are about 1.2 % of
+        brute force (experiments/results/reach_pruning_cpu.md).  Pruning weakens as D grows
+        (K = 4, D = 12) but stays exact.
+      * "brute": every query against every sample in tiles (:func:`_nearest_kernel`), with
+        tile arithmetic ``mode`` "fused" or "dot" (default: dot on CPU, fused elsewhere).
+
     Args:
-      manifold: the sampled manifold.
+      manifold: the sampled manifold (with its partition, as built by
+        :func:`load_or_build_manifold`; without one, or with one of other codes, the pruned
+        method builds a partition on the host, which a traced manifold cannot).
       codes: (..., D) query codes (``manifold.encode`` of grasps).
-      block_bytes: memory budget of one queries x samples tile (never exceeded).
-      mode: tile arithmetic, "fused" or "dot" (default: dot on CPU, fused elsewhere).
+      block_bytes: memory budget of the largest temporary array (queries x samples tile;
+        pruned: candidates of a query block, distances of a chunk of work items).
+      method: "pruned" or "brute".
+      mode: brute-force tile arithmetic (method "brute" only).
     Returns:
       residual (...,) float32 and index (...,) int32 into the manifold's arrays; the same
-      nearest neighbour as scipy's cKDTree up to float32 ties.
+      nearest neighbour as scipy's cKDTree up to float32 ties (both methods compare exact
+      float32 distances of differences).
     Jittable (the checks on values only run on concrete input).
     """
     _check_manifold(manifold)
     _check_codes(codes, manifold.code_size)
+    if method not in ("pruned", "brute"):
+        raise ValueError(f"unknown exact-query method {method!r} (pruned, brute)")
+    if mode is not None and method != "brute":
+        raise ValueError(f"mode {mode!r} is a brute-force tiling: pass method='brute' with it")
     codes = jnp.asarray(codes, manifold.codes.dtype)
     lead = codes.shape[:-1]
     flat = codes.reshape(-1, codes.shape[-1])
     if flat.shape[0] == 0:
         return jnp.zeros(lead, codes.dtype), jnp.zeros(lead, jnp.int32)
+    if method == "pruned":
+        residual, index, _ = _query_pruned(manifold, flat, block_bytes)
+        return residual.reshape(lead), index.reshape(lead)
     mode = mode or _default_mode()
     if mode not in ("fused", "dot"):
         raise ValueError(f"unknown exact-query mode {mode!r} (fused, dot)")

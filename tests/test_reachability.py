@@ -117,41 +117,142 @@ def test_sampler_rejects_and_is_deterministic():
 
 
 # -- exact query ------------------------------------------------------------------------------------
+def mixed_queries(codes, n, rng):
+    """Box queries, a tenth of them pushed far outside the codes' box (up to 3 extents)."""
+    q = box_queries(codes, n, rng)
+    far = rng.random(n) < 0.1
+    lo = codes.min(0)
+    q[far] = (lo + (q[far] - lo) * rng.uniform(2.0, 3.0, (far.sum(), 1))).astype(np.float32)
+    return q
+
+
+def assert_nearest(codes, queries, residual, index, tree=None):
+    """index / residual are cKDTree's nearest neighbour, a different index only for a float32
+    tie (its distance equal to the nearest one's)."""
+    tree = cKDTree(codes) if tree is None else tree
+    dist, idx = tree.query(queries.astype(np.float64))
+    index = np.asarray(index)
+    np.testing.assert_allclose(np.asarray(residual), dist, atol=RES_TOL)
+    differ = np.flatnonzero(index != idx)
+    own = np.linalg.norm(codes[index[differ]] - queries[differ], axis=-1)
+    np.testing.assert_allclose(own, dist[differ], rtol=1e-6, atol=1e-7)
+    assert len(differ) <= len(queries) // 1000
+
+
 @pytest.mark.parametrize("name", list(HANDS))
 def test_exact_query_equals_ckdtree(name, manifolds):
     man = manifolds[name]
     codes = np.asarray(man.codes, np.float64)
-    rng = np.random.default_rng(7)
-    n = 10_000 if name == "barrett" else 3000
-    queries = box_queries(codes, n, rng)
-    dist, idx = cKDTree(codes).query(queries.astype(np.float64))
+    queries = mixed_queries(codes, 10_000 if name == "barrett" else 3000, np.random.default_rng(7))
     res, got = query_exact(man, queries)
-    got = np.asarray(got)
-    np.testing.assert_allclose(np.asarray(res), dist, atol=RES_TOL)
-    differ = np.flatnonzero(got != idx)
-    # a different index is only acceptable for a float32 tie of the two distances
-    own = np.linalg.norm(codes[got[differ]] - queries[differ], axis=-1)
-    np.testing.assert_allclose(own, dist[differ], atol=RES_TOL)
-    assert len(differ) <= n // 1000
+    assert res.dtype == jnp.float32 and got.dtype == jnp.int32
+    assert_nearest(codes, queries, res, got)
 
 
-def test_exact_query_modes_blocks_and_jit(manifolds):
+def test_partition_is_a_balanced_kd_tree(manifolds):
     man = manifolds["barrett"]
+    codes = np.asarray(man.codes)
+    part = reach.build_partition(codes, 64)
+    n_leaves, size = 128, 64  # 6000 samples: the smallest power of two with n * 64 >= 6000
+    assert part["codes"].shape == (n_leaves, size, 6) and part["split_axis"].shape == (n_leaves - 1,)
+    real = np.isfinite(part["codes"][..., 0])
+    counts = real.sum(1)
+    assert set(counts) <= {6000 // n_leaves, -(-6000 // n_leaves)}  # floor or ceil of M / N
+    assert np.all(real[:, :counts.min()])  # samples first, then the +inf padding
+    # every sample exactly once, at its own code, inside its leaf's box
+    np.testing.assert_array_equal(np.sort(part["index"][real]), np.arange(6000))
+    np.testing.assert_array_equal(part["codes"][real], codes[part["index"][real]])
+    inf_lo = np.where(real[..., None], part["codes"], np.inf).min(1)
+    np.testing.assert_array_equal(part["lo"], inf_lo)
+    np.testing.assert_array_equal(part["hi"], np.where(real[..., None], part["codes"], -np.inf).max(1))
+    # the descent takes every sample to its own leaf (no ties among continuous codes)
+    pm = dataclasses.replace(man, partition=reach.LeafPartition(
+        **{k: jnp.asarray(v) for k, v in part.items()}, num_samples=6000))
+    leaf_of = np.empty(6000, int)
+    leaf_of[part["index"][real]] = np.nonzero(real)[0]
+    np.testing.assert_array_equal(np.asarray(reach._descend(pm.partition, man.codes)), leaf_of)
+    with pytest.raises(ValueError, match="power of two"):
+        reach.build_partition(codes, 48)
+    with pytest.raises(ValueError, match="empty manifold"):
+        reach.build_partition(codes[:0])
+
+
+def test_exact_query_methods_blocks_and_jit(manifolds):
+    man = manifolds["barrett"]
+    codes = np.asarray(man.codes, np.float64)
+    tree = cKDTree(codes)
     rng = np.random.default_rng(8)
-    queries = box_queries(np.asarray(man.codes), 777, rng)  # odd sizes: padded blocks
-    r0, i0 = query_exact(man, queries)
+    queries = mixed_queries(codes, 777, rng)  # odd sizes: padded blocks
+    r0, i0 = query_exact(man, queries, method="brute")
+    assert_nearest(codes, queries, r0, i0, tree)
     for mode in ("dot", "fused"):
         for budget in (4 * 128 * 64, 4 * 2048 * 512):  # many tiny tiles / a few large ones
-            r, i = query_exact(man, queries, block_bytes=budget, mode=mode)
+            r, i = query_exact(man, queries, block_bytes=budget, method="brute", mode=mode)
             np.testing.assert_array_equal(np.asarray(i), np.asarray(i0))
             np.testing.assert_allclose(np.asarray(r), np.asarray(r0), atol=1e-7)
-    qb, mb = reach._blocks(777, man.size, 4 * 128 * 64)
-    assert qb * mb * 4 <= 4 * 128 * 64
+    # pruned: leaves of 256 and of 32 samples (then 256 leaves, several candidate words per
+    # leaf and many while-loop rounds), the smallest budget, a large one
+    for leaf_size, budget in ((256, 4 * 32 * 256), (32, 4 * 32 * 32 * 16),
+                              (32, reach.DEFAULT_BLOCK_BYTES)):
+        m = reach.with_partition(man, leaf_size)
+        r, i, work = reach._query_pruned(m, jnp.asarray(queries), budget)
+        assert_nearest(codes, queries, r, i, tree)
+        block, chunk, tile = work["block"], work["chunk"], work["tile"]
+        assert chunk * tile * leaf_size * 4 <= budget
+        assert block == 32 or block * 4 * max(m.partition.num_leaves, leaf_size * 6) <= budget
+        assert np.all(np.asarray(work["rounds"]) >= np.asarray(work["items"]) / chunk)
+        assert int(np.sum(work["items"])) * tile >= int(np.sum(work["pairs"]))
+    with pytest.raises(ValueError, match="below one"):
+        query_exact(man, queries, block_bytes=4 * 32 * 255)
     rj, ij = jax.jit(lambda m, c: query_exact(m, c))(man, jnp.asarray(queries))
-    np.testing.assert_array_equal(np.asarray(ij), np.asarray(i0))
+    assert_nearest(codes, queries, rj, ij, tree)
+    _, ip = query_exact(man, queries)
+    np.testing.assert_array_equal(np.asarray(ij), np.asarray(ip))
     # batched leading axes
     r2, i2 = query_exact(man, queries[:770].reshape(7, 110, -1))
-    np.testing.assert_array_equal(np.asarray(i2).ravel(), np.asarray(i0)[:770])
+    np.testing.assert_array_equal(np.asarray(i2).ravel(), np.asarray(ip)[:770])
+
+
+def test_pruned_query_prunes(manifolds):
+    """Most (query, leaf) pairs are pruned, on the manifold and far from it: the work counts
+    are what the pruning does, not the answer (which the other tests check)."""
+    man = manifolds["barrett"]
+    codes = np.asarray(man.codes, np.float64)
+    queries = jnp.asarray(mixed_queries(codes, 4096, np.random.default_rng(5)))
+    _, _, work = reach._query_pruned(man, queries, reach.DEFAULT_BLOCK_BYTES)
+    pairs = int(np.sum(work["pairs"]))
+    assert pairs < 0.35 * 4096 * man.partition.num_leaves  # of 32 leaves, < 11 per query
+    assert float(work["distances"]) < 0.5 * 4096 * man.size
+
+
+def test_pruned_query_finds_samples_and_gpu_plan(monkeypatch, manifolds):
+    man = manifolds["barrett"]
+    r, i = query_exact(man, man.codes)  # every sample is its own nearest neighbour
+    np.testing.assert_array_equal(np.asarray(i), np.arange(man.size))
+    np.testing.assert_array_equal(np.asarray(r), 0.0)
+    # the GPU plan (one block of all queries, large chunks) gives the same answer on this CPU
+    queries = jnp.asarray(box_queries(np.asarray(man.codes), 500, np.random.default_rng(3)))
+    monkeypatch.setattr(reach.jax, "default_backend", lambda: "gpu")
+    block, chunk, tile = reach._plan(500, man.partition, reach.DEFAULT_BLOCK_BYTES)
+    assert (block, chunk) == (512, man.partition.num_leaves * 512 // tile)
+    monkeypatch.undo()
+    i_gpu, _, _ = reach._pruned_kernel(man.partition, queries, block, chunk, tile)
+    _, i0 = query_exact(man, queries)
+    np.testing.assert_array_equal(np.asarray(i_gpu), np.asarray(i0))
+
+
+def test_pruned_query_rebuilds_a_stale_partition(manifolds):
+    man = manifolds["barrett"]
+    prefix = dataclasses.replace(man, codes=man.codes[:1000])  # partition of all 6000 samples
+    queries = box_queries(np.asarray(man.codes), 300, np.random.default_rng(4))
+    r, i = query_exact(prefix, queries)  # concrete: the partition is rebuilt on the host
+    assert_nearest(np.asarray(man.codes[:1000], np.float64), queries, r, i)
+    with pytest.raises(ValueError, match="with_partition"):
+        jax.jit(lambda m, c: query_exact(m, c))(prefix, jnp.asarray(queries))
+    fresh = reach.with_partition(prefix)
+    assert fresh.partition.num_samples == 1000
+    _, ij = jax.jit(lambda m, c: query_exact(m, c))(fresh, jnp.asarray(queries))
+    np.testing.assert_array_equal(np.asarray(ij), np.asarray(i))
 
 
 @pytest.mark.parametrize("backend", ["cpu", "gpu"])
@@ -167,7 +268,7 @@ def test_blocks_respect_the_budget(backend, monkeypatch, manifolds):
     qb, mb = reach._blocks(500, man.size, reach.DEFAULT_BLOCK_BYTES)
     r, i = reach._nearest_kernel(man.codes, queries, qb, mb, "fused")
     monkeypatch.undo()
-    r0, i0 = query_exact(man, queries)
+    r0, i0 = query_exact(man, queries, method="brute")
     np.testing.assert_array_equal(np.asarray(i), np.asarray(i0))
 
 
@@ -308,5 +409,14 @@ def test_bad_input(manifolds):
         sample_manifold(barrett(), ReachabilitySettings(num_samples=0))
     with pytest.raises(ValueError, match="empty manifold"):
         query_exact(dataclasses.replace(man, codes=man.codes[:0]), np.zeros((2, 6), np.float32))
+    with pytest.raises(ValueError, match="empty manifold"):
+        query_exact(dataclasses.replace(man, codes=man.codes[:0]), np.zeros((2, 6), np.float32),
+                    method="brute")
+    with pytest.raises(ValueError, match="unknown exact-query method"):
+        query_exact(man, np.zeros((2, 6), np.float32), method="kdtree")
+    with pytest.raises(ValueError, match="method='brute'"):
+        query_exact(man, np.zeros((2, 6), np.float32), mode="dot")
+    r, i = query_exact(man, np.zeros((0, 6), np.float32))  # no queries: empty results
+    assert r.shape == (0,) and i.shape == (0,) and i.dtype == jnp.int32
     with pytest.raises(ValueError, match="empty manifold"):
         build_distance_field(np.zeros((0, 6)))
