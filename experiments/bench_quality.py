@@ -35,6 +35,9 @@ SETTINGS = {
     "default": Q.QualitySettings(),
     # enumeration only: exact inside and exact verdict, outside value an upper bound
     "no_min_norm": Q.QualitySettings(min_norm_steps=0),
+    # the reduced solves with every pattern scored by h (an upper bound whatever the rounding),
+    # min-norm part not warm-started
+    "enumerate_bound": Q.QualitySettings(method="enumerate_bound"),
     # the same candidates by direct pivoted 6 x 6 solves (the reduced 3 x 3 form's reference)
     "enumerate6": Q.QualitySettings(method="enumerate6"),
     "enumerate6_no_min_norm": Q.QualitySettings(method="enumerate6", min_norm_steps=0),

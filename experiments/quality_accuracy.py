@@ -47,6 +47,7 @@ def curve_settings() -> dict[str, Q.QualitySettings]:
         s[f"walk_S{k}"] = Q.QualitySettings(method="walk", num_starts=k, num_directions=max(64, 8 * k))
     s["enumerate_no_min_norm"] = Q.QualitySettings(method="enumerate", min_norm_steps=0)
     s["enumerate6"] = Q.QualitySettings(method="enumerate6")  # direct 6 x 6 solves
+    s["enumerate_bound"] = Q.QualitySettings(method="enumerate_bound")  # every pattern bounded
     s["enumerate"] = Q.QualitySettings(method="enumerate")  # the K = 3 default
     return s
 

@@ -82,7 +82,13 @@ __all__ = [
 ]
 
 
-METHODS = ("auto", "enumerate", "enumerate6", "walk", "sample")
+# Wolfe cycles of the min-norm part when it starts from the enumeration's farthest separating
+# facet, and from the shortest wrench: the fewest after which 2 x 3,000 random sphere and bunny
+# grasps outside force closure all match the exact distance (16 and 24; 12 and 16 leave errors).
+MIN_NORM_STEPS_WARM = 16
+MIN_NORM_STEPS_COLD = 24
+
+METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +97,10 @@ class QualitySettings:
 
     Attributes:
         method: "auto" (= "enumerate" for K = 3 contacts, "walk" otherwise); "enumerate"
-            (every generic facet of a K = 3 hull, exact, by 3 x 3 reduced solves);
-            "enumerate6" (the same candidates by direct 6 x 6 solves: the reference);
+            (every generic facet of a K = 3 hull, exact, by 3 x 3 reduced solves, scoring the
+            patterns that are facets); "enumerate_bound" (the same solves, every pattern
+            scored by h, an upper bound whatever the rounding); "enumerate6" (the same
+            candidates by direct 6 x 6 solves: the reference);
             "walk" (multi-start polar vertex walk, any K); "sample" (the naive baseline: least h over ``num_directions``
             fixed directions, no min-norm part; for the cost-accuracy study only).
         num_starts: starts of the polar vertex walk ("walk" only).
@@ -100,7 +108,8 @@ class QualitySettings:
         lp_steps: ray-shooting LP pivots before the offset walk, per start ("walk" only).
         num_directions: fixed sampled directions on S^5 ("walk": the starts are the best
             of each group of them; "sample": the whole method).
-        min_norm_steps: Wolfe cycles of the min-norm-point (outside) part.
+        min_norm_steps: Wolfe cycles of the min-norm-point (outside) part; None: 16 when
+            the K = 3 enumeration warm-starts it, else 24 (``MIN_NORM_STEPS_*``); 0: none.
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -109,13 +118,14 @@ class QualitySettings:
     walk_steps: int = 16
     lp_steps: int = 8
     num_directions: int = 64
-    min_norm_steps: int = 24
+    min_norm_steps: int | None = None
     seed: int = 0
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"QualitySettings.method must be one of {METHODS}, got {self.method!r}")
-        if self.num_starts < 1 or min(self.walk_steps, self.lp_steps, self.min_norm_steps) < 0:
+        steps = (self.walk_steps, self.lp_steps, self.min_norm_steps or 0)
+        if self.num_starts < 1 or min(steps) < 0:
             raise ValueError(f"QualitySettings: step counts must be >= 0, starts >= 1: {self}")
         if self.num_directions < self.num_starts:
             raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
@@ -603,7 +613,69 @@ def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
     return jnp.where(ok, jnp.minimum(hmax, -hmin) * rs, jnp.inf)
 
 
-def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
+def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
+    """±1/|y| of the broadcast patterns that are facets, from their solved coefficients alone.
+
+    ``kinds`` names each free direction: "edge" (d_j, coefficient t) or the vertex pair
+    "v1"/"v2" (coefficients s1, s2).  In cone coordinates the pattern's hyperplane supports
+    contact k's E-gon (max_j g_j . b_k = 1) iff t < 0 for an edge and |s1| <= s2 tan(π/E)
+    for a vertex, and has it on its far side (min_j g_j . b_k = 1) iff t > 0, resp.
+    |s1| <= -s2 tan(π/E); a whole E-gon is always on the hyperplane.  A pattern supporting
+    every contact is a facet with offset 1/|y| (an upper bound of Q when the origin is
+    inside, the exact Q at the least one); one with every contact on its far side separates
+    the origin from W, so Q <= -1/|y|.  No h evaluation: about half the flops of
+    :func:`_pattern_values`, exact in exact arithmetic, and float32 only misjudges patterns
+    with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
+    from a neighbouring facet by that coefficient.
+    """
+    (ca, cb, cc), (va, vb, vc) = cols, vdirs
+    nu = [nu[i] for i in range(3)]
+    xbc = _cross_l(cb, cc)
+    inv = 1.0 / _dot_l(ca, xbc)
+    coef = [-_dot_l(nu, xbc) * inv, -_dot_l(nu, _cross_l(cc, ca)) * inv,
+            -_dot_l(nu, _cross_l(ca, cb)) * inv]
+    y = [y0[c] + coef[0] * va[c] + coef[1] * vb[c] + coef[2] * vc[c] for c in range(6)]
+    norm2 = _dot_l(y, y)
+    tan = math.tan(math.pi / num_edges)
+    sup = sep = None
+    for i, kind in enumerate(kinds):
+        if kind == "edge":
+            s_up, s_ep = coef[i] < 0, coef[i] > 0
+        elif kind == "v1":
+            s1, s2 = coef[i], coef[i + 1]
+            s_up, s_ep = jnp.abs(s1) <= s2 * tan, jnp.abs(s1) <= -s2 * tan
+        else:
+            continue
+        sup = s_up if sup is None else sup & s_up
+        sep = s_ep if sep is None else sep & s_ep
+    ok = jnp.isfinite(norm2) & (norm2 > 0)
+    rs = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
+    return jnp.where(ok & sup, rs, jnp.where(ok & sep, -rs, jnp.inf))
+
+
+def _pattern_wrenches(num_edges: int) -> np.ndarray:
+    """(E^3 + 6 E^2, 6) wrench indices of the reduced enumeration's patterns, in its order.
+
+    Edge-edge-edge (j0, j1, j2) first, j0 major; then for each ordered (edge contact k2,
+    vertex contact k3), gon contact k = 3 - k2 - k3, the grid (j, i): the gon by its
+    wrenches 0, E/3, 2E/3, the edge (j, j+1) and the vertex i.
+    """
+    E = num_edges
+    g3 = np.stack(np.meshgrid(*[np.arange(E)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    rows = [np.stack([k * E + (g3[:, k] + o) % E for k in range(3) for o in (0, 1)], -1)]
+    g2 = np.stack(np.meshgrid(np.arange(E), np.arange(E), indexing="ij"), -1).reshape(-1, 2)
+    for k2 in range(3):
+        for k3 in range(3):
+            if k2 == k3:
+                continue
+            k = 3 - k2 - k3
+            gon = [np.full(len(g2), k * E + o) for o in (0, E // 3, (2 * E) // 3)]
+            rows.append(np.stack(gon + [k2 * E + g2[:, 0], k2 * E + (g2[:, 0] + 1) % E,
+                                        k3 * E + g2[:, 1]], -1))
+    return np.concatenate(rows).astype(np.int32)
+
+
+def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False):
     """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
 
     The candidates are those of :func:`_candidate_groups` (E^3 edge-edge-edge patterns and
@@ -611,6 +683,10 @@ def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
     W_S y = 1 into a 3 x 3 one on per-grasp tables, so a candidate costs about 150 flops
     instead of about 800.  Exact for a full-dimensional K = 3 hull with the origin inside; an
     upper bound of Q in every case (h is evaluated at the y obtained, whatever its error).
+    ``valid_only`` scores only the patterns that are facets (:func:`_pattern_values_valid`).
+
+    Returns:
+        (the least value, the index of its pattern in :func:`_pattern_wrenches`).
     """
     E = num_edges
     A, nu, y0, ((cd, vd), (c1, v1), (c2, v2)) = _reduced_tables(W, E)
@@ -618,11 +694,17 @@ def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
     def comps(x, k, shape):  # (3, E, n) table -> list of n arrays of a broadcast shape
         return [x[k, :, i].reshape(shape) for i in range(x.shape[-1])]
 
+    if valid_only:
+        def values(cols, vdirs, kinds):
+            return _pattern_values_valid(nu, cols, vdirs, y0, kinds, E).reshape(-1)
+    else:
+        def values(cols, vdirs, kinds):
+            return _pattern_values(A, nu, cols, vdirs, y0, E).reshape(-1)
     # edge - edge - edge: grid (j0, j1, j2)
     shapes = ((E, 1, 1), (1, E, 1), (1, 1, E))
     cols = tuple(comps(cd, k, shapes[k]) for k in range(3))
     vdirs = tuple(comps(vd, k, shapes[k]) for k in range(3))
-    best = jnp.min(_pattern_values(A, nu, cols, vdirs, y0, E))
+    parts = [values(cols, vdirs, ("edge", "edge", "edge"))]
     # gon at k, edge j at k2 (grid axis 0), vertex i at k3 (grid axis 1)
     for k2 in range(3):
         for k3 in range(3):
@@ -630,8 +712,11 @@ def _enumerated_quality(W: jax.Array, num_edges: int) -> jax.Array:
                 continue
             cols = (comps(cd, k2, (E, 1)), comps(c1, k3, (1, E)), comps(c2, k3, (1, E)))
             vdirs = (comps(vd, k2, (E, 1)), comps(v1, k3, (1, E)), comps(v2, k3, (1, E)))
-            best = jnp.minimum(best, jnp.min(_pattern_values(A, nu, cols, vdirs, y0, E)))
-    return best
+            parts.append(values(cols, vdirs, ("edge", "v1", "v2")))
+    # Materialise the candidates' values before reducing them: the min and the argmin fused
+    # into the candidates' expression made XLA's CPU code many times slower.
+    vals = jax.lax.optimization_barrier(jnp.concatenate(parts))
+    return jnp.min(vals), jnp.argmin(vals).astype(jnp.int32)
 
 
 def _first_true_l(flags):
@@ -698,7 +783,7 @@ def _corral_geometry_l(P, active, tol):
     return x, alpha, q_rows
 
 
-def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
+def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
     """u ~ -x*/|x*| for x* the min-norm point of conv(W): Wolfe's algorithm (1976), batched.
 
     The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
@@ -731,6 +816,18 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
     idx = [i0] + [jnp.full_like(i0, -1)] * (m - 1)
     lam = [jnp.ones_like(zero)] + [zero] * (m - 1)
     P = [list(w0)] + [[zero] * 6 for _ in range(m - 1)]
+    x = list(w0)
+    major = jnp.asarray(True)
+    if start is not None:
+        # Warm start from a separating facet's 6 wrenches: the corral is the facet, the
+        # current point their mean (feasible), and the first cycle a minor one, which moves
+        # to the facet's foot point or drops the wrenches whose weights would turn negative.
+        rows, use = start
+        idx = [jnp.where(use, rows[s], i) for s, i in enumerate(idx[:6])] + idx[6:]
+        lam = [jnp.where(use, 1.0 / 6.0, v) for v in lam[:6]] + lam[6:]
+        P = [[jnp.where(use, W[rows[s], c], p[c]) for c in range(6)] for s, p in enumerate(P[:6])] + P[6:]
+        x = [jnp.where(use, jnp.mean(W[rows, c]), x[c]) for c in range(6)]
+        major = ~use
     Qc = [[zero] * 6 for _ in range(m)]
 
     def sel(keep, a, b):  # where over matching nested lists
@@ -740,7 +837,7 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
 
     def body(_, carry):
         idx, lam, P, x, Qc, major, done = carry
-        s_ = W @ jnp.stack(x)
+        s_ = jnp.sum(W * jnp.stack(x), axis=1)  # multiply-reduce: fused, never a batched GEMV
         j = jnp.argmin(s_).astype(jnp.int32)
         s_j = s_[j]
         wj = [W[j, c] for c in range(6)]
@@ -791,7 +888,7 @@ def _min_norm_direction(W: jax.Array, steps: int) -> jax.Array:
         return tuple(sel(done, o, nw) for o, nw in zip(old[:5], new[:5])) + (
             jnp.where(done, major, ok), done)
 
-    init = (idx, lam, P, list(w0), Qc, jnp.asarray(True), jnp.asarray(False))
+    init = (idx, lam, P, x, Qc, major, jnp.asarray(False))
     _, _, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
     x = jnp.stack(x)
     u = _unit(-x)
@@ -830,14 +927,22 @@ def _hull_quality_one(
     if method == "sample":
         return jnp.min(h)
     cand = [jnp.min(h)]
+    start = None
     if levers is not None:
         cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
     if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
-        if method in ("enumerate", "enumerate6"):
+        if method in ("enumerate", "enumerate_bound", "enumerate6"):
             if K != 3:
                 raise ValueError(f"method={method!r} needs K = 3 contacts, got K = {K}")
-            enum = _enumerated_quality if method == "enumerate" else _enumerated_quality_6x6
-            cand.append(enum(W, num_edges))
+            if method == "enumerate6":
+                cand.append(_enumerated_quality_6x6(W, num_edges))
+            else:
+                q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate")
+                cand.append(q_enum)
+                if method == "enumerate":
+                    # The farthest separating facet (value < 0) starts Wolfe's corral: the
+                    # min-norm point is its foot point or lies near it on the hull's boundary.
+                    start = (jnp.asarray(_pattern_wrenches(num_edges))[best], q_enum < 0)
         else:
             S = settings.num_starts
             m = -jnp.mean(W, axis=0)
@@ -852,7 +957,10 @@ def _hull_quality_one(
                 lambda u: _polar_walk(W, u, rhs, settings.walk_steps, settings.lp_steps)
             )(U)  # (S, 6)
             cand.append(jnp.min(jnp.max(a @ W.T, axis=1)))
-    u = _min_norm_direction(W, settings.min_norm_steps)
+    steps = settings.min_norm_steps
+    if steps is None:
+        steps = MIN_NORM_STEPS_WARM if start is not None else MIN_NORM_STEPS_COLD
+    u = _min_norm_direction(W, steps, start)
     cand.append(jnp.max(W @ u))
     return jnp.min(jnp.stack(cand))
 

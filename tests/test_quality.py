@@ -186,18 +186,26 @@ def test_other_edge_counts_match_exact(num_edges):
 
 @pytest.mark.parametrize("num_edges", [5, 8])
 def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
-    """The 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q (both parts)."""
+    """The 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q.
+
+    Where force closed the enumerations alone agree (facets only, every pattern bounded, the
+    6 x 6 reference); with the min-norm part (warm-started or not) they agree everywhere.
+    """
     rng = np.random.default_rng(12)
     p, n = sphere_grasps(rng, 200)
     pos, nrm, c, rho = bunny_units
     units = rng.choice(len(pos), size=(200, 3))
     for pp, nn, args in ((p, n, dict(center=np.zeros(3), mu=0.5, radius=1.0)),
                          (pos[units], nrm[units], dict(center=c, mu=0.5, radius=rho))):
-        for steps in (0, 24):  # the enumeration alone, and with the min-norm part
-            got, ref = (np.asarray(Q.l1_quality(
-                pp, nn, **args, num_edges=num_edges,
-                settings=Q.QualitySettings(method=m, min_norm_steps=steps))) for m in ("enumerate", "enumerate6"))
-            np.testing.assert_allclose(got, ref, atol=2e-6, rtol=1e-4)
+        def q(method, steps):
+            return np.asarray(Q.l1_quality(pp, nn, **args, num_edges=num_edges, settings=Q.QualitySettings(
+                method=method, min_norm_steps=steps)))
+        ref = q("enumerate6", None)
+        inside = ref > 1e-4
+        assert inside.sum() > 10
+        for method in ("enumerate", "enumerate_bound"):
+            np.testing.assert_allclose(q(method, None), ref, atol=2e-6, rtol=1e-4)
+            np.testing.assert_allclose(q(method, 0)[inside], ref[inside], rtol=1e-4)
 
 
 def test_two_contacts_never_force_close():
