@@ -8,7 +8,7 @@
 # A same-run baseline: export an older tree here (git archive <rev> fsjax experiments tests |
 # tar -x -C .baseline), carry .baseline, and name its benches:
 #   BASELINE=.baseline BASELINE_COMMIT=<rev> BASELINE_BENCHES="quality search" bash ...
-# They run first, from that tree, into "$OUT/baseline" (each with its own BENCH_ARGS).
+# They run first (or last, with BASELINE_AFTER=1), from that tree, into "$OUT/baseline".
 set -uo pipefail
 out=${1:?usage: gpu_session.sh OUT [bench ...]}; shift
 benches=("$@"); [ ${#benches[@]} -gt 0 ] || benches=(quality reachability search realisation)
@@ -29,6 +29,7 @@ declare -A BASELINE_ARGS=()
 for b in ${BASELINE_BENCHES:-}; do
   v="BASELINE_ARGS_$b"; [ -n "${!v:-}" ] && BASELINE_ARGS[$b]="${!v}"
 done
+run_baselines() {
 for b in ${BASELINE_BENCHES:-}; do
   echo "=== baseline bench_$b ($BASELINE, commit ${BASELINE_COMMIT:-unknown}) $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
@@ -39,6 +40,8 @@ for b in ${BASELINE_BENCHES:-}; do
      ${BASELINE_ARGS[$b]:-${BENCH_ARGS[$b]:-}}) 2>&1 | tee -a "$log"
   echo "=== baseline bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done
+}
+[ -n "${BASELINE_AFTER:-}" ] || run_baselines
 for b in "${benches[@]}"; do
   echo "=== bench_$b $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
@@ -48,3 +51,4 @@ for b in "${benches[@]}"; do
   timeout "${BENCH_TIMEOUT:-300}" python3 "$script" --out "$out" $extra 2>&1 | tee -a "$log"
   echo "=== bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done
+[ -z "${BASELINE_AFTER:-}" ] || run_baselines

@@ -83,10 +83,10 @@ class SearchSettings:
     levels: Optional[int] = None  # use levels 0..levels-1 only (start lower); None: all
     # Q inside the search: the batched kernel of fsjax.quality (for K = 3 its facet
     # enumeration, exact where force closed, and its min-norm part, exact where not).
-    # Dropping the min-norm part (QualitySettings(min_norm_steps=0)) is 3x cheaper but leaves
-    # grasps that are not force closed with an upper bound that depends on float32 rounding
-    # of near-singular candidate facets, so θ would change with the batch it is computed in;
-    # the default keeps θ a function of the grasp alone.  The final check is exact (qhull).
+    # Dropping the min-norm part (QualitySettings(min_norm_steps=0)) is cheaper but leaves
+    # grasps that are not force closed with the distance of the farthest separating facet
+    # plane, a bound of -dist(0, W) rather than the value: the default keeps θ exact.  The
+    # final check uses the exact reference (qhull) where the kernel's Q does not settle it.
     quality: _quality.QualitySettings = _quality.QualitySettings()
     extend_chunk: int = 8  # child combinations evaluated at once (memory: chunk x chains)
     chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
@@ -472,8 +472,9 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, collision_c
     ``residual``, nearest manifold ``sample`` and its ``joints``, ``reason`` (0 = passed).
     R is the exact nearest neighbour of Eq. (5); Q the exact L1 quality (qhull), computed
     only where it decides: not where the residual already fails, nor where
-    ``quality_bound`` (an upper bound of Q, such as the search's own Q, which is one-sided)
-    is already <= -1e-4; there ``quality`` is NaN ("not needed").
+    ``quality_bound`` (the search's own Q: for K = 3 exact up to float32 rounding, about
+    1e-6, for the walk an upper bound) is already <= -1e-4; there ``quality`` is NaN
+    ("not needed").
     """
     units = np.asarray(units)
     packed_pos = np.asarray(problem.data.positions[0], np.float64)
