@@ -64,6 +64,7 @@ NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see
 MANIFOLD_VERSION = 1  # bump when the sampler or the file layout changes (cache key)
 DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest temporary array held (see _plan)
 SUB_BLOCK = 128  # brute-force exact query: samples per recheck group (see _nearest_kernel)
+PRUNE_MAX_DIM = 8  # exact query: the k-d branch and bound serves codes of at most this D ("auto")
 LEAF_SIZE = 256  # L: samples per leaf of the exact query's partition (build_partition)
 TILE = 32  # T: queries per (leaf, queries) work item of the pruned exact query
 
@@ -911,12 +912,15 @@ def _query_pruned(manifold: ReachabilityManifold, flat: jax.Array, block_bytes: 
 
 
 def query_exact(manifold: ReachabilityManifold, codes, *,
-                block_bytes: int = DEFAULT_BLOCK_BYTES, method: str = "pruned",
+                block_bytes: int = DEFAULT_BLOCK_BYTES, method: str = "auto",
                 mode: str | None = None) -> tuple[jax.Array, jax.Array]:
     """R of Eq. (5): distance to the nearest manifold code, and that sample's index.
 
-    Two exact methods:
-      * "pruned" (default): branch and bound over the leaves of the manifold's k-d partition
+    Two exact methods ("auto", the default: "pruned" for codes of at most
+    ``PRUNE_MAX_DIM`` = 8 dimensions, e.g. the Barrett hand's D = 6, else "brute"; with
+    K = 4, D = 12, pruning evaluated 28 % of brute force's distances and ran 2.7x slower on
+    the CPU than the "dot" tiles):
+      * "pruned": branch and bound over the leaves of the manifold's k-d partition
         (:class:`LeafPartition`, :func:`_pruned_kernel`): an upper bound from each query's
         home leaf, then only the leaves whose bounding boxes come nearer than that bound, in
         fixed-size work items inside a ``while_loop`` whose trip count is the work actually
@@ -934,7 +938,7 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
       codes: (..., D) query codes (``manifold.encode`` of grasps).
       block_bytes: memory budget of the largest temporary array (queries x samples tile;
         pruned: candidates of a query block, distances of a chunk of work items).
-      method: "pruned" or "brute".
+      method: "auto", "pruned" or "brute".
       mode: brute-force tile arithmetic (method "brute" only).
     Returns:
       residual (...,) float32 and index (...,) int32 into the manifold's arrays; the same
@@ -944,8 +948,10 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
     """
     _check_manifold(manifold)
     _check_codes(codes, manifold.code_size)
-    if method not in ("pruned", "brute"):
-        raise ValueError(f"unknown exact-query method {method!r} (pruned, brute)")
+    if method not in ("auto", "pruned", "brute"):
+        raise ValueError(f"unknown exact-query method {method!r} (auto, pruned, brute)")
+    if method == "auto":
+        method = "brute" if mode is not None or manifold.code_size > PRUNE_MAX_DIM else "pruned"
     if mode is not None and method != "brute":
         raise ValueError(f"mode {mode!r} is a brute-force tiling: pass method='brute' with it")
     codes = jnp.asarray(codes, manifold.codes.dtype)

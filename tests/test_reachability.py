@@ -144,8 +144,10 @@ def test_exact_query_equals_ckdtree(name, manifolds):
     man = manifolds[name]
     codes = np.asarray(man.codes, np.float64)
     queries = mixed_queries(codes, 10_000 if name == "barrett" else 3000, np.random.default_rng(7))
-    res, got = query_exact(man, queries)
+    res, got = query_exact(man, queries, method="pruned")  # the default for D <= 8 only
     assert res.dtype == jnp.float32 and got.dtype == jnp.int32
+    assert_nearest(codes, queries, res, got)
+    res, got = query_exact(man, queries)  # "auto": brute force for K = 4 (D = 12)
     assert_nearest(codes, queries, res, got)
 
 
@@ -415,7 +417,7 @@ def test_bad_input(manifolds):
     with pytest.raises(ValueError, match="unknown exact-query method"):
         query_exact(man, np.zeros((2, 6), np.float32), method="kdtree")
     with pytest.raises(ValueError, match="method='brute'"):
-        query_exact(man, np.zeros((2, 6), np.float32), mode="dot")
+        query_exact(man, np.zeros((2, 6), np.float32), method="pruned", mode="dot")
     r, i = query_exact(man, np.zeros((0, 6), np.float32))  # no queries: empty results
     assert r.shape == (0,) and i.shape == (0,) and i.dtype == jnp.int32
     with pytest.raises(ValueError, match="empty manifold"):
