@@ -486,6 +486,11 @@ def _cone_directions(num_edges: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return d, v1, v2
 
 
+def _mv(M: jax.Array, v: jax.Array) -> jax.Array:
+    """M v for a small matrix, as multiply-and-sum (fused; never a batched GEMV)."""
+    return jnp.sum(M * v[..., None, :], axis=-1)
+
+
 def _inv3(F: jax.Array) -> jax.Array:
     """Inverse of (..., 3, 3) matrices by the adjugate (non-finite where singular)."""
     c0, c1, c2 = F[..., :, 0], F[..., :, 1], F[..., :, 2]
@@ -521,12 +526,14 @@ def _reduced_tables(W: jax.Array, num_edges: int):
     sin = jnp.asarray(np.sin(ang), dt)
     W3 = W.reshape(3, E, 6)
     a0 = jnp.mean(W3, axis=1)
-    a1 = (2.0 / E) * jnp.einsum("j,kjc->kc", cos, W3)
-    a2 = (2.0 / E) * jnp.einsum("j,kjc->kc", sin, W3)
+    # Small contractions are written as multiply-and-sum throughout: under vmap a dot of tiny
+    # per-grasp matrices becomes a batched GEMM call, which XLA does not fuse.
+    a1 = (2.0 / E) * jnp.sum(cos[None, :, None] * W3, axis=1)
+    a2 = (2.0 / E) * jnp.sum(sin[None, :, None] * W3, axis=1)
     A = jnp.stack([a0, a1, a2], axis=-1)  # (3, 6, 3)
     F, T = A[:, :3, :], A[:, 3:, :]
     Finv = _inv3(F)  # (3, 3, 3)
-    X = T @ Finv  # [r_k]x
+    X = jnp.sum(T[:, :, :, None] * Finv[:, None, :, :], axis=2)  # T @ Finv = [r_k]x
     r = 0.5 * jnp.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0],
                          X[:, 1, 0] - X[:, 0, 1]], axis=-1)  # (3, 3) levers
     FinvT = jnp.swapaxes(Finv, -1, -2)
@@ -535,29 +542,29 @@ def _reduced_tables(W: jax.Array, num_edges: int):
     # constraint i on b: Σ_k N[k, i] . b_k = 0 with N[a, i] = F_a^{-1} d_i, N[b, i] = -F_b^{-1} d_i
     N = jnp.zeros((3, 3, 3), dt)
     for i, (a, b) in enumerate(pairs):
-        N = N.at[a, i].set(Finv[a] @ dpair[i]).at[b, i].set(-(Finv[b] @ dpair[i]))
+        N = N.at[a, i].set(_mv(Finv[a], dpair[i])).at[b, i].set(-_mv(Finv[b], dpair[i]))
     d1, d2 = r[0] - r[1], r[0] - r[2]
     n = jnp.cross(d1, d2)
-    nn = n @ n
+    nn = jnp.sum(n * n)
     nd1 = jnp.cross(n, d1)
-    gam_scale = 1.0 / (nn * (d1 @ d1))
+    gam_scale = 1.0 / (nn * jnp.sum(d1 * d1))
 
     def left_inverse(b):  # b (..., 3, 3) [contact, coordinate] -> y (..., 6)
-        s = jnp.einsum("kij,...kj->...ki", FinvT, b)
+        s = jnp.sum(FinvT * b[..., :, None, :], axis=-1)  # s_k = F_k^{-T} b_k
         e1, e2 = s[..., 0, :] - s[..., 1, :], s[..., 0, :] - s[..., 2, :]
-        yt = ((e2 @ n)[..., None] * d1 - (e1 @ n)[..., None] * d2) / nn \
-            + ((e1 @ nd1) * gam_scale)[..., None] * n
+        yt = (jnp.sum(e2 * n, -1)[..., None] * d1 - jnp.sum(e1 * n, -1)[..., None] * d2) / nn \
+            + (jnp.sum(e1 * nd1, -1) * gam_scale)[..., None] * n
         yf = s[..., 0, :] - jnp.cross(yt, jnp.broadcast_to(r[0], yt.shape))
         return jnp.concatenate([yf, yt], axis=-1)
 
     e0 = jnp.zeros((3, 3), dt).at[:, 0].set(1.0)
-    nu = jnp.einsum("kic,kc->i", N, e0)
+    nu = jnp.sum(N[:, :, 0], axis=0)  # Σ_k N_k e0
     y0 = left_inverse(e0)
     eye3 = jnp.eye(3, dtype=dt)
     families = []
     for dirs in _cone_directions(E):
         dirs = jnp.asarray(dirs, dt)  # (E, 3)
-        c = jnp.einsum("kic,jc->kji", N, dirs)  # (3, E, 3)
+        c = jnp.sum(N[:, None, :, :] * dirs[None, :, None, :], axis=-1)  # (3, E, 3)
         # direction j placed in block k: b[m] = δ_mk dirs[j]
         b = eye3[:, None, :, None] * dirs[None, :, None, :]  # (3 k, E, 3 m, 3)
         families.append((c, left_inverse(b)))
@@ -923,13 +930,14 @@ def _hull_quality_one(
     method = settings.method
     if method == "auto":
         method = "enumerate" if K == 3 else "walk"
-    h = jnp.max(dirs @ W.T, axis=1)  # (M,) sampled upper bounds
+    h = jnp.max(dirs @ W.T, axis=1)  # (M,) sampled upper bounds (one real GEMM over the batch)
     if method == "sample":
         return jnp.min(h)
     cand = [jnp.min(h)]
     start = None
     if levers is not None:
-        cand.append(jnp.min(jnp.max(_pair_normals(levers) @ W.T, axis=1)))
+        nus = _pair_normals(levers)
+        cand.append(jnp.min(jnp.max(jnp.sum(nus[:, None, :] * W[None, :, :], -1), axis=1)))
     if K >= 3:  # K = 2 hulls have no interior (Q <= 0): the min-norm part is exact
         if method in ("enumerate", "enumerate_bound", "enumerate6"):
             if K != 3:
@@ -961,7 +969,7 @@ def _hull_quality_one(
     if steps is None:
         steps = MIN_NORM_STEPS_WARM if start is not None else MIN_NORM_STEPS_COLD
     u = _min_norm_direction(W, steps, start)
-    cand.append(jnp.max(W @ u))
+    cand.append(jnp.max(jnp.sum(W * u, axis=1)))
     return jnp.min(jnp.stack(cand))
 
 
