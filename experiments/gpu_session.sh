@@ -24,20 +24,18 @@ export FSJAX_CACHE_DIR=$PWD/.cache/gpu
   python3 -c "import jax, numpy, scipy, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'numpy', numpy.__version__, 'scipy', scipy.__version__, 'mujoco', mujoco.__version__)"
 } 2>&1 | tee -a "$log"
 declare -A BENCH_ARGS=([search]="--chain-block 25000")
-# per-bench arguments of the baseline runs, e.g. BASELINE_ARGS_search="--chains 100000 --repeats 1"
-declare -A BASELINE_ARGS=()
-for b in ${BASELINE_BENCHES:-}; do
-  v="BASELINE_ARGS_$b"; [ -n "${!v:-}" ] && BASELINE_ARGS[$b]="${!v}"
-done
+# Per-bench arguments override BENCH_ARGS from the environment: BENCH_ARGS_<bench>=... for the
+# runs of this tree, BASELINE_ARGS_<bench>=... for the baseline's.
 run_baselines() {
 for b in ${BASELINE_BENCHES:-}; do
   echo "=== baseline bench_$b ($BASELINE, commit ${BASELINE_COMMIT:-unknown}) $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
+  v="BASELINE_ARGS_$b"; extra=${!v:-${BENCH_ARGS[$b]:-}}
   mkdir -p "$out/baseline"
   # shellcheck disable=SC2086
   (root=$PWD; cd "$BASELINE" && FSJAX_COMMIT=${BASELINE_COMMIT:-unknown} PYTHONPATH=$root/.site:$PWD \
      timeout "${BENCH_TIMEOUT:-300}" python3 "experiments/bench_$b.py" --out "$out/baseline" \
-     ${BASELINE_ARGS[$b]:-${BENCH_ARGS[$b]:-}}) 2>&1 | tee -a "$log"
+     $extra) 2>&1 | tee -a "$log"
   echo "=== baseline bench_$b rc=${PIPESTATUS[0]} $(( $(date +%s) - t0 )) s" | tee -a "$log"
 done
 }

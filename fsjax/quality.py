@@ -28,7 +28,7 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
 * Inside part (Q > 0: the least facet offset).
   - K = 3 (``method="enumerate"``, the default there): the E wrenches of one contact lie on a
     2-flat, so a facet meets each contact in a vertex, an edge or its whole E-gon and is
-    spanned by one of E^3 + 6 E^2 patterns of 6 wrenches (:func:`_candidate_groups`).  For
+    spanned by one of E^3 + 6 E^2 patterns of 6 wrenches (:func:`_pattern_wrenches`).  For
     each pattern S the polar vertex y = W_S^{-1} 1 is found and h(y/|y|) evaluated; the
     optimal facet is among them, so the result is exact for every full-dimensional K = 3
     hull (896 candidates for E = 8).  The 6 x 6 system of a pattern is reduced to a 3 x 3 one
@@ -358,49 +358,6 @@ def _polar_walk(
     return jnp.where(done, _unit(jnp.where(jnp.isfinite(ys), ys, 0.0)), _unit(y))
 
 
-def _candidate_groups(num_edges: int):
-    """The candidate facets of a K = 3 grasp hull, as groups of 6-wrench patterns.
-
-    With w_kj = L_k f_kj, the E wrenches of one contact lie on a 2-flat, so a facet (5-flat)
-    meets contact k in a vertex, an edge or the whole E-gon, and 6 affinely independent
-    points of it come in one of three patterns:
-      (2, 2, 2): an edge of every contact, E^3 candidates (one group, grid (E, E, E));
-      (3, 2, 1): the whole E-gon of k (3 well-spread edges 0, E/3, 2E/3 stand for it), an edge
-        of k2 and a vertex of k3, E^2 candidates for each of the 6 orders (grids (E, E));
-      (3, 3, 0): two whole E-gons; their span is a linear 5-space through the origin
-        (two contacts cannot resist torque about the line through them), so such a facet
-        has offset 0 and is left out (Q > 0 never needs it; :func:`_pair_normals`).
-    Each row of a pattern is (contact, offset, grid axis): the wrenches w_{k, (g + offset) % E}
-    along that grid axis g, or the single wrench w_{k, offset} when the axis is None.
-
-    Returns:
-        A list of (grid shape, 6 row specs, (C_g, 6) int32 wrench indices in grid order).
-    """
-    E = num_edges
-    specs = [((E, E, E), [(0, 0, 0), (0, 1, 0), (1, 0, 1), (1, 1, 1), (2, 0, 2), (2, 1, 2)])]
-    for k in range(3):
-        for k2 in range(3):
-            k3 = 3 - k - k2
-            if len({k, k2, k3}) < 3:
-                continue
-            specs.append(((E, E), [(k, 0, None), (k, E // 3, None), (k, (2 * E) // 3, None),
-                                   (k2, 0, 0), (k2, 1, 0), (k3, 0, 1)]))
-    groups = []
-    for shape, rows in specs:
-        grid = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, len(shape))
-        zero = np.zeros(len(grid), np.int64)
-        idx = np.stack([k * E + ((grid[:, ax] if ax is not None else zero) + off) % E
-                        for k, off, ax in rows], -1)
-        groups.append((shape, rows, idx.astype(np.int32)))
-    return groups
-
-
-def _candidate_table(num_contacts: int, num_edges: int) -> np.ndarray:
-    """(C, 6) wrench indices of all candidate facets of a K = 3 hull (:func:`_candidate_groups`)."""
-    assert num_contacts == 3
-    return np.concatenate([g[2] for g in _candidate_groups(num_edges)])
-
-
 def _solve6_soa(M: list[list[jax.Array]]) -> list[jax.Array]:
     """Solve M y = 1 for many 6x6 systems at once, written as elementwise array arithmetic.
 
@@ -443,7 +400,7 @@ def _enumerated_quality_6x6(W: jax.Array, num_edges: int) -> jax.Array:
     gathered with constant indices; the solve and the evaluation are one elementwise
     expression over the C candidates.
     """
-    table = _candidate_table(3, num_edges)
+    table = _pattern_wrenches(num_edges)
     M = [[W[table[:, r], c] for c in range(6)] for r in range(6)]  # each (C,)
     y = _solve6_soa(M)
     norm2 = sum(v * v for v in y)
@@ -580,6 +537,23 @@ def _dot_l(a, b):
     return functools.reduce(lambda x, y: x + y, [u * v for u, v in zip(a, b)])
 
 
+def _solve_patterns(nu, cols, vdirs, y0):
+    """Each broadcast pattern's coefficients and polar vertex (structure of arrays).
+
+    cols are 3 lists of 3 broadcastable arrays (the constraint columns), vdirs 3 lists of 6
+    (the y-directions); nu (3,) and y0 (6,) are per-grasp scalars.  Solves C t = -nu by
+    Cramer's rule and returns (t: 3 arrays, y = y0 + Σ t_a v_a: 6 arrays, |y|^2).
+    """
+    (ca, cb, cc), (va, vb, vc) = cols, vdirs
+    nu = [nu[i] for i in range(3)]
+    xbc = _cross_l(cb, cc)
+    inv = 1.0 / _dot_l(ca, xbc)
+    coef = [-_dot_l(nu, xbc) * inv, -_dot_l(nu, _cross_l(cc, ca)) * inv,
+            -_dot_l(nu, _cross_l(ca, cb)) * inv]
+    y = [y0[c] + coef[0] * va[c] + coef[1] * vb[c] + coef[2] * vc[c] for c in range(6)]
+    return coef, y, _dot_l(y, y)
+
+
 def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
     """min(h(y/|y|), -h(-y/|y|)) of broadcast patterns from their 3 free directions.
 
@@ -590,15 +564,7 @@ def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
     honest bound whatever the solve's accuracy.  Everything is elementwise: XLA fuses the
     whole candidate evaluation and the min over candidates into one kernel.
     """
-    (ca, cb, cc), (va, vb, vc) = cols, vdirs
-    nu = [nu[i] for i in range(3)]
-    xbc = _cross_l(cb, cc)
-    inv = 1.0 / _dot_l(ca, xbc)
-    ta = -_dot_l(nu, xbc) * inv
-    tb = -_dot_l(nu, _cross_l(cc, ca)) * inv
-    tc = -_dot_l(nu, _cross_l(ca, cb)) * inv
-    y = [y0[c] + ta * va[c] + tb * vb[c] + tc * vc[c] for c in range(6)]
-    norm2 = _dot_l(y, y)
+    _, y, norm2 = _solve_patterns(nu, cols, vdirs, y0)
     E = num_edges
     ang = 2.0 * math.pi * np.arange(E) / E
     hmax = hmin = None
@@ -635,14 +601,7 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
     with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
     from a neighbouring facet by that coefficient.
     """
-    (ca, cb, cc), (va, vb, vc) = cols, vdirs
-    nu = [nu[i] for i in range(3)]
-    xbc = _cross_l(cb, cc)
-    inv = 1.0 / _dot_l(ca, xbc)
-    coef = [-_dot_l(nu, xbc) * inv, -_dot_l(nu, _cross_l(cc, ca)) * inv,
-            -_dot_l(nu, _cross_l(ca, cb)) * inv]
-    y = [y0[c] + coef[0] * va[c] + coef[1] * vb[c] + coef[2] * vc[c] for c in range(6)]
-    norm2 = _dot_l(y, y)
+    coef, _, norm2 = _solve_patterns(nu, cols, vdirs, y0)
     tan = math.tan(math.pi / num_edges)
     sup = sep = None
     for i, kind in enumerate(kinds):
@@ -661,11 +620,20 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
 
 
 def _pattern_wrenches(num_edges: int) -> np.ndarray:
-    """(E^3 + 6 E^2, 6) wrench indices of the reduced enumeration's patterns, in its order.
+    """(E^3 + 6 E^2, 6) wrench indices of the candidate facets of a K = 3 grasp hull.
 
-    Edge-edge-edge (j0, j1, j2) first, j0 major; then for each ordered (edge contact k2,
-    vertex contact k3), gon contact k = 3 - k2 - k3, the grid (j, i): the gon by its
-    wrenches 0, E/3, 2E/3, the edge (j, j+1) and the vertex i.
+    The E wrenches of one contact lie on a 2-flat, so a facet (5-flat) meets contact k in a
+    vertex, an edge or the whole E-gon, and 6 affinely independent points of it come in one
+    of three patterns:
+      (2, 2, 2): an edge (j, j+1) of every contact, E^3 candidates, (j0, j1, j2) with j0 major;
+      (3, 2, 1): the whole E-gon of k (its wrenches 0, E/3, 2E/3 stand for it), an edge j of
+        k2 and a vertex i of k3, E^2 candidates (j, i) for each ordered (k2, k3),
+        k = 3 - k2 - k3;
+      (3, 3, 0): two whole E-gons; their span is a linear 5-space through the origin
+        (two contacts cannot resist torque about the line through them), so such a facet
+        has offset 0 and is left out (Q > 0 never needs it; :func:`_pair_normals`).
+    Both enumerations use this order (:func:`_enumerated_quality` builds its candidates on
+    the same grids).
     """
     E = num_edges
     g3 = np.stack(np.meshgrid(*[np.arange(E)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -685,7 +653,7 @@ def _pattern_wrenches(num_edges: int) -> np.ndarray:
 def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False):
     """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
 
-    The candidates are those of :func:`_candidate_groups` (E^3 edge-edge-edge patterns and
+    The candidates are those of :func:`_pattern_wrenches` (E^3 edge-edge-edge patterns and
     6 E^2 gon-edge-vertex ones); :func:`_reduced_tables` turns each pattern's 6 x 6 system
     W_S y = 1 into a 3 x 3 one on per-grasp tables, so a candidate costs about 150 flops
     instead of about 800.  Exact for a full-dimensional K = 3 hull with the origin inside; an
