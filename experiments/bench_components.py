@@ -41,18 +41,35 @@ def kernels(compiled) -> int | None:
     return len(re.findall(r"^\s*(?:ROOT )?\S+ = \S+ (?:fusion|custom-call|while)\(", text, re.M))
 
 
-def time_fn(fn, args, repeats):
+def cost(compiled, batch):
+    """XLA's own count of flops and bytes accessed per evaluation (loop bodies counted once)."""
+    try:
+        c = compiled.cost_analysis()
+        c = c[0] if isinstance(c, (list, tuple)) else c
+        return dict(xla_flops_per_eval=float(c.get("flops", float("nan"))) / batch,
+                    xla_bytes_per_eval=float(c.get("bytes accessed", float("nan"))) / batch)
+    except Exception:
+        return {}
+
+
+def time_fn(fn, args, repeats, dump=None):
     f = jax.jit(fn)
     t0 = time.perf_counter()
     compiled = f.lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    if dump is not None:  # the optimised HLO, to read which fusions the device runs
+        import gzip
+        with gzip.open(dump, "wt") as fh:
+            fh.write(compiled.as_text())
     jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return dict(seconds=float(np.median(times)), compile_s=compile_s, kernels=kernels(compiled), times=times)
+    batch = int(jax.tree_util.tree_leaves(args)[0].shape[0])
+    return dict(seconds=float(np.median(times)), compile_s=compile_s, kernels=kernels(compiled), times=times,
+                **cost(compiled, batch))
 
 
 def main(argv=None):
@@ -60,6 +77,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--batches", type=int, nargs="*", default=[100_000])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--dump-hlo", action="store_true", help="write the optimised HLO of Q default (gzip)")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     problem = search.prepare("bunny", radius="r1")
@@ -73,7 +91,7 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     qkw = dict(center=d.center, mu=d.mu, radius=d.torque_scale)
     print(f"# θ components on {result['platform']} ({result['device']}), commit {result['commit']}")
-    print(f"{'part':<22}{'batch':>9}{'ms':>10}{'evals/s':>12}{'kernels':>9}")
+    print(f"{'part':<22}{'batch':>9}{'ms':>10}{'evals/s':>12}{'kernels':>9}{'flop/eval':>11}{'byte/eval':>11}")
     for B in args.batches:
         units = jnp.asarray(rng.integers(0, int(d.size[0]), (B, 3)), jnp.int32)
         pos, nrm = d.positions[0][units], d.normals[0][units]
@@ -93,14 +111,18 @@ def main(argv=None):
         }
         for name, (fn, a) in parts.items():
             try:
-                r = time_fn(fn, a, args.repeats)
+                dump = args.out / f"hlo_q_default_{dev.platform}.txt.gz" if args.dump_hlo and name == "Q default" else None
+                if dump is not None:
+                    args.out.mkdir(parents=True, exist_ok=True)
+                r = time_fn(fn, a, args.repeats, dump)
             except Exception as e:  # record and go on
                 r = dict(error=f"{type(e).__name__}: {str(e)[:200]}")
                 print(f"{name:<22}{B:>9}  failed: {r['error'][:60]}")
                 result["rows"].append(dict(part=name, batch=B, **r))
                 continue
             result["rows"].append(dict(part=name, batch=B, evals_per_s=B / r["seconds"], **r))
-            print(f"{name:<22}{B:>9}{r['seconds'] * 1e3:>10.2f}{B / r['seconds']:>12.3e}{str(r['kernels']):>9}")
+            print(f"{name:<22}{B:>9}{r['seconds'] * 1e3:>10.2f}{B / r['seconds']:>12.3e}{str(r['kernels']):>9}"
+                  f"{r.get('xla_flops_per_eval', float('nan')):>11.3g}{r.get('xla_bytes_per_eval', float('nan')):>11.3g}")
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"components_{result['platform']}.json"
     path.write_text(json.dumps(result, indent=1))
