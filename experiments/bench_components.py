@@ -3,7 +3,8 @@
     python experiments/bench_components.py --out DIR [--batches 100000] [--repeats 5]
 
 On the bunny at r1 (the search benchmark's problem), B random level-0 unit triples: the
-objective θ = Q - αR (:func:`fsjax.search.objective`), Q alone (default, and without its
+objective θ = Q - αR (:func:`fsjax.search.objective` on positions and normals, and
+:func:`fsjax.search.objective_units` on the units' precomputed tables, as a chain does), Q alone (default, and without its
 min-norm part), the K = 3 enumeration alone (with and without its per-grasp tables), the
 fast residual R alone, and one refinement step of the search kernel (proposal, θ, Eq. (6))
 vmapped over B chains.  Also the number of device kernels (XLA fusions and custom calls) of
@@ -100,6 +101,7 @@ def main(argv=None):
         keys = jax.random.split(jax.random.PRNGKey(1), B)
         parts = {
             "objective": (jax.vmap(lambda p, n: search.objective(d, params, p, n, 8)), (pos, nrm)),
+            "objective (tables)": (jax.vmap(lambda u: search.objective_units(d, params, 0, u, settings)), (units,)),
             "Q default": (lambda p, n: Q.l1_quality_unchecked(p, n, **qkw), (pos, nrm)),
             "Q no_min_norm": (lambda p, n: Q.l1_quality_unchecked(
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),

@@ -64,6 +64,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -456,7 +457,48 @@ def _inv3(F: jax.Array) -> jax.Array:
     return jnp.stack([r0, r1, r2], axis=-2) / det[..., None, None]
 
 
-def _reduced_tables(W: jax.Array, num_edges: int):
+class ContactTables(NamedTuple):
+    """Per-contact quantities of the K = 3 reduced enumeration (:func:`_reduced_tables`).
+
+    Functions of one contact's E wrenches alone, so a caller that evaluates many grasps on a
+    fixed set of contacts (the search, on the hierarchy's units) computes them once per
+    contact and gathers them (:func:`contact_tables`).  Leading axes are the caller's.
+    """
+
+    wrenches: jax.Array  # (..., E, 6) the contact's cone wrenches w_kj
+    A: jax.Array  # (..., 6, 3) w_kj = A g_j, g_j = (1, cos a_j, sin a_j)
+    lever: jax.Array  # (..., 3) r_k = (p_k - c)/ρ, recovered from A
+    s0: jax.Array  # (..., 3) F_k^{-T} e0
+    S: jax.Array  # (..., 3, E, 3) F_k^{-T} of the free directions (d, v1, v2) of _cone_directions
+
+
+def contact_tables(wrenches: jax.Array, num_edges: int) -> ContactTables:
+    """:class:`ContactTables` of contacts given by their wrenches (..., E, 6)."""
+    E = num_edges
+    dt = wrenches.dtype
+    ang = 2.0 * math.pi * np.arange(E) / E
+    cos = jnp.asarray(np.cos(ang), dt)
+    sin = jnp.asarray(np.sin(ang), dt)
+    Wk = wrenches
+    # Small contractions are written as multiply-and-sum throughout: under vmap a dot of tiny
+    # per-grasp matrices becomes a batched GEMM call, which XLA does not fuse.
+    a0 = jnp.mean(Wk, axis=-2)
+    a1 = (2.0 / E) * jnp.sum(cos[:, None] * Wk, axis=-2)
+    a2 = (2.0 / E) * jnp.sum(sin[:, None] * Wk, axis=-2)
+    A = jnp.stack([a0, a1, a2], axis=-1)  # (..., 6, 3)
+    F, T = A[..., :3, :], A[..., 3:, :]
+    Finv = _inv3(F)
+    X = jnp.sum(T[..., :, :, None] * Finv[..., None, :, :], axis=-2)  # T @ Finv = [r_k]x
+    r = 0.5 * jnp.stack([X[..., 2, 1] - X[..., 1, 2], X[..., 0, 2] - X[..., 2, 0],
+                         X[..., 1, 0] - X[..., 0, 1]], axis=-1)
+    FinvT = jnp.swapaxes(Finv, -1, -2)
+    s0 = FinvT[..., :, 0]
+    dirs = jnp.asarray(np.stack(_cone_directions(E)), dt)  # (3, E, 3)
+    S = jnp.sum(FinvT[..., None, None, :, :] * dirs[:, :, None, :], axis=-1)  # (..., 3, E, 3)
+    return ContactTables(Wk, A, r, s0, S)
+
+
+def _reduced_tables(W: jax.Array, num_edges: int, tables: ContactTables | None = None):
     """Per-grasp tables of the reduced K = 3 facet enumeration (:func:`_enumerated_quality`).
 
     Contact k's wrenches are w_kj = A_k g_j, g_j = (1, cos a_j, sin a_j), A_k = [a0 a1 a2]
@@ -471,60 +513,56 @@ def _reduced_tables(W: jax.Array, num_edges: int):
     a 3 x 3 solve for its t, and y follows from b by a fixed left inverse L of M
     (y_t from the differences s_0 - s_1, s_0 - s_2; y_f = s_0 - y_t x r_0).
 
+    Everything of one contact alone (A_k, r_k and F_k^{-T} of e0 and of the free directions)
+    is in its :class:`ContactTables`, taken from ``tables`` (3 contacts) when given, else
+    computed from W; what is left here is the cross-contact part: the constraint
+    (r_a - r_b) . (s_a - s_b) = 0 on each direction, and L on it.
+
     Returns:
         A (3, 6, 3); nu (3,) the constraints' value at b = (e0, e0, e0); y0 (6,) = L (e0, e0, e0);
         and for each direction family (d, v1, v2) a pair (c, v) of (3, E, 3) constraint
         columns and (3, E, 6) y-directions, indexed [contact, j].
     """
     E = num_edges
-    dt = W.dtype
-    ang = 2.0 * math.pi * np.arange(E) / E
-    cos = jnp.asarray(np.cos(ang), dt)
-    sin = jnp.asarray(np.sin(ang), dt)
-    W3 = W.reshape(3, E, 6)
-    a0 = jnp.mean(W3, axis=1)
-    # Small contractions are written as multiply-and-sum throughout: under vmap a dot of tiny
-    # per-grasp matrices becomes a batched GEMM call, which XLA does not fuse.
-    a1 = (2.0 / E) * jnp.sum(cos[None, :, None] * W3, axis=1)
-    a2 = (2.0 / E) * jnp.sum(sin[None, :, None] * W3, axis=1)
-    A = jnp.stack([a0, a1, a2], axis=-1)  # (3, 6, 3)
-    F, T = A[:, :3, :], A[:, 3:, :]
-    Finv = _inv3(F)  # (3, 3, 3)
-    X = jnp.sum(T[:, :, :, None] * Finv[:, None, :, :], axis=2)  # T @ Finv = [r_k]x
-    r = 0.5 * jnp.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0],
-                         X[:, 1, 0] - X[:, 0, 1]], axis=-1)  # (3, 3) levers
-    FinvT = jnp.swapaxes(Finv, -1, -2)
+    if tables is None:
+        tables = contact_tables(W.reshape(3, E, 6), E)
+    A, r, s0, S = tables.A, tables.lever, tables.s0, tables.S
     pairs = ((0, 1), (1, 2), (2, 0))
-    dpair = jnp.stack([r[a] - r[b] for a, b in pairs])  # (3, 3)
-    # constraint i on b: Σ_k N[k, i] . b_k = 0 with N[a, i] = F_a^{-1} d_i, N[b, i] = -F_b^{-1} d_i
-    N = jnp.zeros((3, 3, 3), dt)
+    dpair = [r[a] - r[b] for a, b in pairs]  # (3,) each
+    # Constraint i on b: (r_a - r_b) . (s_a - s_b) = 0, s_k = F_k^{-T} b_k.  A direction δ in
+    # block k has s_k = F_k^{-T} δ (from the tables) and enters constraint i with the sign of
+    # k in pair i: +1 first, -1 second, 0 absent.
+    sign = np.zeros((3, 3))
     for i, (a, b) in enumerate(pairs):
-        N = N.at[a, i].set(_mv(Finv[a], dpair[i])).at[b, i].set(-_mv(Finv[b], dpair[i]))
+        sign[a, i], sign[b, i] = 1.0, -1.0
+
+    def columns(s):  # s (3 k, ..., 3) -> (3 k, ..., 3 i)
+        return jnp.stack([jnp.stack([float(sign[k, i]) * jnp.sum(dpair[i] * s[k], axis=-1)
+                                     for i in range(3)], -1) for k in range(3)])
+
     d1, d2 = r[0] - r[1], r[0] - r[2]
     n = jnp.cross(d1, d2)
     nn = jnp.sum(n * n)
     nd1 = jnp.cross(n, d1)
     gam_scale = 1.0 / (nn * jnp.sum(d1 * d1))
 
-    def left_inverse(b):  # b (..., 3, 3) [contact, coordinate] -> y (..., 6)
-        s = jnp.sum(FinvT * b[..., :, None, :], axis=-1)  # s_k = F_k^{-T} b_k
-        e1, e2 = s[..., 0, :] - s[..., 1, :], s[..., 0, :] - s[..., 2, :]
+    def from_s(s0_, e1, e2):  # y = L b from s_0 and the differences e1 = s0 - s1, e2 = s0 - s2
         yt = (jnp.sum(e2 * n, -1)[..., None] * d1 - jnp.sum(e1 * n, -1)[..., None] * d2) / nn \
             + (jnp.sum(e1 * nd1, -1) * gam_scale)[..., None] * n
-        yf = s[..., 0, :] - jnp.cross(yt, jnp.broadcast_to(r[0], yt.shape))
+        yf = s0_ - jnp.cross(yt, jnp.broadcast_to(r[0], yt.shape))
         return jnp.concatenate([yf, yt], axis=-1)
 
-    e0 = jnp.zeros((3, 3), dt).at[:, 0].set(1.0)
-    nu = jnp.sum(N[:, :, 0], axis=0)  # Σ_k N_k e0
-    y0 = left_inverse(e0)
-    eye3 = jnp.eye(3, dtype=dt)
+    nu = jnp.sum(columns(s0), axis=0)  # Σ_k N_k e0
+    y0 = from_s(s0[0], s0[0] - s0[1], s0[0] - s0[2])
     families = []
-    for dirs in _cone_directions(E):
-        dirs = jnp.asarray(dirs, dt)  # (E, 3)
-        c = jnp.sum(N[:, None, :, :] * dirs[None, :, None, :], axis=-1)  # (3, E, 3)
-        # direction j placed in block k: b[m] = δ_mk dirs[j]
-        b = eye3[:, None, :, None] * dirs[None, :, None, :]  # (3 k, E, 3 m, 3)
-        families.append((c, left_inverse(b)))
+    for f in range(3):
+        Sf = S[:, f]  # (3 k, E, 3)
+        c = columns(Sf)  # (3, E, 3)
+        zero = jnp.zeros_like(Sf[0])
+        v = jnp.stack([from_s(Sf[0], Sf[0], Sf[0]),  # direction in block 0: e1 = e2 = s
+                       from_s(zero, -Sf[1], zero),  # block 1: e1 = -s
+                       from_s(zero, zero, -Sf[2])])  # block 2: e2 = -s
+        families.append((c, v))
     return A, nu, y0, families
 
 
@@ -552,6 +590,40 @@ def _solve_patterns(nu, cols, vdirs, y0):
             -_dot_l(nu, _cross_l(ca, cb)) * inv]
     y = [y0[c] + coef[0] * va[c] + coef[1] * vb[c] + coef[2] * vc[c] for c in range(6)]
     return coef, y, _dot_l(y, y)
+
+
+def _solve_patterns_factored(nu, cols, vdirs, y0):
+    """:func:`_solve_patterns`' coefficients and |y|^2, the shared factors computed once.
+
+    A pattern's three free directions come from different grid axes, so every quantity of
+    two of them (the cross products and numerators of Cramer's rule, the Gram entries
+    v_a . v_b) lives on a grid of one dimension less, e.g. E^2 instead of E^3.  These are
+    computed on their own grids and materialised (an optimisation barrier: fused into the
+    full grid, XLA would recompute them per element); per pattern are left the determinant
+    c_a . (c_b x c_c), three products and |y|^2 = |y0|^2 + 2 Σ t_a y0.v_a + Σ t_a t_b v_a.v_b,
+    about 40 flops instead of about 110.  The expansion of |y|^2 loses relative accuracy only
+    where |y| is much smaller than |t_a v_a|, i.e. for facets far from the origin, which do not
+    decide Q (the least offset 1/|y| does).
+    """
+    (ca, cb, cc), (va, vb, vc) = cols, vdirs
+    nu = [nu[i] for i in range(3)]
+    y0 = [y0[c] for c in range(6)]
+    xbc = _cross_l(cb, cc)
+    # nu . (c_c x c_a) = c_a . (nu x c_c) and nu . (c_a x c_b) = c_a . (c_b x nu): the cross
+    # products with nu live on one axis, the dots with c_a on two.
+    factors = dict(
+        xbc=xbc,
+        na=-_dot_l(nu, xbc), nb=-_dot_l(ca, _cross_l(nu, cc)), nc=-_dot_l(ca, _cross_l(cb, nu)),
+        ga=_dot_l(y0, va), gb=_dot_l(y0, vb), gc=_dot_l(y0, vc),
+        Gaa=_dot_l(va, va), Gbb=_dot_l(vb, vb), Gcc=_dot_l(vc, vc),
+        Gab=_dot_l(va, vb), Gac=_dot_l(va, vc), Gbc=_dot_l(vb, vc), yy=_dot_l(y0, y0))
+    f = jax.lax.optimization_barrier(factors)
+    inv = 1.0 / _dot_l(ca, f["xbc"])
+    ta, tb, tc = f["na"] * inv, f["nb"] * inv, f["nc"] * inv
+    norm2 = (f["yy"] + 2.0 * (ta * f["ga"] + tb * f["gb"] + tc * f["gc"])
+             + ta * ta * f["Gaa"] + tb * tb * f["Gbb"] + tc * tc * f["Gcc"]
+             + 2.0 * (ta * tb * f["Gab"] + ta * tc * f["Gac"] + tb * tc * f["Gbc"]))
+    return [ta, tb, tc], norm2
 
 
 def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
@@ -601,7 +673,7 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
     with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
     from a neighbouring facet by that coefficient.
     """
-    coef, _, norm2 = _solve_patterns(nu, cols, vdirs, y0)
+    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0)
     tan = math.tan(math.pi / num_edges)
     sup = sep = None
     for i, kind in enumerate(kinds):
@@ -650,7 +722,8 @@ def _pattern_wrenches(num_edges: int) -> np.ndarray:
     return np.concatenate(rows).astype(np.int32)
 
 
-def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False):
+def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
+                        tables: ContactTables | None = None):
     """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
 
     The candidates are those of :func:`_pattern_wrenches` (E^3 edge-edge-edge patterns and
@@ -664,7 +737,7 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False):
         (the least value, the index of its pattern in :func:`_pattern_wrenches`).
     """
     E = num_edges
-    A, nu, y0, ((cd, vd), (c1, v1), (c2, v2)) = _reduced_tables(W, E)
+    A, nu, y0, ((cd, vd), (c1, v1), (c2, v2)) = _reduced_tables(W, E, tables)
 
     def comps(x, k, shape):  # (3, E, n) table -> list of n arrays of a broadcast shape
         return [x[k, :, i].reshape(shape) for i in range(x.shape[-1])]
@@ -890,18 +963,29 @@ def _pair_normals(levers: jax.Array) -> jax.Array:
 
 
 def _hull_quality_one(
-    W: jax.Array, num_edges: int, dirs: jax.Array, settings: QualitySettings, levers=None
+    W: jax.Array, num_edges: int, dirs: jax.Array, settings: QualitySettings, levers=None,
+    tables: ContactTables | None = None,
 ) -> jax.Array:
-    """Q of one point set W (N, 6), N = K * E (module docstring); levers (K, 3) or None."""
+    """Q of one point set W (N, 6), N = K * E (module docstring); levers (K, 3) or None.
+
+    ``tables`` (:class:`ContactTables` of the K contacts) spares the K = 3 enumeration their
+    per-contact part.
+    """
     N = W.shape[0]
     K = N // num_edges
     method = settings.method
     if method == "auto":
         method = "enumerate" if K == 3 else "walk"
-    h = jnp.max(dirs @ W.T, axis=1)  # (M,) sampled upper bounds (one real GEMM over the batch)
-    if method == "sample":
-        return jnp.min(h)
-    cand = [jnp.min(h)]
+    enumerate_ = method in ("enumerate", "enumerate_bound", "enumerate6") and K == 3
+    cand = []
+    if not enumerate_:
+        # Sampled upper bounds: the naive method itself, and the walk's starts.  The K = 3
+        # enumeration is exact where the origin is inside and the min-norm part where it is
+        # not, so there they would only cost (about a tenth of the kernel's flops).
+        h = jnp.max(dirs @ W.T, axis=1)  # (M,) (one real GEMM over the batch)
+        if method == "sample":
+            return jnp.min(h)
+        cand.append(jnp.min(h))
     start = None
     if levers is not None:
         nus = _pair_normals(levers)
@@ -913,7 +997,8 @@ def _hull_quality_one(
             if method == "enumerate6":
                 cand.append(_enumerated_quality_6x6(W, num_edges))
             else:
-                q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate")
+                q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate",
+                                                   tables=tables)
                 cand.append(q_enum)
                 if method == "enumerate":
                     # The farthest separating facet (value < 0) starts Wolfe's corral: the
@@ -936,9 +1021,80 @@ def _hull_quality_one(
     steps = settings.min_norm_steps
     if steps is None:
         steps = MIN_NORM_STEPS_WARM if start is not None else MIN_NORM_STEPS_COLD
-    u = _min_norm_direction(W, steps, start)
-    cand.append(jnp.max(jnp.sum(W * u, axis=1)))
+    if start is not None and steps > 0:
+        # Only grasps the enumeration leaves undecided (no facet supports every contact, so the
+        # origin is outside W or W is flat) need the min-norm part: under vmap, they alone are
+        # solved (:func:`_gated_min_norm`).
+        rows, use = start
+        cand.append(_gated_min_norm(steps)(W, rows, use, ~(q_enum > 0)))
+    else:
+        u = _min_norm_direction(W, steps, start)
+        cand.append(jnp.max(jnp.sum(W * u, axis=1)))
     return jnp.min(jnp.stack(cand))
+
+
+# Under vmap the gated min-norm part solves the grasps that need it in chunks of this fraction
+# of the batch (at least MIN_NORM_CHUNK_MIN grasps), as many chunks as they fill.
+MIN_NORM_CHUNKS = 4
+MIN_NORM_CHUNK_MIN = 256
+
+
+def _min_norm_value(W, rows, use, steps):
+    u = _min_norm_direction(W, steps, (rows, use))
+    return jnp.max(jnp.sum(W * u, axis=1))
+
+
+@functools.lru_cache(maxsize=None)
+def _gated_min_norm(steps: int):
+    """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp).
+
+    Its batching rule does the work only for the grasps that need it: their indices are
+    compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
+    (T a quarter of the batch), so a batch where a quarter of the grasps need it costs a
+    quarter of the ungated min-norm part.  Nested vmaps (chains x candidates, a parameter
+    sweep over those) are flattened into one batch first.  Values equal the ungated ones
+    up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
+    differently shaped batch differently).
+    """
+
+    @jax.custom_batching.custom_vmap
+    def one(W, rows, use, need):
+        return jax.lax.cond(need, lambda: _min_norm_value(W, rows, use, steps),
+                            lambda: jnp.asarray(jnp.inf, W.dtype))
+
+    @jax.custom_batching.custom_vmap
+    def flat(W, rows, use, need):  # a flat batch (N, ...): the compacted solve
+        N = need.shape[0]
+        T = min(N, max(MIN_NORM_CHUNK_MIN, -(-N // MIN_NORM_CHUNKS)))
+        chunks = -(-N // T)
+        count = jnp.sum(need.astype(jnp.int32))
+        order = jnp.nonzero(need, size=chunks * T, fill_value=N)[0].astype(jnp.int32)
+        out = jnp.full((N,), jnp.inf, W.dtype)
+
+        def body(carry):
+            c, out = carry
+            ids = jax.lax.dynamic_slice(order, (c * T,), (T,))
+            safe = jnp.minimum(ids, N - 1)
+            vals = jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W[safe], rows[safe], use[safe])
+            return c + 1, out.at[ids].set(vals, mode="drop")  # padding ids (= N) are dropped
+
+        n_chunks = (count + T - 1) // T
+        return jax.lax.while_loop(lambda cr: cr[0] < n_chunks, body, (jnp.int32(0), out))[1]
+
+    def _broadcast(axis_size, in_batched, args):
+        return [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+
+    @flat.def_vmap
+    def flat_rule(axis_size, in_batched, *args):  # a vmap over a flat batch: merge the axes
+        args = _broadcast(axis_size, in_batched, args)
+        merged = [a.reshape((-1,) + a.shape[2:]) for a in args]
+        return flat(*merged).reshape(axis_size, -1), True
+
+    @one.def_vmap
+    def one_rule(axis_size, in_batched, *args):
+        return flat(*_broadcast(axis_size, in_batched, args)), True
+
+    return one
 
 
 def hull_quality(
@@ -993,6 +1149,38 @@ def l1_quality_unchecked(
     w = cone_wrenches(positions, jnp.asarray(normals, dtype), center, mu, radius, num_edges)
     levers = (positions - jnp.asarray(center, dtype)) / jnp.asarray(radius, dtype)
     return hull_quality(w, num_edges, settings, levers)
+
+
+def contact_tables_of(positions, normals, *, center, mu, radius, num_edges: int = 8) -> ContactTables:
+    """:class:`ContactTables` of contacts (..., 3) with inward normals: computed once per contact.
+
+    A caller that scores many grasps on a fixed set of contacts (the search, on the units of
+    the hierarchy) builds them once and gathers K of them per grasp for
+    :func:`quality_from_tables`; the result equals :func:`l1_quality_unchecked` on the
+    contacts' positions and normals up to float32 rounding.
+    """
+    positions = jnp.asarray(positions, jnp.float32)
+    w = cone_wrenches(positions[..., None, :], jnp.asarray(normals, jnp.float32)[..., None, :], center, mu,
+                      radius, num_edges)  # (..., E, 6)
+    return contact_tables(w, num_edges)
+
+
+def quality_from_tables(tables: ContactTables, num_edges: int = 8,
+                        settings: QualitySettings = QualitySettings()) -> jax.Array:
+    """Q of grasps given by their contacts' :class:`ContactTables` (..., K, ...): returns (...)."""
+    W = tables.wrenches
+    batch = W.shape[:-3]
+    K = W.shape[-3]
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[len(batch):]), tables)
+    dirs = jnp.asarray(_sample_directions(settings), W.dtype)
+
+    def one(t):
+        return _hull_quality_one(t.wrenches.reshape(K * num_edges, 6), num_edges, dirs, settings, t.lever,
+                                 t if K == 3 else None)
+
+    with jax.default_matmul_precision("highest"):
+        q = jax.vmap(one)(flat)
+    return q.reshape(batch)
 
 
 _l1_quality_jit = jax.jit(l1_quality_unchecked, static_argnames=("num_edges", "settings"))

@@ -137,6 +137,7 @@ class SearchData:
     mu: jax.Array  # () friction coefficient
     torque_scale: jax.Array  # () ρ of the wrench, largest point distance from the centre
     reach: object  # ReachabilityManifold: its distance field serves the fast residual
+    tables: _quality.ContactTables  # (L, Z, ...) each node's quality tables, built once
 
     @property
     def num_levels(self) -> int:
@@ -176,10 +177,27 @@ def objective(data: SearchData, params: Params, positions: jax.Array, normals: j
     return q - params.alpha * r, q, r
 
 
-def _evaluate(data, params, level: int, units, settings: SearchSettings):
+def objective_units(data: SearchData, params: Params, level: int, units: jax.Array,
+                    settings: SearchSettings = SearchSettings()):
+    """θ, Q and R of the grasp on the nodes ``units (K,)`` of ``level``: what a chain evaluates.
+
+    Equals :func:`objective` on the nodes' positions and normals up to float32 rounding; Q
+    comes from the nodes' precomputed :class:`fsjax.quality.ContactTables` (their cone
+    wrenches and the per-contact part of the K = 3 enumeration), built once in
+    :func:`prepare`, so a proposal pays only for the part that couples its contacts.
+    """
     pos = data.positions[level][units]
     nrm = data.normals[level][units]
-    return objective(data, params, pos, nrm, settings.num_edges, settings.quality)
+    if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
+        return objective(data, params, pos, nrm, settings.num_edges, settings.quality)
+    tables = jax.tree_util.tree_map(lambda a: a[level][units], data.tables)
+    q = _quality.quality_from_tables(tables, settings.num_edges, settings.quality)
+    r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
+    return q - params.alpha * r, q, r
+
+
+def _evaluate(data, params, level: int, units, settings: SearchSettings):
+    return objective_units(data, params, level, units, settings)
 
 
 # ----------------------------------------------------------------------------------------
@@ -441,17 +459,25 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         verbose=progress)
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
-    data = _search_data(tree.packed(), cloud, mu, manifold)
+    data = _search_data(tree.packed(), cloud, mu, manifold, num_edges)
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
 
 
-def _search_data(packed, cloud, mu: float, manifold) -> SearchData:
+def _search_data(packed, cloud, mu: float, manifold, num_edges: int = 8) -> SearchData:
     f32, i32 = jnp.float32, jnp.int32
     if np.any(np.asarray(packed.size) < 1):
         raise ValueError(f"the hierarchy has an empty level: level sizes {np.asarray(packed.size).tolist()}")
+    positions = jnp.asarray(packed.positions, f32)
+    normals = -jnp.asarray(packed.normals, f32)  # the hierarchy stores outward normals
+    # Padding nodes (beyond a level's size) have zero normals; give them a unit one so their
+    # (never read) tables stay finite.
+    pad = jnp.sum(normals * normals, axis=-1, keepdims=True) < 0.5
+    tables = jax.jit(_quality.contact_tables_of, static_argnames="num_edges")(
+        positions, jnp.where(pad, jnp.asarray([0.0, 0.0, 1.0], f32), normals), center=jnp.asarray(cloud.centroid, f32),
+        mu=f32(mu), radius=f32(cloud.radius), num_edges=int(num_edges))
     return SearchData(
-        positions=jnp.asarray(packed.positions, f32),
-        normals=-jnp.asarray(packed.normals, f32),  # the hierarchy stores outward normals
+        positions=positions,
+        normals=normals,
         size=jnp.asarray(packed.size, i32),
         child_start=jnp.asarray(packed.child_start, i32),
         child_count=jnp.asarray(packed.child_count, i32),
@@ -461,6 +487,7 @@ def _search_data(packed, cloud, mu: float, manifold) -> SearchData:
         mu=f32(mu),
         torque_scale=f32(cloud.radius),
         reach=manifold,
+        tables=tables,
     )
 
 

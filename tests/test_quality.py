@@ -208,6 +208,56 @@ def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
             np.testing.assert_allclose(q(method, 0)[inside], ref[inside], rtol=1e-4)
 
 
+def test_contact_tables_path_equals_direct(bunny_units):
+    """Q from per-contact precomputed tables (the search's path) equals Q from the contacts."""
+    pos, nrm, c, rho = bunny_units
+    rng = np.random.default_rng(21)
+    for K in (3, 4):
+        units = rng.choice(len(pos), size=(300, K))
+        args = dict(center=jnp.asarray(c, jnp.float32), mu=0.5, radius=rho)
+        tables = Q.contact_tables_of(pos, nrm, **args)  # once per contact
+        gathered = jax.tree_util.tree_map(lambda a: a[units], tables)  # (300, K, ...)
+        q_tab = np.asarray(jax.jit(Q.quality_from_tables)(gathered))
+        q_dir = np.asarray(Q.l1_quality(pos[units], nrm[units], **args))
+        assert q_tab.shape == (300,) and np.isfinite(q_tab).all()
+        q_ex = Q.l1_quality_exact(pos[units], nrm[units], **args)
+        if K == 3:  # the exact enumeration: equal up to rounding, and to the reference
+            np.testing.assert_allclose(q_tab, q_dir, atol=2e-6, rtol=1e-5)
+            assert_close_to_exact(q_tab, q_ex)
+        else:  # the vertex walk (not exact): rounding may end a walk elsewhere, rarely
+            assert np.mean(np.abs(q_tab - q_dir) <= 2e-6) > 0.97
+            assert np.all(q_tab >= q_ex - 1e-6)  # an upper bound either way
+
+
+def test_gated_min_norm_equals_ungated():
+    """The min-norm part solved only where needed, in compacted chunks, under nested vmaps."""
+    rng = np.random.default_rng(22)
+    N = 1200  # chunks of 300: the grasps that need it fill 2 to 4 of them
+    p, n = sphere_grasps(rng, N)
+    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
+    # the kernel's own warm starts: the farthest separating facet, where there is one
+    q_enum, best = jax.vmap(lambda w: Q._enumerated_quality(w, 8, True))(W)
+    rows = jnp.asarray(Q._pattern_wrenches(8))[best]
+    use = q_enum < 0
+    need = ~(q_enum > 0)
+    assert 0.3 < float(jnp.mean(need)) < 0.8
+    steps = Q.MIN_NORM_STEPS_WARM
+    want = np.asarray(jax.vmap(lambda w, r, u: Q._min_norm_value(w, r, u, steps))(W, rows, use))
+    want = np.where(np.asarray(need), want, np.inf)
+    gated = Q._gated_min_norm(steps)
+    got = np.asarray(jax.jit(jax.vmap(gated))(W, rows, use, need))
+    # the same per-grasp solve; only XLA's rounding may differ with the batch's shape
+    np.testing.assert_array_equal(np.isinf(got), ~np.asarray(need))
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    nested = jax.jit(jax.vmap(jax.vmap(gated)))  # e.g. chains x candidates
+    shape = (40, 30)
+    got2 = np.asarray(nested(W.reshape(shape + W.shape[1:]), rows.reshape(shape + (6,)), use.reshape(shape),
+                             need.reshape(shape)))
+    np.testing.assert_allclose(got2.reshape(-1), want, atol=1e-6, rtol=0)
+    for i in (0, int(np.argmax(np.asarray(need)))):  # unbatched: one grasp
+        np.testing.assert_allclose(float(gated(W[i], rows[i], use[i], need[i])), want[i], atol=1e-6, rtol=0)
+
+
 def test_two_contacts_never_force_close():
     rng = np.random.default_rng(6)
     p, n = sphere_grasps(rng, 40, 2)

@@ -34,11 +34,9 @@ def _jitted(name, **static):
 
 
 def _theta_oracle(problem, params):
-    obj = jax.jit(lambda p, n: search.objective(problem.data, params, p, n, SETTINGS.num_edges,
-                                                  SETTINGS.quality)[0])
-    pos = np.asarray(problem.data.positions)
-    nrm = np.asarray(problem.data.normals)
-    return lambda level, units: float(obj(pos[level][list(units)], nrm[level][list(units)]))
+    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, SETTINGS)[0],
+                  static_argnums=0)
+    return lambda level, units: float(obj(int(level), jnp.asarray(list(units), jnp.int32)))
 
 
 def test_kernel_matches_sequential_reference(problem, params):
