@@ -1022,11 +1022,13 @@ def _hull_quality_one(
     if steps is None:
         steps = MIN_NORM_STEPS_WARM if start is not None else MIN_NORM_STEPS_COLD
     if start is not None and steps > 0:
-        # Only grasps the enumeration leaves undecided (no facet supports every contact, so the
-        # origin is outside W or W is flat) need the min-norm part: under vmap, they alone are
-        # solved (:func:`_gated_min_norm`).
+        # Only grasps the enumeration leaves undecided need the min-norm part: a separating
+        # facet (value < 0: the origin is outside W) or no facet at all (+inf: W is flat, e.g.
+        # frictionless or coincident contacts).  Under vmap they alone are solved
+        # (:func:`_gated_min_norm`).
         rows, use = start
-        cand.append(_gated_min_norm(steps)(W, rows, use, ~(q_enum > 0)))
+        decided = (q_enum > 0) & jnp.isfinite(q_enum)
+        cand.append(_gated_min_norm(steps)(W, rows, use, ~decided))
     else:
         u = _min_norm_direction(W, steps, start)
         cand.append(jnp.max(jnp.sum(W * u, axis=1)))

@@ -239,7 +239,7 @@ def test_gated_min_norm_equals_ungated():
     q_enum, best = jax.vmap(lambda w: Q._enumerated_quality(w, 8, True))(W)
     rows = jnp.asarray(Q._pattern_wrenches(8))[best]
     use = q_enum < 0
-    need = ~(q_enum > 0)
+    need = ~((q_enum > 0) & jnp.isfinite(q_enum))
     assert 0.3 < float(jnp.mean(need)) < 0.8
     steps = Q.MIN_NORM_STEPS_WARM
     want = np.asarray(jax.vmap(lambda w, r, u: Q._min_norm_value(w, r, u, steps))(W, rows, use))
