@@ -79,6 +79,7 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="*", default=[100_000])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--dump-hlo", action="store_true", help="write the optimised HLO of Q default (gzip)")
+    ap.add_argument("--parts", nargs="*", default=None, help="a subset of the parts, spaces as _ (default: all)")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     problem = search.prepare("bunny", radius="r1")
@@ -103,6 +104,8 @@ def main(argv=None):
             "objective": (jax.vmap(lambda p, n: search.objective(d, params, p, n, 8)), (pos, nrm)),
             "objective (tables)": (jax.vmap(lambda u: search.objective_units(d, params, 0, u, settings)), (units,)),
             "Q default": (lambda p, n: Q.l1_quality_unchecked(p, n, **qkw), (pos, nrm)),
+            "Q loop_scalars": (lambda p, n: Q.l1_quality_unchecked(
+                p, n, **qkw, settings=Q.QualitySettings(min_norm_loop="scalars")), (pos, nrm)),
             "Q no_min_norm": (lambda p, n: Q.l1_quality_unchecked(
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),
             "enumeration": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True)), (W,)),
@@ -111,6 +114,8 @@ def main(argv=None):
             "search step": (jax.vmap(lambda k, s: search.step(k, s, d, params, level=0, settings=settings)[0]),
                             (keys, state)),
         }
+        if args.parts:
+            parts = {k: v for k, v in parts.items() if k in args.parts or k.replace(" ", "_") in args.parts}
         for name, (fn, a) in parts.items():
             try:
                 dump = args.out / f"hlo_q_default_{dev.platform}.txt.gz" if args.dump_hlo and name == "Q default" else None

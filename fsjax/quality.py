@@ -111,6 +111,10 @@ class QualitySettings:
             of each group of them; "sample": the whole method).
         min_norm_steps: Wolfe cycles of the min-norm-point (outside) part; None: 16 when
             the K = 3 enumeration warm-starts it, else 24 (``MIN_NORM_STEPS_*``); 0: none.
+        min_norm_loop: how the Wolfe cycles run (the values are the same): "scalars" (a loop
+            carrying ~100 per-grasp scalars), "packed" (a loop carrying them packed into 7
+            arrays), "unrolled" (straight-line code, several times the compile time); "auto":
+            "scalars" on the CPU, "packed" elsewhere (see :func:`_min_norm_direction`).
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -120,9 +124,13 @@ class QualitySettings:
     lp_steps: int = 8
     num_directions: int = 64
     min_norm_steps: int | None = None
+    min_norm_loop: str = "auto"
     seed: int = 0
 
     def __post_init__(self):
+        if self.min_norm_loop not in ("auto", "scalars", "packed", "unrolled"):
+            raise ValueError(f"QualitySettings.min_norm_loop must be auto, scalars, packed or unrolled, "
+                             f"got {self.min_norm_loop!r}")
         if self.method not in METHODS:
             raise ValueError(f"QualitySettings.method must be one of {METHODS}, got {self.method!r}")
         steps = (self.walk_steps, self.lp_steps, self.min_norm_steps or 0)
@@ -592,7 +600,7 @@ def _solve_patterns(nu, cols, vdirs, y0):
     return coef, y, _dot_l(y, y)
 
 
-def _solve_patterns_factored(nu, cols, vdirs, y0):
+def _solve_patterns_factored(nu, cols, vdirs, y0, barrier: bool = True):
     """:func:`_solve_patterns`' coefficients and |y|^2, the shared factors computed once.
 
     A pattern's three free directions come from different grid axes, so every quantity of
@@ -617,7 +625,9 @@ def _solve_patterns_factored(nu, cols, vdirs, y0):
         ga=_dot_l(y0, va), gb=_dot_l(y0, vb), gc=_dot_l(y0, vc),
         Gaa=_dot_l(va, va), Gbb=_dot_l(vb, vb), Gcc=_dot_l(vc, vc),
         Gab=_dot_l(va, vb), Gac=_dot_l(va, vc), Gbc=_dot_l(vb, vc), yy=_dot_l(y0, y0))
-    f = jax.lax.optimization_barrier(factors)
+    # (Where every factor already lives on the full grid, as for the gon-edge-vertex patterns,
+    # materialising them would only add memory traffic: ``barrier=False``.)
+    f = jax.lax.optimization_barrier(factors) if barrier else factors
     inv = 1.0 / _dot_l(ca, f["xbc"])
     ta, tb, tc = f["na"] * inv, f["nb"] * inv, f["nc"] * inv
     norm2 = (f["yy"] + 2.0 * (ta * f["ga"] + tb * f["gb"] + tc * f["gc"])
@@ -673,7 +683,7 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
     with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
     from a neighbouring facet by that coefficient.
     """
-    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0)
+    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0, barrier=kinds == ("edge", "edge", "edge"))
     tan = math.tan(math.pi / num_edges)
     sup = sep = None
     for i, kind in enumerate(kinds):
@@ -761,9 +771,12 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
             cols = (comps(cd, k2, (E, 1)), comps(c1, k3, (1, E)), comps(c2, k3, (1, E)))
             vdirs = (comps(vd, k2, (E, 1)), comps(v1, k3, (1, E)), comps(v2, k3, (1, E)))
             parts.append(values(cols, vdirs, ("edge", "v1", "v2")))
-    # Materialise the candidates' values before reducing them: the min and the argmin fused
-    # into the candidates' expression made XLA's CPU code many times slower.
-    vals = jax.lax.optimization_barrier(jnp.concatenate(parts))
+    # On the CPU, materialise the candidates' values before reducing them: the min and the
+    # argmin fused into the candidates' expression made XLA's CPU code many times slower.
+    # On accelerators the reduction reads them straight from the fused expression.
+    vals = jnp.concatenate(parts)
+    if _on_cpu():
+        vals = jax.lax.optimization_barrier(vals)
     return jnp.min(vals), jnp.argmin(vals).astype(jnp.int32)
 
 
@@ -831,7 +844,7 @@ def _corral_geometry_l(P, active, tol):
     return x, alpha, q_rows
 
 
-def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
+def _min_norm_direction(W: jax.Array, steps: int, start=None, loop: str = "scalars") -> jax.Array:
     """u ~ -x*/|x*| for x* the min-norm point of conv(W): Wolfe's algorithm (1976), batched.
 
     The corral (affinely independent wrenches whose affine hull's min-norm point is x) lives
@@ -937,7 +950,29 @@ def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
             jnp.where(done, major, ok), done)
 
     init = (idx, lam, P, x, Qc, major, jnp.asarray(False))
-    _, _, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    if loop == "unrolled" or not steps:
+        # Straight-line code: no loop-carried state at all.
+        _, _, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init, unroll=True if steps else None)
+    elif loop == "scalars":
+        _, _, _, x, Qc, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    else:
+        # "packed": the loop carries its state packed into 7 arrays.  Carried as ~100
+        # separate per-grasp scalars, many of them starting from one shared zero, XLA's GPU
+        # code began every loop with 53 copy kernels (seen on an H200) to give each its own
+        # buffer; packed, XLA's CPU code ran 4-5x slower, so "auto" keeps scalars there.
+        def pack(c):
+            idx, lam, P, x, Qc, major, done = c
+            return (jnp.stack(idx), jnp.stack(lam), jnp.stack([jnp.stack(p) for p in P]), jnp.stack(x),
+                    jnp.stack([jnp.stack(q) for q in Qc]), major, done)
+
+        def unpack(c):
+            idx, lam, P, x, Qc, major, done = c
+            return ([idx[s] for s in range(m)], [lam[s] for s in range(m)],
+                    [[P[s, k] for k in range(6)] for s in range(m)], [x[k] for k in range(6)],
+                    [[Qc[s, k] for k in range(6)] for s in range(m)], major, done)
+
+        out = jax.lax.fori_loop(0, steps, lambda i, c: pack(body(i, unpack(c))), pack(init))
+        _, _, _, x, Qc, _, _ = unpack(out)
     x = jnp.stack(x)
     u = _unit(-x)
     Qm = jnp.stack([jnp.stack(q) for q in Qc])
@@ -1028,32 +1063,48 @@ def _hull_quality_one(
         # (:func:`_gated_min_norm`).
         rows, use = start
         decided = (q_enum > 0) & jnp.isfinite(q_enum)
-        cand.append(_gated_min_norm(steps)(W, rows, use, ~decided))
+        cand.append(_gated_min_norm(steps, _loop(settings))(W, rows, use, ~decided))
     else:
-        u = _min_norm_direction(W, steps, start)
+        u = _min_norm_direction(W, steps, start, _loop(settings))
         cand.append(jnp.max(jnp.sum(W * u, axis=1)))
     return jnp.min(jnp.stack(cand))
 
 
 # Under vmap the gated min-norm part solves the grasps that need it in chunks of this fraction
 # of the batch (at least MIN_NORM_CHUNK_MIN grasps), as many chunks as they fill.
-MIN_NORM_CHUNKS = 4
+MIN_NORM_CHUNKS = 2
 MIN_NORM_CHUNK_MIN = 256
 
 
-def _min_norm_value(W, rows, use, steps):
-    u = _min_norm_direction(W, steps, (rows, use))
+def _loop(settings: QualitySettings) -> str:
+    if settings.min_norm_loop != "auto":
+        return settings.min_norm_loop
+    return "scalars" if _on_cpu() else "packed"
+
+
+def _on_cpu() -> bool:
+    """Whether XLA compiles for the CPU (at trace time).
+
+    A few layout choices below are taken per backend, never the arithmetic: XLA's CPU and GPU
+    code generators prefer different materialisation and loop-state layouts (measured).
+    """
+    return jax.default_backend() == "cpu"
+
+
+def _min_norm_value(W, rows, use, steps, loop="scalars"):
+    u = _min_norm_direction(W, steps, (rows, use), loop)
     return jnp.max(jnp.sum(W * u, axis=1))
 
 
 @functools.lru_cache(maxsize=None)
-def _gated_min_norm(steps: int):
+def _gated_min_norm(steps: int, loop: str = "scalars"):
     """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp).
 
     Its batching rule does the work only for the grasps that need it: their indices are
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T a quarter of the batch), so a batch where a quarter of the grasps need it costs a
-    quarter of the ungated min-norm part.  Nested vmaps (chains x candidates, a parameter
+    (T half the batch: each chunk costs a fixed number of kernel launches, which on a GPU
+    outweighs the work of a small chunk), so a batch where at most half of the grasps need it
+    costs half of the ungated min-norm part.  Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
     up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
     differently shaped batch differently).
@@ -1061,7 +1112,7 @@ def _gated_min_norm(steps: int):
 
     @jax.custom_batching.custom_vmap
     def one(W, rows, use, need):
-        return jax.lax.cond(need, lambda: _min_norm_value(W, rows, use, steps),
+        return jax.lax.cond(need, lambda: _min_norm_value(W, rows, use, steps, loop),
                             lambda: jnp.asarray(jnp.inf, W.dtype))
 
     @jax.custom_batching.custom_vmap
@@ -1077,7 +1128,7 @@ def _gated_min_norm(steps: int):
             c, out = carry
             ids = jax.lax.dynamic_slice(order, (c * T,), (T,))
             safe = jnp.minimum(ids, N - 1)
-            vals = jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W[safe], rows[safe], use[safe])
+            vals = jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps, loop))(W[safe], rows[safe], use[safe])
             return c + 1, out.at[ids].set(vals, mode="drop")  # padding ids (= N) are dropped
 
         n_chunks = (count + T - 1) // T

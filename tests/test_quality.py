@@ -258,6 +258,20 @@ def test_gated_min_norm_equals_ungated():
         np.testing.assert_allclose(float(gated(W[i], rows[i], use[i], need[i])), want[i], atol=1e-6, rtol=0)
 
 
+def test_min_norm_loop_layouts_agree():
+    """The Wolfe cycles as a loop of scalars, a packed loop or straight-line code: same values."""
+    rng = np.random.default_rng(23)
+    p, n = sphere_grasps(rng, 200)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    q = {loop: np.asarray(Q.l1_quality(p, n, **args, settings=Q.QualitySettings(min_norm_loop=loop)))
+         for loop in ("scalars", "packed", "unrolled")}
+    assert np.mean(q["scalars"] < 0) > 0.2  # the min-norm part decides these
+    np.testing.assert_allclose(q["packed"], q["scalars"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(q["unrolled"], q["scalars"], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="min_norm_loop"):
+        Q.QualitySettings(min_norm_loop="fast")
+
+
 def test_two_contacts_never_force_close():
     rng = np.random.default_rng(6)
     p, n = sphere_grasps(rng, 40, 2)
