@@ -104,8 +104,8 @@ def main(argv=None):
             "objective": (jax.vmap(lambda p, n: search.objective(d, params, p, n, 8)), (pos, nrm)),
             "objective (tables)": (jax.vmap(lambda u: search.objective_units(d, params, 0, u, settings)), (units,)),
             "Q default": (lambda p, n: Q.l1_quality_unchecked(p, n, **qkw), (pos, nrm)),
-            "Q loop_scalars": (lambda p, n: Q.l1_quality_unchecked(
-                p, n, **qkw, settings=Q.QualitySettings(min_norm_loop="scalars")), (pos, nrm)),
+            "Q loop_packed": (lambda p, n: Q.l1_quality_unchecked(
+                p, n, **qkw, settings=Q.QualitySettings(min_norm_loop="packed")), (pos, nrm)),
             "Q no_min_norm": (lambda p, n: Q.l1_quality_unchecked(
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),
             "enumeration": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True)), (W,)),

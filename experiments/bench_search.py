@@ -42,7 +42,7 @@ def main(argv=None):
     ap.add_argument("--reference-chains", type=int, default=None)
     ap.add_argument("--chain-block", type=int, default=None, help="SearchSettings.chain_block")
     ap.add_argument("--variants", nargs="*", default=None,
-                    help="subset of the Q variants (default, no_min_norm, edges4, loop_scalars)")
+                    help="subset of the Q variants (default, no_min_norm, edges4, loop_packed, loop_unrolled)")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
@@ -58,12 +58,15 @@ def main(argv=None):
         "default": base,
         "no_min_norm": dataclasses.replace(base, quality=QualitySettings(min_norm_steps=0)),
         "edges4": dataclasses.replace(base, num_edges=4),
-        # the min-norm part's loop carrying ~100 scalars (the CPU's layout) instead of the
-        # packed state the default uses on accelerators
-        "loop_scalars": dataclasses.replace(base, quality=QualitySettings(min_norm_loop="scalars")),
+        # the min-norm part's loop with its state packed into 7 arrays (no copies at loop entry
+        # on a GPU; slower on the CPU), and unrolled (no device loop; longer compiles)
+        "loop_packed": dataclasses.replace(base, quality=QualitySettings(min_norm_loop="packed")),
+        "loop_unrolled": dataclasses.replace(base, quality=QualitySettings(min_norm_loop="unrolled")),
     }
     if args.quick:
         variants = {"default": base}
+    if not args.variants:
+        variants.pop("loop_unrolled", None)  # on request only: its compile takes minutes
     if args.variants:
         variants = {k: v for k, v in variants.items() if k in args.variants}
     settings = base

@@ -111,10 +111,10 @@ class QualitySettings:
             of each group of them; "sample": the whole method).
         min_norm_steps: Wolfe cycles of the min-norm-point (outside) part; None: 16 when
             the K = 3 enumeration warm-starts it, else 24 (``MIN_NORM_STEPS_*``); 0: none.
-        min_norm_loop: how the Wolfe cycles run (the values are the same): "scalars" (a loop
-            carrying ~100 per-grasp scalars), "packed" (a loop carrying them packed into 7
-            arrays), "unrolled" (straight-line code, several times the compile time); "auto":
-            "scalars" on the CPU, "packed" elsewhere (see :func:`_min_norm_direction`).
+        min_norm_loop: how the Wolfe cycles run (the values are the same): "scalars" (the
+            default: a loop carrying ~100 per-grasp scalars), "packed" (a loop carrying them
+            packed into 7 arrays), "unrolled" (straight-line code, several times the compile
+            time).  See :func:`_min_norm_direction` for what each is for.
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -124,12 +124,12 @@ class QualitySettings:
     lp_steps: int = 8
     num_directions: int = 64
     min_norm_steps: int | None = None
-    min_norm_loop: str = "auto"
+    min_norm_loop: str = "scalars"
     seed: int = 0
 
     def __post_init__(self):
-        if self.min_norm_loop not in ("auto", "scalars", "packed", "unrolled"):
-            raise ValueError(f"QualitySettings.min_norm_loop must be auto, scalars, packed or unrolled, "
+        if self.min_norm_loop not in ("scalars", "packed", "unrolled"):
+            raise ValueError(f"QualitySettings.min_norm_loop must be scalars, packed or unrolled, "
                              f"got {self.min_norm_loop!r}")
         if self.method not in METHODS:
             raise ValueError(f"QualitySettings.method must be one of {METHODS}, got {self.method!r}")
@@ -600,7 +600,7 @@ def _solve_patterns(nu, cols, vdirs, y0):
     return coef, y, _dot_l(y, y)
 
 
-def _solve_patterns_factored(nu, cols, vdirs, y0, barrier: bool = True):
+def _solve_patterns_factored(nu, cols, vdirs, y0):
     """:func:`_solve_patterns`' coefficients and |y|^2, the shared factors computed once.
 
     A pattern's three free directions come from different grid axes, so every quantity of
@@ -625,9 +625,7 @@ def _solve_patterns_factored(nu, cols, vdirs, y0, barrier: bool = True):
         ga=_dot_l(y0, va), gb=_dot_l(y0, vb), gc=_dot_l(y0, vc),
         Gaa=_dot_l(va, va), Gbb=_dot_l(vb, vb), Gcc=_dot_l(vc, vc),
         Gab=_dot_l(va, vb), Gac=_dot_l(va, vc), Gbc=_dot_l(vb, vc), yy=_dot_l(y0, y0))
-    # (Where every factor already lives on the full grid, as for the gon-edge-vertex patterns,
-    # materialising them would only add memory traffic: ``barrier=False``.)
-    f = jax.lax.optimization_barrier(factors) if barrier else factors
+    f = jax.lax.optimization_barrier(factors)
     inv = 1.0 / _dot_l(ca, f["xbc"])
     ta, tb, tc = f["na"] * inv, f["nb"] * inv, f["nc"] * inv
     norm2 = (f["yy"] + 2.0 * (ta * f["ga"] + tb * f["gb"] + tc * f["gc"])
@@ -683,7 +681,7 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
     with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
     from a neighbouring facet by that coefficient.
     """
-    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0, barrier=kinds == ("edge", "edge", "edge"))
+    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0)
     tan = math.tan(math.pi / num_edges)
     sup = sep = None
     for i, kind in enumerate(kinds):
@@ -771,12 +769,9 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
             cols = (comps(cd, k2, (E, 1)), comps(c1, k3, (1, E)), comps(c2, k3, (1, E)))
             vdirs = (comps(vd, k2, (E, 1)), comps(v1, k3, (1, E)), comps(v2, k3, (1, E)))
             parts.append(values(cols, vdirs, ("edge", "v1", "v2")))
-    # On the CPU, materialise the candidates' values before reducing them: the min and the
-    # argmin fused into the candidates' expression made XLA's CPU code many times slower.
-    # On accelerators the reduction reads them straight from the fused expression.
-    vals = jnp.concatenate(parts)
-    if _on_cpu():
-        vals = jax.lax.optimization_barrier(vals)
+    # Materialise the candidates' values before reducing them: the min and the argmin fused
+    # into the candidates' expression made XLA's CPU code many times slower.
+    vals = jax.lax.optimization_barrier(jnp.concatenate(parts))
     return jnp.min(vals), jnp.argmin(vals).astype(jnp.int32)
 
 
@@ -958,8 +953,9 @@ def _min_norm_direction(W: jax.Array, steps: int, start=None, loop: str = "scala
     else:
         # "packed": the loop carries its state packed into 7 arrays.  Carried as ~100
         # separate per-grasp scalars, many of them starting from one shared zero, XLA's GPU
-        # code began every loop with 53 copy kernels (seen on an H200) to give each its own
-        # buffer; packed, XLA's CPU code ran 4-5x slower, so "auto" keeps scalars there.
+        # code begins every loop with 53 copy kernels (read in the H200's optimised HLO) to
+        # give each its own buffer; packed, that goes away, but XLA's CPU code ran 4-5x
+        # slower, and on a GPU it is not yet timed: the default stays "scalars".
         def pack(c):
             idx, lam, P, x, Qc, major, done = c
             return (jnp.stack(idx), jnp.stack(lam), jnp.stack([jnp.stack(p) for p in P]), jnp.stack(x),
@@ -1072,23 +1068,12 @@ def _hull_quality_one(
 
 # Under vmap the gated min-norm part solves the grasps that need it in chunks of this fraction
 # of the batch (at least MIN_NORM_CHUNK_MIN grasps), as many chunks as they fill.
-MIN_NORM_CHUNKS = 2
+MIN_NORM_CHUNKS = 4
 MIN_NORM_CHUNK_MIN = 256
 
 
 def _loop(settings: QualitySettings) -> str:
-    if settings.min_norm_loop != "auto":
-        return settings.min_norm_loop
-    return "scalars" if _on_cpu() else "packed"
-
-
-def _on_cpu() -> bool:
-    """Whether XLA compiles for the CPU (at trace time).
-
-    A few layout choices below are taken per backend, never the arithmetic: XLA's CPU and GPU
-    code generators prefer different materialisation and loop-state layouts (measured).
-    """
-    return jax.default_backend() == "cpu"
+    return settings.min_norm_loop
 
 
 def _min_norm_value(W, rows, use, steps, loop="scalars"):
@@ -1102,9 +1087,9 @@ def _gated_min_norm(steps: int, loop: str = "scalars"):
 
     Its batching rule does the work only for the grasps that need it: their indices are
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T half the batch: each chunk costs a fixed number of kernel launches, which on a GPU
-    outweighs the work of a small chunk), so a batch where at most half of the grasps need it
-    costs half of the ungated min-norm part.  Nested vmaps (chains x candidates, a parameter
+    (T a quarter of the batch), so a batch where a quarter of the grasps need it costs a
+    quarter of the ungated min-norm part.  (Each chunk also costs a fixed number of kernel
+    launches, about 150 on the H200: with few grasps per chunk, fewer larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
     up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
     differently shaped batch differently).
