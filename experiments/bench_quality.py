@@ -1,7 +1,9 @@
 """Benchmark of the grasp quality Q_μ (fsjax.quality): the jitted kernel beside the exact reference.
 
 Runs on whatever JAX platform is present.  K = 3 contacts, E = 8 cone edges, random grasps on
-the unit sphere (the kernel's cost does not depend on the data: every loop has a fixed length).
+the unit sphere, about half of them force closed.  The default kernel's cost depends on that
+share: its min-norm part runs only for the grasps the facet enumeration leaves undecided
+(the others' loops all have fixed lengths).
 Timed: the jit-internal entry ``l1_quality_unchecked`` on device-resident arrays (the search's
 use) for a few settings, after a warm-up compile, with ``block_until_ready``; and the exact
 numpy/scipy reference ``l1_quality_exact`` on the host, in the same run.
