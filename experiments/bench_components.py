@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import re
 import time
 from pathlib import Path
@@ -130,10 +129,7 @@ def main(argv=None):
             result["rows"].append(dict(part=name, batch=B, evals_per_s=B / r["seconds"], **r))
             print(f"{name:<22}{B:>9}{r['seconds'] * 1e3:>10.2f}{B / r['seconds']:>12.3e}{str(r['kernels']):>9}"
                   f"{r.get('xla_flops_per_eval', float('nan')):>11.3g}{r.get('xla_bytes_per_eval', float('nan')):>11.3g}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"components_{result['platform']}.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    provenance.write_json(args.out, f"components_{result['platform']}.json", result)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import time
@@ -153,10 +152,7 @@ def main(argv=None):
     ex = time_exact(exact_count)
     result["exact"] = ex
     print(f"{'exact (host)':<14}{ex['count']:>10}{ex['seconds']:>12.4f}{ex['evals_per_s']:>14.3e}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"quality_bench_{result['platform']}{'_quick' if args.quick else ''}.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    provenance.write_json(args.out, f"quality_bench_{result['platform']}{'_quick' if args.quick else ''}.json", result)
 
 
 if __name__ == "__main__":

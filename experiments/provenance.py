@@ -28,3 +28,15 @@ def commit(*paths: str) -> str:
                                text=True, cwd=ROOT).stdout.strip()
         head += "+dirty" if dirty else ""
     return head
+
+
+def write_json(folder: Path, name: str, result: dict) -> Path:
+    """Write one experiment's result dict as ``folder/name`` (indented JSON) and say where."""
+    import json
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(json.dumps(result, indent=1))
+    print(f"wrote {path}")
+    return path
