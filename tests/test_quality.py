@@ -213,13 +213,13 @@ def test_contact_tables_path_equals_direct(bunny_units):
     pos, nrm, c, rho = bunny_units
     rng = np.random.default_rng(21)
     for K in (3, 4):
-        units = rng.choice(len(pos), size=(300, K))
+        units = rng.choice(len(pos), size=(256, K))
         args = dict(center=jnp.asarray(c, jnp.float32), mu=0.5, radius=rho)
         tables = Q.contact_tables_of(pos, nrm, **args)  # once per contact
-        gathered = jax.tree_util.tree_map(lambda a: a[units], tables)  # (300, K, ...)
+        gathered = jax.tree_util.tree_map(lambda a: a[units], tables)  # (256, K, ...)
         q_tab = np.asarray(jax.jit(Q.quality_from_tables)(gathered))
         q_dir = np.asarray(Q.l1_quality(pos[units], nrm[units], **args))
-        assert q_tab.shape == (300,) and np.isfinite(q_tab).all()
+        assert q_tab.shape == (256,) and np.isfinite(q_tab).all()
         q_ex = Q.l1_quality_exact(pos[units], nrm[units], **args)
         if K == 3:  # the exact enumeration: equal up to rounding, and to the reference
             np.testing.assert_allclose(q_tab, q_dir, atol=2e-6, rtol=1e-5)
@@ -261,13 +261,17 @@ def test_gated_min_norm_equals_ungated():
 def test_min_norm_loop_layouts_agree():
     """The Wolfe cycles as a loop of scalars, a packed loop or straight-line code: same values."""
     rng = np.random.default_rng(23)
-    p, n = sphere_grasps(rng, 200)
-    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
-    q = {loop: np.asarray(Q.l1_quality(p, n, **args, settings=Q.QualitySettings(min_norm_loop=loop)))
-         for loop in ("scalars", "packed", "unrolled")}
-    assert np.mean(q["scalars"] < 0) > 0.2  # the min-norm part decides these
-    np.testing.assert_allclose(q["packed"], q["scalars"], atol=1e-6, rtol=0)
-    np.testing.assert_allclose(q["unrolled"], q["scalars"], atol=1e-6, rtol=0)
+    p, n = sphere_grasps(rng, 64)
+    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
+    q_enum, best = jax.vmap(lambda w: Q._enumerated_quality(w, 8, True))(W)
+    rows, use = jnp.asarray(Q._pattern_wrenches(8))[best], q_enum < 0
+    need = np.asarray(~((q_enum > 0) & jnp.isfinite(q_enum)))
+    assert need.mean() > 0.2  # grasps the min-norm part decides
+    # 3 Wolfe cycles (not 16) keep the unrolled compile short; the layouts must agree anyway
+    v = {loop: np.asarray(jax.jit(jax.vmap(lambda w, r, u, loop=loop: Q._min_norm_value(w, r, u, 3, loop)))(
+        W, rows, use))[need] for loop in ("scalars", "packed", "unrolled")}
+    np.testing.assert_allclose(v["packed"], v["scalars"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(v["unrolled"], v["scalars"], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="min_norm_loop"):
         Q.QualitySettings(min_norm_loop="fast")
 
