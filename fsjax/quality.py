@@ -1059,9 +1059,9 @@ def _hull_quality_one(
         # (:func:`_gated_min_norm`).
         rows, use = start
         decided = (q_enum > 0) & jnp.isfinite(q_enum)
-        cand.append(_gated_min_norm(steps, _loop(settings))(W, rows, use, ~decided))
+        cand.append(_gated_min_norm(steps, settings.min_norm_loop)(W, rows, use, ~decided))
     else:
-        u = _min_norm_direction(W, steps, start, _loop(settings))
+        u = _min_norm_direction(W, steps, start, settings.min_norm_loop)
         cand.append(jnp.max(jnp.sum(W * u, axis=1)))
     return jnp.min(jnp.stack(cand))
 
@@ -1070,10 +1070,6 @@ def _hull_quality_one(
 # of the batch (at least MIN_NORM_CHUNK_MIN grasps), as many chunks as they fill.
 MIN_NORM_CHUNKS = 4
 MIN_NORM_CHUNK_MIN = 256
-
-
-def _loop(settings: QualitySettings) -> str:
-    return settings.min_norm_loop
 
 
 def _min_norm_value(W, rows, use, steps, loop="scalars"):
@@ -1153,15 +1149,19 @@ def hull_quality(
         return _hull_quality(wrenches, num_edges, settings, levers)
 
 
-def _hull_quality(wrenches, num_edges, settings, levers):
+def _hull_quality(wrenches, num_edges, settings, levers, tables=None):
+    """The batch of :func:`hull_quality`, flattened and vmapped; ``tables`` (..., K, ...) optional."""
     dirs = jnp.asarray(_sample_directions(settings), wrenches.dtype)
     batch = wrenches.shape[:-2]
-    flat = wrenches.reshape((-1,) + wrenches.shape[-2:])
-    if levers is None:
-        q = jax.vmap(lambda W: _hull_quality_one(W, num_edges, dirs, settings))(flat)
-    else:
-        lev = jnp.broadcast_to(levers, batch + levers.shape[-2:]).reshape((-1,) + levers.shape[-2:])
-        q = jax.vmap(lambda W, r: _hull_quality_one(W, num_edges, dirs, settings, r))(flat, lev)
+
+    def flat(a, trailing):  # broadcast to the batch, then one leading axis
+        a = jnp.broadcast_to(a, batch + a.shape[a.ndim - trailing:])
+        return a.reshape((-1,) + a.shape[len(batch):])
+
+    W = flat(wrenches, 2)
+    lev = None if levers is None else flat(levers, 2)
+    tab = None if tables is None else jax.tree_util.tree_map(lambda a: flat(a, a.ndim - len(batch)), tables)
+    q = jax.vmap(lambda W, r, t: _hull_quality_one(W, num_edges, dirs, settings, r, t))(W, lev, tab)
     return q.reshape(batch)
 
 
@@ -1206,19 +1206,10 @@ def contact_tables_of(positions, normals, *, center, mu, radius, num_edges: int 
 def quality_from_tables(tables: ContactTables, num_edges: int = 8,
                         settings: QualitySettings = QualitySettings()) -> jax.Array:
     """Q of grasps given by their contacts' :class:`ContactTables` (..., K, ...): returns (...)."""
-    W = tables.wrenches
-    batch = W.shape[:-3]
-    K = W.shape[-3]
-    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[len(batch):]), tables)
-    dirs = jnp.asarray(_sample_directions(settings), W.dtype)
-
-    def one(t):
-        return _hull_quality_one(t.wrenches.reshape(K * num_edges, 6), num_edges, dirs, settings, t.lever,
-                                 t if K == 3 else None)
-
+    K = tables.wrenches.shape[-3]
+    W = tables.wrenches.reshape(tables.wrenches.shape[:-3] + (K * num_edges, 6))
     with jax.default_matmul_precision("highest"):
-        q = jax.vmap(one)(flat)
-    return q.reshape(batch)
+        return _hull_quality(W, num_edges, settings, tables.lever, tables if K == 3 else None)
 
 
 _l1_quality_jit = jax.jit(l1_quality_unchecked, static_argnames=("num_edges", "settings"))
