@@ -15,6 +15,7 @@ each compiled function, since one search step is launched 400 times per run.  Wr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import re
 import time
@@ -92,7 +93,7 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     qkw = dict(center=d.center, mu=d.mu, radius=d.torque_scale)
     print(f"# θ components on {result['platform']} ({result['device']}), commit {result['commit']}")
-    print(f"{'part':<22}{'batch':>9}{'ms':>10}{'evals/s':>12}{'kernels':>9}{'flop/eval':>11}{'byte/eval':>11}")
+    print(f"{'part':<30}{'batch':>9}{'ms':>10}{'evals/s':>12}{'kernels':>9}{'flop/eval':>11}{'byte/eval':>11}")
     for B in args.batches:
         units = jnp.asarray(rng.integers(0, int(d.size[0]), (B, 3)), jnp.int32)
         pos, nrm = d.positions[0][units], d.normals[0][units]
@@ -109,10 +110,21 @@ def main(argv=None):
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),
             "enumeration": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True)), (W,)),
             "tables": (jax.vmap(lambda w: jax.tree_util.tree_leaves(Q._reduced_tables(w, 8))), (W,)),
+            "enumeration fused": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True, fused=True)), (W,)),
+            "Q bound (tables)": (lambda u: Q.quality_bound_from_tables(
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8).bound, (units,)),
+            "Q bound fused (tables)": (lambda u: Q.quality_bound_from_tables(
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
+                Q.QualitySettings(fuse_enumeration=True)).bound, (units,)),
             "R fast": (jax.vmap(lambda p, n: R.query_fast(d.reach, d.reach.encode(p, n))), (pos, nrm)),
             "search step": (jax.vmap(lambda k, s: search.step(k, s, d, params, level=0, settings=settings)[0]),
                             (keys, state)),
         }
+        for name, st in (("search step exact", dataclasses.replace(settings, bound_gate=False)),
+                         ("search step fused chunk4096", dataclasses.replace(settings, quality=Q.QualitySettings(
+                             fuse_enumeration=True, min_norm_chunk=4096)))):
+            parts[name] = (jax.vmap(lambda k, s, st=st: search.step(k, s, d, params, level=0, settings=st)[0]),
+                           (keys, state))
         if args.parts:
             parts = {k: v for k, v in parts.items() if k in args.parts or k.replace(" ", "_") in args.parts}
         for name, (fn, a) in parts.items():
@@ -123,11 +135,11 @@ def main(argv=None):
                 r = time_fn(fn, a, args.repeats, dump)
             except Exception as e:  # record and go on
                 r = dict(error=f"{type(e).__name__}: {str(e)[:200]}")
-                print(f"{name:<22}{B:>9}  failed: {r['error'][:60]}")
+                print(f"{name:<30}{B:>9}  failed: {r['error'][:60]}")
                 result["rows"].append(dict(part=name, batch=B, **r))
                 continue
             result["rows"].append(dict(part=name, batch=B, evals_per_s=B / r["seconds"], **r))
-            print(f"{name:<22}{B:>9}{r['seconds'] * 1e3:>10.2f}{B / r['seconds']:>12.3e}{str(r['kernels']):>9}"
+            print(f"{name:<30}{B:>9}{r['seconds'] * 1e3:>10.2f}{B / r['seconds']:>12.3e}{str(r['kernels']):>9}"
                   f"{r.get('xla_flops_per_eval', float('nan')):>11.3g}{r.get('xla_bytes_per_eval', float('nan')):>11.3g}")
     provenance.write_json(args.out, f"components_{result['platform']}.json", result)
 

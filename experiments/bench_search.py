@@ -31,6 +31,39 @@ from fsjax import search  # noqa: E402
 from fsjax.quality import QualitySettings  # noqa: E402
 
 
+def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:
+    """SearchSettings of a named variant: "default", or "+"-joined changes to ``base``.
+
+    exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
+    enumeration's factors materialised or fused (QualitySettings.fuse_enumeration); chunkN:
+    min-norm chunks of N grasps; quarter: chunks of a quarter of the batch; scalars, packed,
+    unrolled: the min-norm loop layout; no_min_norm; edges4.
+    """
+    st, q = base, base.quality
+    if name == "default":
+        return st
+    for part in name.split("+"):
+        if part == "exact":
+            st = dataclasses.replace(st, bound_gate=False)
+        elif part == "gate":
+            st = dataclasses.replace(st, bound_gate=True)
+        elif part in ("fused", "materialised"):
+            q = dataclasses.replace(q, fuse_enumeration=part == "fused")
+        elif part.startswith("chunk"):
+            q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
+        elif part == "quarter":
+            q = dataclasses.replace(q, min_norm_chunk=None)
+        elif part in ("scalars", "packed", "unrolled"):
+            q = dataclasses.replace(q, min_norm_loop=part)
+        elif part == "no_min_norm":
+            q = dataclasses.replace(q, min_norm_steps=0)
+        elif part == "edges4":
+            st = dataclasses.replace(st, num_edges=4)
+        else:
+            raise ValueError(f"unknown variant part {part!r} in {name!r}")
+    return dataclasses.replace(st, quality=q)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
@@ -42,7 +75,7 @@ def main(argv=None):
     ap.add_argument("--reference-chains", type=int, default=None)
     ap.add_argument("--chain-block", type=int, default=None, help="SearchSettings.chain_block")
     ap.add_argument("--variants", nargs="*", default=None,
-                    help="subset of the Q variants (default, no_min_norm, edges4, loop_packed, loop_unrolled)")
+                    help="variants: default, no_min_norm, edges4, or +-joined changes (see variant_settings)")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
@@ -51,29 +84,38 @@ def main(argv=None):
     problem = search.prepare(args.object, radius=args.radius)
     t_prepare = time.perf_counter() - t0
     base = search.SearchSettings(chain_block=args.chain_block)
-    # Q inside the search: the default (E = 8, the full kernel of fsjax.quality), the kernel
-    # without its min-norm part (cheaper, batch-dependent where not force closed), and a
-    # 4-edge cone (cheaper, coarser).
-    variants = {
-        "default": base,
-        "no_min_norm": dataclasses.replace(base, quality=QualitySettings(min_norm_steps=0)),
-        "edges4": dataclasses.replace(base, num_edges=4),
-        # the min-norm part's loop with its state packed into 7 arrays (no copies at loop entry
-        # on a GPU; slower on the CPU), and unrolled (no device loop; longer compiles)
-        "loop_packed": dataclasses.replace(base, quality=QualitySettings(min_norm_loop="packed")),
-        "loop_unrolled": dataclasses.replace(base, quality=QualitySettings(min_norm_loop="unrolled")),
-    }
+    # Q inside the search: the default, the kernel without its min-norm part (cheaper,
+    # batch-dependent where not force closed), and a 4-edge cone (cheaper, coarser).  Any
+    # other name is a "+"-joined list of changes to the default (variant_settings), e.g.
+    # exact (every θ exact, no bound gate), fused, chunk4096, packed, unrolled.
+    variants = {name: variant_settings(base, name) for name in ("default", "no_min_norm", "edges4")}
     if args.quick:
         variants = {"default": base}
-    if not args.variants:
-        variants.pop("loop_unrolled", None)  # on request only: its compile takes minutes
     if args.variants:
-        variants = {k: v for k, v in variants.items() if k in args.variants}
+        variants = {k: variant_settings(base, k) for k in args.variants}
     settings = base
     params = search.Params.default()
     chain_counts = args.chains or ([256, 1024] if args.quick else [10_000, 100_000])
     device = jax.devices()[0]
     rows = []
+
+    def write(rows, t_ref):
+        result = dict(
+            benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
+            platform=device.platform, device=str(getattr(device, "device_kind", device)), host=platform.node(),
+            object=args.object, radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
+            settings=dict(max_iter=settings.max_iter, max_children=settings.max_children,
+                          levels=problem.data.num_levels, chain_block=settings.chain_block),
+            kernel=rows, reference_s_per_chain=t_ref,
+            speedup_vs_reference=None if t_ref is None else [
+                r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
+        )
+        args.out.mkdir(parents=True, exist_ok=True)
+        name = f"search_{device.platform}{'_quick' if args.quick else ''}{args.tag}.json"
+        (args.out / name).write_text(json.dumps(result, indent=2))
+        if t_ref is not None:
+            print(f"wrote {args.out / name}")
+
     for name, st in variants.items():
         for c in chain_counts:
             if name != "default" and c != chain_counts[-1]:
@@ -95,11 +137,13 @@ def main(argv=None):
                 times.append(time.perf_counter() - t0)
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
-            rows.append(dict(variant=name, chains=c, seconds=best, chains_per_s=c / best, first_call_s=t_compile,
-                             num_edges=st.num_edges, min_norm_steps=st.quality.min_norm_steps,
-                             theta_evals_per_s=c * evals / best))
+            rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
+                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate,
+                             quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")
+
+        write(rows, None)  # after every variant: a timeout keeps what was measured
 
     # The sequential numpy reference of Alg. 1, same θ oracle, a few chains.
     import search_reference as ref
@@ -120,19 +164,7 @@ def main(argv=None):
     t_ref = (time.perf_counter() - t0) / n_ref
     print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
 
-    result = dict(
-        benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(), platform=device.platform,
-        device=str(getattr(device, "device_kind", device)), host=platform.node(), object=args.object,
-        radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
-        settings=dict(max_iter=settings.max_iter, max_children=settings.max_children, levels=problem.data.num_levels,
-                      chain_block=settings.chain_block),
-        kernel=rows, reference_s_per_chain=t_ref,
-        speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
-    )
-    args.out.mkdir(parents=True, exist_ok=True)
-    name = f"search_{device.platform}{'_quick' if args.quick else ''}{args.tag}.json"
-    (args.out / name).write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out / name}")
+    write(rows, t_ref)
 
 
 if __name__ == "__main__":

@@ -80,6 +80,12 @@ __all__ = [
     "l1_quality_exact",
     "hull_quality_exact",
     "cone_wrenches_np",
+    "ContactTables",
+    "contact_tables_of",
+    "quality_from_tables",
+    "QualityBound",
+    "quality_bound_from_tables",
+    "quality_finish",
 ]
 
 
@@ -115,6 +121,14 @@ class QualitySettings:
             default: a loop carrying ~100 per-grasp scalars), "packed" (a loop carrying them
             packed into 7 arrays), "unrolled" (straight-line code, several times the compile
             time).  See :func:`_min_norm_direction` for what each is for.
+        min_norm_chunk: under vmap, the gated min-norm part solves the grasps that need it
+            in chunks of this many (None: a quarter of the batch, at least 256).  Each chunk
+            costs a fixed number of kernel launches, so when few grasps need it (the
+            search's bound-gated calls) a small chunk is cheaper.
+        fuse_enumeration: let XLA fuse the K = 3 enumeration's shared per-axis factors and
+            its 896 candidate values into their consumers (recomputing the factors per
+            pattern) instead of materialising them.  Fewer bytes moved, more flops; the
+            values are the same up to rounding.
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -125,6 +139,8 @@ class QualitySettings:
     num_directions: int = 64
     min_norm_steps: int | None = None
     min_norm_loop: str = "scalars"
+    min_norm_chunk: int | None = None
+    fuse_enumeration: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -136,6 +152,8 @@ class QualitySettings:
         steps = (self.walk_steps, self.lp_steps, self.min_norm_steps or 0)
         if self.num_starts < 1 or min(steps) < 0:
             raise ValueError(f"QualitySettings: step counts must be >= 0, starts >= 1: {self}")
+        if self.min_norm_chunk is not None and self.min_norm_chunk < 1:
+            raise ValueError(f"QualitySettings.min_norm_chunk must be >= 1 or None, got {self.min_norm_chunk}")
         if self.num_directions < self.num_starts:
             raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
 
@@ -600,7 +618,7 @@ def _solve_patterns(nu, cols, vdirs, y0):
     return coef, y, _dot_l(y, y)
 
 
-def _solve_patterns_factored(nu, cols, vdirs, y0):
+def _solve_patterns_factored(nu, cols, vdirs, y0, barrier: bool = True):
     """:func:`_solve_patterns`' coefficients and |y|^2, the shared factors computed once.
 
     A pattern's three free directions come from different grid axes, so every quantity of
@@ -625,7 +643,7 @@ def _solve_patterns_factored(nu, cols, vdirs, y0):
         ga=_dot_l(y0, va), gb=_dot_l(y0, vb), gc=_dot_l(y0, vc),
         Gaa=_dot_l(va, va), Gbb=_dot_l(vb, vb), Gcc=_dot_l(vc, vc),
         Gab=_dot_l(va, vb), Gac=_dot_l(va, vc), Gbc=_dot_l(vb, vc), yy=_dot_l(y0, y0))
-    f = jax.lax.optimization_barrier(factors)
+    f = jax.lax.optimization_barrier(factors) if barrier else factors
     inv = 1.0 / _dot_l(ca, f["xbc"])
     ta, tb, tc = f["na"] * inv, f["nb"] * inv, f["nc"] * inv
     norm2 = (f["yy"] + 2.0 * (ta * f["ga"] + tb * f["gb"] + tc * f["gc"])
@@ -666,7 +684,7 @@ def _pattern_values(A, nu, cols, vdirs, y0, num_edges):
     return jnp.where(ok, jnp.minimum(hmax, -hmin) * rs, jnp.inf)
 
 
-def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
+def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges, barrier: bool = True):
     """±1/|y| of the broadcast patterns that are facets, from their solved coefficients alone.
 
     ``kinds`` names each free direction: "edge" (d_j, coefficient t) or the vertex pair
@@ -681,7 +699,7 @@ def _pattern_values_valid(nu, cols, vdirs, y0, kinds, num_edges):
     with a coefficient near 0, whose hyperplanes nearly contain a whole E-gon and so differ
     from a neighbouring facet by that coefficient.
     """
-    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0)
+    coef, norm2 = _solve_patterns_factored(nu, cols, vdirs, y0, barrier)
     tan = math.tan(math.pi / num_edges)
     sup = sep = None
     for i, kind in enumerate(kinds):
@@ -731,7 +749,7 @@ def _pattern_wrenches(num_edges: int) -> np.ndarray:
 
 
 def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
-                        tables: ContactTables | None = None):
+                        tables: ContactTables | None = None, fused: bool = False):
     """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
 
     The candidates are those of :func:`_pattern_wrenches` (E^3 edge-edge-edge patterns and
@@ -740,6 +758,7 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
     instead of about 800.  Exact for a full-dimensional K = 3 hull with the origin inside; an
     upper bound of Q in every case (h is evaluated at the y obtained, whatever its error).
     ``valid_only`` scores only the patterns that are facets (:func:`_pattern_values_valid`).
+    ``fused`` drops the optimisation barriers (``QualitySettings.fuse_enumeration``).
 
     Returns:
         (the least value, the index of its pattern in :func:`_pattern_wrenches`).
@@ -752,7 +771,7 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
 
     if valid_only:
         def values(cols, vdirs, kinds):
-            return _pattern_values_valid(nu, cols, vdirs, y0, kinds, E).reshape(-1)
+            return _pattern_values_valid(nu, cols, vdirs, y0, kinds, E, not fused).reshape(-1)
     else:
         def values(cols, vdirs, kinds):
             return _pattern_values(A, nu, cols, vdirs, y0, E).reshape(-1)
@@ -771,7 +790,8 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
             parts.append(values(cols, vdirs, ("edge", "v1", "v2")))
     # Materialise the candidates' values before reducing them: the min and the argmin fused
     # into the candidates' expression made XLA's CPU code many times slower.
-    vals = jax.lax.optimization_barrier(jnp.concatenate(parts))
+    vals = jnp.concatenate(parts)
+    vals = vals if fused else jax.lax.optimization_barrier(vals)
     return jnp.min(vals), jnp.argmin(vals).astype(jnp.int32)
 
 
@@ -993,14 +1013,29 @@ def _pair_normals(levers: jax.Array) -> jax.Array:
     return jnp.stack(nus)
 
 
-def _hull_quality_one(
+class QualityBound(NamedTuple):
+    """Q's cheap part and what its min-norm part needs (one grasp, or a batch of them).
+
+    ``bound`` is the least of every candidate but the min-norm part's, an upper bound of Q
+    (its value where ``undecided`` is False); where ``undecided``, Q = min(bound, h(u*)) with
+    u* the min-norm direction of W, which :func:`quality_finish` computes where asked.
+    """
+
+    bound: jax.Array  # () upper bound of Q
+    undecided: jax.Array  # () bool: the min-norm part may lower it
+    W: jax.Array  # (N, 6) the wrenches
+    rows: jax.Array  # (6,) int32 the warm start's wrenches (the farthest separating facet)
+    use: jax.Array  # () bool: the warm start holds
+
+
+def _hull_bound_one(
     W: jax.Array, num_edges: int, dirs: jax.Array, settings: QualitySettings, levers=None,
     tables: ContactTables | None = None,
-) -> jax.Array:
-    """Q of one point set W (N, 6), N = K * E (module docstring); levers (K, 3) or None.
+) -> QualityBound:
+    """:func:`_hull_quality_one` up to its gated min-norm part (K = 3 enumeration only).
 
-    ``tables`` (:class:`ContactTables` of the K contacts) spares the K = 3 enumeration their
-    per-contact part.
+    Where the configuration has no gated part (K != 3, other methods, no min-norm steps) the
+    bound is Q itself and ``undecided`` is False.
     """
     N = W.shape[0]
     K = N // num_edges
@@ -1015,7 +1050,7 @@ def _hull_quality_one(
         # not, so there they would only cost (about a tenth of the kernel's flops).
         h = jnp.max(dirs @ W.T, axis=1)  # (M,) (one real GEMM over the batch)
         if method == "sample":
-            return jnp.min(h)
+            return QualityBound(jnp.min(h), jnp.asarray(False), W, jnp.zeros(6, jnp.int32), jnp.asarray(False))
         cand.append(jnp.min(h))
     start = None
     if levers is not None:
@@ -1029,7 +1064,7 @@ def _hull_quality_one(
                 cand.append(_enumerated_quality_6x6(W, num_edges))
             else:
                 q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate",
-                                                   tables=tables)
+                                                   tables=tables, fused=settings.fuse_enumeration)
                 cand.append(q_enum)
                 if method == "enumerate":
                     # The farthest separating facet (value < 0) starts Wolfe's corral: the
@@ -1049,21 +1084,58 @@ def _hull_quality_one(
                 lambda u: _polar_walk(W, u, rhs, settings.walk_steps, settings.lp_steps)
             )(U)  # (S, 6)
             cand.append(jnp.min(jnp.max(a @ W.T, axis=1)))
-    steps = settings.min_norm_steps
-    if steps is None:
-        steps = MIN_NORM_STEPS_WARM if start is not None else MIN_NORM_STEPS_COLD
+    steps = _min_norm_steps(settings, start is not None)
     if start is not None and steps > 0:
         # Only grasps the enumeration leaves undecided need the min-norm part: a separating
         # facet (value < 0: the origin is outside W) or no facet at all (+inf: W is flat, e.g.
-        # frictionless or coincident contacts).  Under vmap they alone are solved
-        # (:func:`_gated_min_norm`).
+        # frictionless or coincident contacts).
         rows, use = start
         decided = (q_enum > 0) & jnp.isfinite(q_enum)
-        cand.append(_gated_min_norm(steps, settings.min_norm_loop)(W, rows, use, ~decided))
-    else:
-        u = _min_norm_direction(W, steps, start, settings.min_norm_loop)
-        cand.append(jnp.max(jnp.sum(W * u, axis=1)))
-    return jnp.min(jnp.stack(cand))
+        return QualityBound(jnp.min(jnp.stack(cand)), ~decided, W, rows, use)
+    u = _min_norm_direction(W, steps, start, settings.min_norm_loop)
+    cand.append(jnp.max(jnp.sum(W * u, axis=1)))
+    return QualityBound(jnp.min(jnp.stack(cand)), jnp.asarray(False), W, jnp.zeros(6, jnp.int32), jnp.asarray(False))
+
+
+def _min_norm_steps(settings: QualitySettings, warm: bool) -> int:
+    steps = settings.min_norm_steps
+    if steps is None:
+        steps = MIN_NORM_STEPS_WARM if warm else MIN_NORM_STEPS_COLD
+    return steps
+
+
+def _gated(settings: QualitySettings, K: int) -> bool:
+    """Whether Q has a gated min-norm part (:func:`_hull_bound_one` may leave it undecided)."""
+    return K == 3 and settings.method in ("auto", "enumerate") and _min_norm_steps(settings, True) > 0
+
+
+def _finish_one(b: QualityBound, need, settings: QualitySettings, num_edges: int) -> jax.Array:
+    """Q from its :class:`QualityBound`: the gated min-norm part where ``need`` and undecided.
+
+    Where ``need`` is False an undecided grasp keeps its bound (>= Q); a caller that passes
+    False only where no value below the bound changes its decision (the search's acceptance
+    test, its argmax over children) loses nothing.  Under vmap the min-norm part is solved
+    only for the grasps that need it (:func:`_gated_min_norm`).
+    """
+    if not _gated(settings, b.W.shape[-2] // num_edges):
+        return b.bound
+    steps = _min_norm_steps(settings, True)
+    mn = _gated_min_norm(steps, settings.min_norm_loop, settings.min_norm_chunk)(
+        b.W, b.rows, b.use, b.undecided & need)
+    return jnp.minimum(b.bound, mn)
+
+
+def _hull_quality_one(
+    W: jax.Array, num_edges: int, dirs: jax.Array, settings: QualitySettings, levers=None,
+    tables: ContactTables | None = None,
+) -> jax.Array:
+    """Q of one point set W (N, 6), N = K * E (module docstring); levers (K, 3) or None.
+
+    ``tables`` (:class:`ContactTables` of the K contacts) spares the K = 3 enumeration their
+    per-contact part.
+    """
+    b = _hull_bound_one(W, num_edges, dirs, settings, levers, tables)
+    return _finish_one(b, True, settings, num_edges)
 
 
 # Under vmap the gated min-norm part solves the grasps that need it in chunks of this fraction
@@ -1078,12 +1150,12 @@ def _min_norm_value(W, rows, use, steps, loop="scalars"):
 
 
 @functools.lru_cache(maxsize=None)
-def _gated_min_norm(steps: int, loop: str = "scalars"):
+def _gated_min_norm(steps: int, loop: str = "scalars", chunk: int | None = None):
     """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp).
 
     Its batching rule does the work only for the grasps that need it: their indices are
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T a quarter of the batch), so a batch where a quarter of the grasps need it costs a
+    (T = ``chunk``, or a quarter of the batch), so a batch where a quarter of the grasps need it costs a
     quarter of the ungated min-norm part.  (Each chunk also costs a fixed number of kernel
     launches, about 150 on the H200: with few grasps per chunk, fewer larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
@@ -1099,7 +1171,7 @@ def _gated_min_norm(steps: int, loop: str = "scalars"):
     @jax.custom_batching.custom_vmap
     def flat(W, rows, use, need):  # a flat batch (N, ...): the compacted solve
         N = need.shape[0]
-        T = min(N, max(MIN_NORM_CHUNK_MIN, -(-N // MIN_NORM_CHUNKS)))
+        T = min(N, chunk if chunk is not None else max(MIN_NORM_CHUNK_MIN, -(-N // MIN_NORM_CHUNKS)))
         chunks = -(-N // T)
         count = jnp.sum(need.astype(jnp.int32))
         order = jnp.nonzero(need, size=chunks * T, fill_value=N)[0].astype(jnp.int32)
@@ -1149,8 +1221,11 @@ def hull_quality(
         return _hull_quality(wrenches, num_edges, settings, levers)
 
 
-def _hull_quality(wrenches, num_edges, settings, levers, tables=None):
-    """The batch of :func:`hull_quality`, flattened and vmapped; ``tables`` (..., K, ...) optional."""
+def _hull_quality(wrenches, num_edges, settings, levers, tables=None, bound_only=False):
+    """The batch of :func:`hull_quality`, flattened and vmapped; ``tables`` (..., K, ...) optional.
+
+    ``bound_only``: the :class:`QualityBound` (with the batch's shape) instead of Q.
+    """
     dirs = jnp.asarray(_sample_directions(settings), wrenches.dtype)
     batch = wrenches.shape[:-2]
 
@@ -1161,6 +1236,9 @@ def _hull_quality(wrenches, num_edges, settings, levers, tables=None):
     W = flat(wrenches, 2)
     lev = None if levers is None else flat(levers, 2)
     tab = None if tables is None else jax.tree_util.tree_map(lambda a: flat(a, a.ndim - len(batch)), tables)
+    if bound_only:
+        b = jax.vmap(lambda W, r, t: _hull_bound_one(W, num_edges, dirs, settings, r, t))(W, lev, tab)
+        return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), b)
     q = jax.vmap(lambda W, r, t: _hull_quality_one(W, num_edges, dirs, settings, r, t))(W, lev, tab)
     return q.reshape(batch)
 
@@ -1210,6 +1288,36 @@ def quality_from_tables(tables: ContactTables, num_edges: int = 8,
     W = tables.wrenches.reshape(tables.wrenches.shape[:-3] + (K * num_edges, 6))
     with jax.default_matmul_precision("highest"):
         return _hull_quality(W, num_edges, settings, tables.lever, tables if K == 3 else None)
+
+
+def quality_bound_from_tables(tables: ContactTables, num_edges: int = 8,
+                              settings: QualitySettings = QualitySettings()) -> QualityBound:
+    """:func:`quality_from_tables` split in two: its cheap part, a :class:`QualityBound` (...).
+
+    ``quality_finish(quality_bound_from_tables(t), True)`` equals ``quality_from_tables(t)``
+    exactly.  A caller that needs Q exactly only where it could change a decision (the
+    search: a proposal whose bound already fails the acceptance test is rejected whatever
+    its Q) finishes only those, and so runs the min-norm part for fewer grasps.
+    """
+    K = tables.wrenches.shape[-3]
+    W = tables.wrenches.reshape(tables.wrenches.shape[:-3] + (K * num_edges, 6))
+    with jax.default_matmul_precision("highest"):
+        return _hull_quality(W, num_edges, settings, tables.lever, tables if K == 3 else None, bound_only=True)
+
+
+def quality_finish(bound: QualityBound, need=True, num_edges: int = 8,
+                   settings: QualitySettings = QualitySettings()) -> jax.Array:
+    """Q from a :class:`QualityBound` (...) where ``need`` (broadcast to (...)), the bound elsewhere.
+
+    Where ``need`` is False the result is ``bound.bound`` >= Q (equal where the grasp is
+    decided); the min-norm part runs only for the undecided grasps that need it.
+    """
+    batch = bound.bound.shape
+    need = jnp.broadcast_to(jnp.asarray(need, bool), batch)
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[len(batch):]), bound)
+    with jax.default_matmul_precision("highest"):
+        q = jax.vmap(lambda b, n: _finish_one(b, n, settings, num_edges))(flat, need.reshape(-1))
+    return q.reshape(batch)
 
 
 _l1_quality_jit = jax.jit(l1_quality_unchecked, static_argnames=("num_edges", "settings"))

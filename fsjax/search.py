@@ -88,6 +88,11 @@ class SearchSettings:
     # plane, a bound of -dist(0, W) rather than the value: the default keeps θ exact.  The
     # final check uses the exact reference (qhull) where the kernel's Q does not settle it.
     quality: _quality.QualitySettings = _quality.QualitySettings()
+    # Solve Q's min-norm part (grasps outside force closure) only where its value can matter:
+    # for a proposal whose bound θ' >= θ(Q) already fails Eq. (6)'s test, or a child below
+    # the best combination's θ, the exact Q would not change the outcome.  The trajectories
+    # are identical either way; False evaluates every θ exactly (for timing the saving).
+    bound_gate: bool = True
     extend_chunk: int = 8  # child combinations evaluated at once (memory: chunk x chains)
     chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
 
@@ -200,6 +205,34 @@ def _evaluate(data, params, level: int, units, settings: SearchSettings):
     return objective_units(data, params, level, units, settings)
 
 
+def _bound_stage(data, params, level: int, units, settings: SearchSettings):
+    """θ's upper bound for ``units`` and what finishing it needs: (θ bound, QualityBound, R).
+
+    θ's bound uses Q's (:func:`fsjax.quality.quality_bound_from_tables`), so θ <= it
+    exactly: Q = min(bound, min-norm value), and θ = Q - αR is monotone in Q in floating
+    point too.  With ``settings.bound_gate`` off, or a cone other than the tables', θ is
+    exact already and the QualityBound is None.
+    """
+    if not settings.bound_gate or settings.num_edges != data.tables.wrenches.shape[-2]:
+        theta, q, r = objective_units(data, params, level, units, settings)
+        return theta, None, (q, r)
+    pos = data.positions[level][units]
+    nrm = data.normals[level][units]
+    tables = jax.tree_util.tree_map(lambda a: a[level][units], data.tables)
+    b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
+    r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
+    return b.bound - params.alpha * r, b, r
+
+
+def _finish_stage(params, theta_bound, b, r, need, settings: SearchSettings):
+    """θ, Q, R: exact where ``need`` (or where the grasp is decided), θ's bound elsewhere."""
+    if b is None:
+        q, r = r
+        return theta_bound, q, r
+    q = _quality.quality_finish(b, need, settings.num_edges, settings.quality)
+    return q - params.alpha * r, q, r
+
+
 # ----------------------------------------------------------------------------------------
 # Random draws: the only places randomness enters a chain.
 # ----------------------------------------------------------------------------------------
@@ -281,7 +314,14 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
 
     def body(best, block):
         units, ok = block
-        theta, q, r = jax.vmap(lambda u: _evaluate(data, params, level, u, settings))(units)
+        bound, b, r = jax.vmap(lambda u: _bound_stage(data, params, level, u, settings))(units)
+        # A child whose θ bound is below the best exact θ so far (the decided children's θ
+        # is exact) cannot be the argmax: its min-norm part is skipped (settings.bound_gate).
+        decided = ok if b is None else ok & ~b.undecided
+        best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
+        need = ok & (bound >= best_exact)
+        theta, q, r = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
+            bound, b, r, need)
         theta = jnp.where(ok, theta, -jnp.inf)
         i = jnp.argmax(theta)
         better = theta[i] > best.theta  # strict: the first best combination wins, as argmax
@@ -306,8 +346,12 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     candidate = jnp.where(candidate >= node, candidate + 1, candidate)
     candidate = jnp.where(count > 1, candidate, node)
     units = state.units.at[finger].set(candidate)
-    theta, q, r = _evaluate(data, params, level, units, settings)
-    # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.
+    # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.  A
+    # proposal whose θ bound fails the test fails it with its exact θ <= bound too: only
+    # the others need Q's min-norm part (settings.bound_gate).
+    bound, b, r = _bound_stage(data, params, level, units, settings)
+    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
+    theta, q, r = _finish_stage(params, bound, b, r, need, settings)
     prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
     accept = prob >= u[2]
     new = State(
