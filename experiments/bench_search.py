@@ -107,14 +107,32 @@ def main(argv=None):
             settings=dict(max_iter=settings.max_iter, max_children=settings.max_children,
                           levels=problem.data.num_levels, chain_block=settings.chain_block),
             kernel=rows, reference_s_per_chain=t_ref,
-            speedup_vs_reference=None if t_ref is None else [
-                r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
+            speedup_vs_reference=[r["chains_per_s"] * t_ref for r in rows if "chains_per_s" in r],
         )
         args.out.mkdir(parents=True, exist_ok=True)
         name = f"search_{device.platform}{'_quick' if args.quick else ''}{args.tag}.json"
         (args.out / name).write_text(json.dumps(result, indent=2))
-        if t_ref is not None:
-            print(f"wrote {args.out / name}")
+        return args.out / name
+
+    # The sequential numpy reference of Alg. 1, same θ oracle, a few chains (first: a timeout
+    # in the variants below keeps it).
+    import search_reference as ref
+
+    obj = jax.jit(lambda lv_pos, lv_nrm: search.objective(problem.data, params, lv_pos, lv_nrm, settings.num_edges,
+                                                           settings.quality))
+    pos0 = [np.asarray(problem.data.positions[i]) for i in range(problem.data.num_levels)]
+    nrm0 = [np.asarray(problem.data.normals[i]) for i in range(problem.data.num_levels)]
+
+    def theta_fn(level, units):
+        return float(obj(pos0[level][units], nrm0[level][units])[0])
+
+    n_ref = args.reference_chains or (2 if args.quick else 3)
+    t0 = time.perf_counter()
+    for i in range(n_ref):
+        u = ref.chain_uniforms(jax.random.PRNGKey(100 + i), problem.data.num_levels, settings, problem.num_fingers)
+        ref.alg1(problem.data, theta_fn, u, settings, problem.num_fingers, float(params.zeta))
+    t_ref = (time.perf_counter() - t0) / n_ref
+    print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
 
     for name, st in variants.items():
         for c in chain_counts:
@@ -143,28 +161,9 @@ def main(argv=None):
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")
 
-        write(rows, None)  # after every variant: a timeout keeps what was measured
+        write(rows, t_ref)  # after every variant: a timeout keeps what was measured
 
-    # The sequential numpy reference of Alg. 1, same θ oracle, a few chains.
-    import search_reference as ref
-
-    obj = jax.jit(lambda lv_pos, lv_nrm: search.objective(problem.data, params, lv_pos, lv_nrm, settings.num_edges,
-                                                           settings.quality))
-    pos0 = [np.asarray(problem.data.positions[i]) for i in range(problem.data.num_levels)]
-    nrm0 = [np.asarray(problem.data.normals[i]) for i in range(problem.data.num_levels)]
-
-    def theta_fn(level, units):
-        return float(obj(pos0[level][units], nrm0[level][units])[0])
-
-    n_ref = args.reference_chains or (2 if args.quick else 3)
-    t0 = time.perf_counter()
-    for i in range(n_ref):
-        u = ref.chain_uniforms(jax.random.PRNGKey(100 + i), problem.data.num_levels, settings, problem.num_fingers)
-        ref.alg1(problem.data, theta_fn, u, settings, problem.num_fingers, float(params.zeta))
-    t_ref = (time.perf_counter() - t0) / n_ref
-    print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
-
-    write(rows, t_ref)
+    print(f"wrote {write(rows, t_ref)}")
 
 
 if __name__ == "__main__":
