@@ -224,6 +224,23 @@ def test_contact_tables_path_equals_direct(bunny_units):
         if K == 3:  # the exact enumeration: equal up to rounding, and to the reference
             np.testing.assert_allclose(q_tab, q_dir, atol=2e-6, rtol=1e-5)
             assert_close_to_exact(q_tab, q_ex)
+            # split in two (the search's bound gate): the bound is >= Q, equal where decided;
+            # finished everywhere it is Q, finished nowhere it stays the bound
+            b = jax.jit(Q.quality_bound_from_tables)(gathered)
+            bound, undecided = np.asarray(b.bound), np.asarray(b.undecided)
+            assert 0.2 < undecided.mean() < 1.0
+            assert np.all(bound >= q_tab) and np.all(bound[~undecided] == q_tab[~undecided])
+            finish = jax.jit(Q.quality_finish)
+            np.testing.assert_allclose(np.asarray(finish(b, True)), q_tab, atol=1e-7, rtol=0)
+            np.testing.assert_array_equal(np.asarray(finish(b, False)), bound)
+            some = np.arange(256) % 3 == 0
+            got = np.asarray(finish(b, jnp.asarray(some)))
+            np.testing.assert_allclose(got[some], q_tab[some], atol=1e-7, rtol=0)
+            np.testing.assert_array_equal(got[~some], bound[~some])
+            # the enumeration's factors fused instead of materialised: the same bound
+            fused = jax.jit(lambda t: Q.quality_bound_from_tables(
+                t, settings=Q.QualitySettings(fuse_enumeration=True)).bound)(gathered)
+            np.testing.assert_allclose(np.asarray(fused), bound, atol=1e-6, rtol=1e-6)
         else:  # the vertex walk (not exact): rounding may end a walk elsewhere, rarely
             assert np.mean(np.abs(q_tab - q_dir) <= 2e-6) > 0.97
             assert np.all(q_tab >= q_ex - 1e-6)  # an upper bound either way

@@ -54,6 +54,17 @@ def test_kernel_matches_sequential_reference(problem, params):
         np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
 
 
+def test_bound_gate_keeps_trajectories(problem, params):
+    """Q's min-norm part skipped where θ's bound decides: the same chains, bit for bit."""
+    keys = jax.random.split(jax.random.PRNGKey(3), CHAINS)
+    gated = search.run_chains(keys, problem.data, params, SETTINGS, problem.num_fingers)
+    exact = search.run_chains(keys, problem.data, params, dataclasses.replace(SETTINGS, bound_gate=False),
+                              problem.num_fingers)
+    assert SETTINGS.bound_gate
+    for a, b in zip(jax.tree_util.tree_leaves(gated), jax.tree_util.tree_leaves(exact)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_extension_is_true_argmax(problem, params):
     """Extension returns the best of all child combinations when they fit the bound."""
     data = problem.data
