@@ -36,7 +36,7 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
 
     exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
     enumeration's factors materialised or fused (QualitySettings.fuse_enumeration); chunkN:
-    min-norm chunks of N grasps; quarter: chunks of a quarter of the batch; scalars, packed,
+    min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a quarter of the batch; scalars, packed,
     unrolled: the min-norm loop layout; no_min_norm; edges4.
     """
     st, q = base, base.quality
@@ -51,6 +51,8 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
             q = dataclasses.replace(q, fuse_enumeration=part == "fused")
         elif part.startswith("chunk"):
             q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
+        elif part.startswith("split"):
+            q = dataclasses.replace(q, min_norm_chunk=None, min_norm_chunks=int(part[5:]))
         elif part == "quarter":
             q = dataclasses.replace(q, min_norm_chunk=None)
         elif part in ("scalars", "packed", "unrolled"):

@@ -121,10 +121,13 @@ class QualitySettings:
             default: a loop carrying ~100 per-grasp scalars), "packed" (a loop carrying them
             packed into 7 arrays), "unrolled" (straight-line code, several times the compile
             time).  See :func:`_min_norm_direction` for what each is for.
-        min_norm_chunk: under vmap, the gated min-norm part solves the grasps that need it
-            in chunks of this many (None: a quarter of the batch, at least 256).  Each chunk
-            costs a fixed number of kernel launches, so when few grasps need it (the
-            search's bound-gated calls) a small chunk is cheaper.
+        min_norm_chunks, min_norm_chunk: under vmap, the gated min-norm part solves the
+            grasps that need it in chunks of ``min_norm_chunk`` grasps, or where that is None
+            of 1 / ``min_norm_chunks`` of the batch (at least 256).  A chunk costs about its
+            size in flops (what counts on a CPU) and a fixed number of kernel launches (what
+            counts on a GPU for small chunks): dense needs (random grasps, half of them not
+            force closed) want few large chunks, sparse ones (the search's bound-gated
+            calls, under 1 % of a batch) smaller ones.
         fuse_enumeration: let XLA fuse the K = 3 enumeration's shared per-axis factors and
             its 896 candidate values into their consumers (recomputing the factors per
             pattern) instead of materialising them.  Fewer bytes moved, more flops; the
@@ -139,6 +142,7 @@ class QualitySettings:
     num_directions: int = 64
     min_norm_steps: int | None = None
     min_norm_loop: str = "scalars"
+    min_norm_chunks: int = 4
     min_norm_chunk: int | None = None
     fuse_enumeration: bool = False
     seed: int = 0
@@ -152,8 +156,9 @@ class QualitySettings:
         steps = (self.walk_steps, self.lp_steps, self.min_norm_steps or 0)
         if self.num_starts < 1 or min(steps) < 0:
             raise ValueError(f"QualitySettings: step counts must be >= 0, starts >= 1: {self}")
-        if self.min_norm_chunk is not None and self.min_norm_chunk < 1:
-            raise ValueError(f"QualitySettings.min_norm_chunk must be >= 1 or None, got {self.min_norm_chunk}")
+        if self.min_norm_chunks < 1 or (self.min_norm_chunk is not None and self.min_norm_chunk < 1):
+            raise ValueError(f"QualitySettings: min_norm_chunks must be >= 1 and min_norm_chunk >= 1 or None, "
+                             f"got {self.min_norm_chunks}, {self.min_norm_chunk}")
         if self.num_directions < self.num_starts:
             raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
 
@@ -1120,7 +1125,7 @@ def _finish_one(b: QualityBound, need, settings: QualitySettings, num_edges: int
     if not _gated(settings, b.W.shape[-2] // num_edges):
         return b.bound
     steps = _min_norm_steps(settings, True)
-    mn = _gated_min_norm(steps, settings.min_norm_loop, settings.min_norm_chunk)(
+    mn = _gated_min_norm(steps, settings.min_norm_loop, settings.min_norm_chunk, settings.min_norm_chunks)(
         b.W, b.rows, b.use, b.undecided & need)
     return jnp.minimum(b.bound, mn)
 
@@ -1138,9 +1143,9 @@ def _hull_quality_one(
     return _finish_one(b, True, settings, num_edges)
 
 
-# Under vmap the gated min-norm part solves the grasps that need it in chunks of this fraction
-# of the batch (at least MIN_NORM_CHUNK_MIN grasps), as many chunks as they fill.
-MIN_NORM_CHUNKS = 4
+# Under vmap the gated min-norm part solves the grasps that need it in chunks of a fraction of
+# the batch (QualitySettings.min_norm_chunks) but at least MIN_NORM_CHUNK_MIN grasps, as many
+# chunks as they fill.
 MIN_NORM_CHUNK_MIN = 256
 
 
@@ -1150,12 +1155,12 @@ def _min_norm_value(W, rows, use, steps, loop="scalars"):
 
 
 @functools.lru_cache(maxsize=None)
-def _gated_min_norm(steps: int, loop: str = "scalars", chunk: int | None = None):
+def _gated_min_norm(steps: int, loop: str = "scalars", chunk: int | None = None, chunks: int = 4):
     """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp).
 
     Its batching rule does the work only for the grasps that need it: their indices are
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T = ``chunk``, or a quarter of the batch), so a batch where a quarter of the grasps need it costs a
+    (T = ``chunk``, or 1 / ``chunks`` of the batch), so a batch where a quarter of the grasps need it costs a
     quarter of the ungated min-norm part.  (Each chunk also costs a fixed number of kernel
     launches, about 150 on the H200: with few grasps per chunk, fewer larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
@@ -1171,10 +1176,10 @@ def _gated_min_norm(steps: int, loop: str = "scalars", chunk: int | None = None)
     @jax.custom_batching.custom_vmap
     def flat(W, rows, use, need):  # a flat batch (N, ...): the compacted solve
         N = need.shape[0]
-        T = min(N, chunk if chunk is not None else max(MIN_NORM_CHUNK_MIN, -(-N // MIN_NORM_CHUNKS)))
-        chunks = -(-N // T)
+        T = min(N, chunk if chunk is not None else max(MIN_NORM_CHUNK_MIN, -(-N // chunks)))
+        most = -(-N // T)
         count = jnp.sum(need.astype(jnp.int32))
-        order = jnp.nonzero(need, size=chunks * T, fill_value=N)[0].astype(jnp.int32)
+        order = jnp.nonzero(need, size=most * T, fill_value=N)[0].astype(jnp.int32)
         out = jnp.full((N,), jnp.inf, W.dtype)
 
         def body(carry):
