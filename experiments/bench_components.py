@@ -112,7 +112,8 @@ def main(argv=None):
             "tables": (jax.vmap(lambda w: jax.tree_util.tree_leaves(Q._reduced_tables(w, 8))), (W,)),
             "enumeration fused": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True, fused=True)), (W,)),
             "Q bound (tables)": (lambda u: Q.quality_bound_from_tables(
-                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8).bound, (units,)),
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
+                Q.QualitySettings(fuse_enumeration=False)).bound, (units,)),
             "Q bound fused (tables)": (lambda u: Q.quality_bound_from_tables(
                 jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
                 Q.QualitySettings(fuse_enumeration=True)).bound, (units,)),
@@ -120,9 +121,9 @@ def main(argv=None):
             "search step": (jax.vmap(lambda k, s: search.step(k, s, d, params, level=0, settings=settings)[0]),
                             (keys, state)),
         }
-        for name, st in (("search step exact", dataclasses.replace(settings, bound_gate=False)),
-                         ("search step fused chunk4096", dataclasses.replace(settings, quality=Q.QualitySettings(
-                             fuse_enumeration=True, min_norm_chunk=4096)))):
+        exact = dataclasses.replace(settings, bound_gate=False, quality=Q.QualitySettings(fuse_enumeration=False))
+        fused = dataclasses.replace(settings, quality=Q.QualitySettings(fuse_enumeration=True, min_norm_chunk=4096))
+        for name, st in (("search step exact", exact), ("search step fused chunk4096", fused)):
             parts[name] = (jax.vmap(lambda k, s, st=st: search.step(k, s, d, params, level=0, settings=st)[0]),
                            (keys, state))
         if args.parts:

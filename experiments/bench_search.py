@@ -36,8 +36,9 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
 
     exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
     enumeration's factors materialised or fused (QualitySettings.fuse_enumeration); chunkN:
-    min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a quarter of the batch; scalars, packed,
-    unrolled: the min-norm loop layout; no_min_norm; edges4.
+    min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a
+    quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; no_min_norm;
+    edges4.
     """
     st, q = base, base.quality
     if name == "default":

@@ -131,7 +131,10 @@ class QualitySettings:
         fuse_enumeration: let XLA fuse the K = 3 enumeration's shared per-axis factors and
             its 896 candidate values into their consumers (recomputing the factors per
             pattern) instead of materialising them.  Fewer bytes moved, more flops; the
-            values are the same up to rounding.
+            values are the same up to rounding (bit-identical on the CPU).  None (the
+            default): fused on the CPU, where it measured 2.5x faster (the Q bound of 4,096
+            bunny triples, 0daa207), materialised elsewhere, the layout the GPU timings
+            were measured with (fused is not yet timed on a GPU).
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -144,7 +147,7 @@ class QualitySettings:
     min_norm_loop: str = "scalars"
     min_norm_chunks: int = 4
     min_norm_chunk: int | None = None
-    fuse_enumeration: bool = False
+    fuse_enumeration: bool | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -1069,7 +1072,7 @@ def _hull_bound_one(
                 cand.append(_enumerated_quality_6x6(W, num_edges))
             else:
                 q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate",
-                                                   tables=tables, fused=settings.fuse_enumeration)
+                                                   tables=tables, fused=_fuse_enumeration(settings))
                 cand.append(q_enum)
                 if method == "enumerate":
                     # The farthest separating facet (value < 0) starts Wolfe's corral: the
@@ -1100,6 +1103,13 @@ def _hull_bound_one(
     u = _min_norm_direction(W, steps, start, settings.min_norm_loop)
     cand.append(jnp.max(jnp.sum(W * u, axis=1)))
     return QualityBound(jnp.min(jnp.stack(cand)), jnp.asarray(False), W, jnp.zeros(6, jnp.int32), jnp.asarray(False))
+
+
+def _fuse_enumeration(settings: QualitySettings) -> bool:
+    """``settings.fuse_enumeration``, None resolved for the default backend (at trace time)."""
+    if settings.fuse_enumeration is None:
+        return jax.default_backend() == "cpu"
+    return bool(settings.fuse_enumeration)
 
 
 def _min_norm_steps(settings: QualitySettings, warm: bool) -> int:
@@ -1160,9 +1170,10 @@ def _gated_min_norm(steps: int, loop: str = "scalars", chunk: int | None = None,
 
     Its batching rule does the work only for the grasps that need it: their indices are
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T = ``chunk``, or 1 / ``chunks`` of the batch), so a batch where a quarter of the grasps need it costs a
-    quarter of the ungated min-norm part.  (Each chunk also costs a fixed number of kernel
-    launches, about 150 on the H200: with few grasps per chunk, fewer larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
+    (T = ``chunk``, or 1 / ``chunks`` of the batch), so a batch where a quarter of the grasps
+    need it costs a quarter of the ungated min-norm part.  (Each chunk also costs a fixed
+    number of kernel launches, about 150 on the H200: with few grasps per chunk, fewer
+    larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
     up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
     differently shaped batch differently).

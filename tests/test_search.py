@@ -132,19 +132,42 @@ def test_acceptance_limits(problem):
 
 
 def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
-    keys = jax.random.split(jax.random.PRNGKey(11), CHAINS)
-    batched, _ = search.run_chains(keys, problem.data, params, SETTINGS, problem.num_fingers)
-    looped = _jitted("run_chain", settings=SETTINGS, num_fingers=problem.num_fingers)
-    for c in range(3):
-        single, _ = looped(keys[c], problem.data, params)
-        np.testing.assert_array_equal(np.asarray(single.units), np.asarray(batched.units[c]))
-        np.testing.assert_allclose(float(single.theta), float(batched.theta[c]), atol=1e-4)
-    # un-jitted equals jitted, on one refinement step (a whole eager chain takes minutes)
-    state = search.State(batched.units[0], batched.theta[0], batched.quality[0], batched.residual[0])
-    key = jax.random.PRNGKey(9)
-    jitted, _ = _jitted("step", level=0, settings=SETTINGS)(key, state, problem.data, params)
+    """The kernel's step and extension vmapped over chains equal them chain by chain; jit equals eager.
+
+    From random level-0 (and level-1 parent) states: most are not force closed, so the
+    bound-gated min-norm part runs for some chains and not for others.  (Whole chains are
+    compared with the sequential reference above.)
+    """
+    data = problem.data
+    rng = np.random.default_rng(11)
+
+    def states(level, exact=True):  # extension reads only the units
+        units = jnp.asarray(rng.integers(0, int(data.size[level]), (CHAINS, problem.num_fingers)), jnp.int32)
+        if not exact:
+            return search.State(units, *[jnp.zeros(CHAINS, jnp.float32)] * 3)
+        theta, q, r = jax.jit(jax.vmap(lambda u: search.objective_units(data, params, level, u, SETTINGS)))(units)
+        return search.State(units, theta, q, r)
+
+    keys = jax.random.split(jax.random.PRNGKey(9), CHAINS)
+    start = states(0)
+    for name, level, begin in (("step", 0, start), ("extend", 0, states(1, exact=False))):
+        fn = functools.partial(getattr(search, name), level=level, settings=SETTINGS)
+        out = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, None)))(keys, begin, data, params)
+        out = out[0] if name == "step" else out
+        single = _jitted(name, level=level, settings=SETTINGS)
+        for c in range(4):
+            one = single(keys[c], jax.tree_util.tree_map(lambda a: a[c], begin), data, params)
+            one = one[0] if name == "step" else one
+            np.testing.assert_array_equal(np.asarray(one.units), np.asarray(out.units[c]))
+            np.testing.assert_allclose(float(one.theta), float(out.theta[c]), atol=1e-6)
+    # un-jitted equals jitted, on one refinement step from a state that is not force closed (a
+    # whole eager chain takes minutes, and so do 16 eager Wolfe cycles: 2 of them here)
+    few = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
+    state = jax.tree_util.tree_map(lambda a: a[int(np.argmin(np.asarray(start.quality)))], start)
+    assert float(state.quality) < 0
+    jitted, _ = _jitted("step", level=0, settings=few)(keys[0], state, data, params)
     with jax.disable_jit():
-        eager, _ = search.step(key, state, problem.data, params, level=0, settings=SETTINGS)
+        eager, _ = search.step(keys[0], state, data, params, level=0, settings=few)
     np.testing.assert_array_equal(np.asarray(eager.units), np.asarray(jitted.units))
     np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
 
