@@ -98,7 +98,7 @@ def main(argv=None):
         units = jnp.asarray(rng.integers(0, int(d.size[0]), (B, 3)), jnp.int32)
         pos, nrm = d.positions[0][units], d.normals[0][units]
         W = Q.cone_wrenches(pos, nrm, d.center, d.mu, d.torque_scale, 8)
-        state = jax.vmap(lambda u: search.State(u, *search._evaluate(d, params, 0, u, settings)))(units)
+        state = jax.vmap(lambda u: search.State(u, *search.objective_units(d, params, 0, u, settings)))(units)
         keys = jax.random.split(jax.random.PRNGKey(1), B)
         parts = {
             "objective": (jax.vmap(lambda p, n: search.objective(d, params, p, n, 8)), (pos, nrm)),

@@ -191,18 +191,7 @@ def objective_units(data: SearchData, params: Params, level: int, units: jax.Arr
     wrenches and the per-contact part of the K = 3 enumeration), built once in
     :func:`prepare`, so a proposal pays only for the part that couples its contacts.
     """
-    pos = data.positions[level][units]
-    nrm = data.normals[level][units]
-    if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
-        return objective(data, params, pos, nrm, settings.num_edges, settings.quality)
-    tables = jax.tree_util.tree_map(lambda a: a[level][units], data.tables)
-    q = _quality.quality_from_tables(tables, settings.num_edges, settings.quality)
-    r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
-    return q - params.alpha * r, q, r
-
-
-def _evaluate(data, params, level: int, units, settings: SearchSettings):
-    return objective_units(data, params, level, units, settings)
+    return _finish_stage(params, *_bound_stage(data, params, level, units, settings), True, settings)
 
 
 def _bound_stage(data, params, level: int, units, settings: SearchSettings):
@@ -210,14 +199,14 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
 
     θ's bound uses Q's (:func:`fsjax.quality.quality_bound_from_tables`), so θ <= it
     exactly: Q = min(bound, min-norm value), and θ = Q - αR is monotone in Q in floating
-    point too.  With ``settings.bound_gate`` off, or a cone other than the tables', θ is
-    exact already and the QualityBound is None.
+    point too.  For a cone other than the tables' (direct :func:`objective`), θ is exact
+    already and the QualityBound is None.
     """
-    if not settings.bound_gate or settings.num_edges != data.tables.wrenches.shape[-2]:
-        theta, q, r = objective_units(data, params, level, units, settings)
-        return theta, None, (q, r)
     pos = data.positions[level][units]
     nrm = data.normals[level][units]
+    if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
+        theta, q, r = objective(data, params, pos, nrm, settings.num_edges, settings.quality)
+        return theta, None, (q, r)
     tables = jax.tree_util.tree_map(lambda a: a[level][units], data.tables)
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
     r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
@@ -275,7 +264,7 @@ def init(key, data: SearchData, params: Params, *, level: int, num_fingers: int,
     """Alg. 1 line 3: K nodes uniformly at random from level ``level``."""
     u = _draw_init(key, num_fingers)
     units = _uniform_index(u, jnp.broadcast_to(data.size[level], (num_fingers,)))
-    theta, q, r = _evaluate(data, params, level, units, settings)
+    theta, q, r = objective_units(data, params, level, units, settings)
     return State(units, theta, q, r)
 
 
@@ -319,7 +308,7 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
         # is exact) cannot be the argmax: its min-norm part is skipped (settings.bound_gate).
         decided = ok if b is None else ok & ~b.undecided
         best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
-        need = ok & (bound >= best_exact)
+        need = ok & (bound >= best_exact) if settings.bound_gate else jnp.ones_like(ok)
         theta, q, r = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
             bound, b, r, need)
         theta = jnp.where(ok, theta, -jnp.inf)
@@ -350,7 +339,7 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     # proposal whose θ bound fails the test fails it with its exact θ <= bound too: only
     # the others need Q's min-norm part (settings.bound_gate).
     bound, b, r = _bound_stage(data, params, level, units, settings)
-    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
+    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2] if settings.bound_gate else True
     theta, q, r = _finish_stage(params, bound, b, r, need, settings)
     prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
     accept = prob >= u[2]

@@ -239,10 +239,10 @@ def test_contact_tables_path_equals_direct(bunny_units):
             np.testing.assert_array_equal(got[~some], bound[~some])
             # the enumeration's factors fused or materialised (the default picks by backend):
             # the same bound
-            for fuse in (True, False):
-                other = jax.jit(lambda t, fuse=fuse: Q.quality_bound_from_tables(
-                    t, settings=Q.QualitySettings(fuse_enumeration=fuse)).bound)(gathered)
-                np.testing.assert_allclose(np.asarray(other), bound, atol=1e-6, rtol=1e-6)
+            fuse = jax.default_backend() != "cpu"  # the layout the default did not pick
+            other = jax.jit(lambda t: Q.quality_bound_from_tables(
+                t, settings=Q.QualitySettings(fuse_enumeration=fuse)).bound)(gathered)
+            np.testing.assert_allclose(np.asarray(other), bound, atol=1e-6, rtol=1e-6)
         else:  # the vertex walk (not exact): rounding may end a walk elsewhere, rarely
             assert np.mean(np.abs(q_tab - q_dir) <= 2e-6) > 0.97
             assert np.all(q_tab >= q_ex - 1e-6)  # an upper bound either way

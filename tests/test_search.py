@@ -54,17 +54,6 @@ def test_kernel_matches_sequential_reference(problem, params):
         np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
 
 
-def test_bound_gate_keeps_trajectories(problem, params):
-    """Q's min-norm part skipped where θ's bound decides: the same chains, bit for bit."""
-    keys = jax.random.split(jax.random.PRNGKey(3), CHAINS)
-    gated = search.run_chains(keys, problem.data, params, SETTINGS, problem.num_fingers)
-    exact = search.run_chains(keys, problem.data, params, dataclasses.replace(SETTINGS, bound_gate=False),
-                              problem.num_fingers)
-    assert SETTINGS.bound_gate
-    for a, b in zip(jax.tree_util.tree_leaves(gated), jax.tree_util.tree_leaves(exact)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
 def test_extension_is_true_argmax(problem, params):
     """Extension returns the best of all child combinations when they fit the bound."""
     data = problem.data
@@ -132,7 +121,8 @@ def test_acceptance_limits(problem):
 
 
 def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
-    """The kernel's step and extension vmapped over chains equal them chain by chain; jit equals eager.
+    """Step and extension vmapped over chains equal them chain by chain and with the bound gate
+    off (bit for bit); jit equals eager.
 
     From random level-0 (and level-1 parent) states: most are not force closed, so the
     bound-gated min-norm part runs for some chains and not for others.  (Whole chains are
@@ -154,6 +144,12 @@ def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
         fn = functools.partial(getattr(search, name), level=level, settings=SETTINGS)
         out = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, None)))(keys, begin, data, params)
         out = out[0] if name == "step" else out
+        # the bound gate off (every θ exact): bit-identical
+        exact = functools.partial(fn, settings=dataclasses.replace(SETTINGS, bound_gate=False))
+        same = jax.jit(jax.vmap(exact, in_axes=(0, 0, None, None)))(keys, begin, data, params)
+        same = same[0] if name == "step" else same
+        for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(same)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         single = _jitted(name, level=level, settings=SETTINGS)
         for c in range(4):
             one = single(keys[c], jax.tree_util.tree_map(lambda a: a[c], begin), data, params)
