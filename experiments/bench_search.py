@@ -37,8 +37,8 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
     exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
     enumeration's factors materialised or fused (QualitySettings.fuse_enumeration); chunkN:
     min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a
-    quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; no_min_norm;
-    edges4.
+    quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; levels_scan /
+    levels_unrolled: SearchSettings.level_loop; no_min_norm; edges4.
     """
     st, q = base, base.quality
     if name == "default":
@@ -60,6 +60,8 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
             q = dataclasses.replace(q, min_norm_loop=part)
         elif part == "no_min_norm":
             q = dataclasses.replace(q, min_norm_steps=0)
+        elif part in ("levels_scan", "levels_unrolled"):
+            st = dataclasses.replace(st, level_loop=part[7:])
         elif part == "edges4":
             st = dataclasses.replace(st, num_edges=4)
         else:
@@ -159,7 +161,7 @@ def main(argv=None):
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
             rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
-                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate,
+                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate, level_loop=st.level_loop,
                              quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")

@@ -28,8 +28,9 @@ One chain runs Alg. 1:
   K fingers at once would be closer to a random restart.
 
 The kernel is written for one chain in the house style (``init`` / ``step`` / ``extend``),
-vmapped over chains once in :func:`run_chains`; levels are unrolled at trace time and the
-iterations of a level are a ``lax.scan``.  Randomness is drawn only through
+vmapped over chains once in :func:`run_chains`; the levels are a ``lax.scan`` with the level
+a traced index (or, with ``SearchSettings.level_loop="unrolled"``, unrolled at trace time),
+and the iterations of a level are a ``lax.scan``.  Randomness is drawn only through
 :func:`_draw_init`, :func:`_draw_step` and :func:`_draw_extend`, so the sequential numpy
 reference in the tests can be fed the very same numbers.
 
@@ -94,6 +95,12 @@ class SearchSettings:
     # are identical either way; False evaluates every θ exactly (for timing the saving).
     bound_gate: bool = True
     extend_chunk: int = 8  # child combinations evaluated at once (memory: chunk x chains)
+    # How run_chain walks the levels: "scan", one lax.scan over the levels whose body is the
+    # extension (a lax.cond, skipped on the top level) and the level's steps, with the level
+    # a traced index, so the Q kernel is compiled once for the steps and once for the
+    # extension; or "unrolled", a Python loop at trace time, one copy per level.  Both give
+    # the same trajectories; "scan" compiles several times faster.
+    level_loop: str = "scan"
     chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
 
 
@@ -202,12 +209,12 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
     point too.  For a cone other than the tables' (direct :func:`objective`), θ is exact
     already and the QualityBound is None.
     """
-    pos = data.positions[level][units]
-    nrm = data.normals[level][units]
+    pos = data.positions[level, units]
+    nrm = data.normals[level, units]
     if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
         theta, q, r = objective(data, params, pos, nrm, settings.num_edges, settings.quality)
         return theta, None, (q, r)
-    tables = jax.tree_util.tree_map(lambda a: a[level][units], data.tables)
+    tables = jax.tree_util.tree_map(lambda a: a[level, units], data.tables)
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
     r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
     return b.bound - params.alpha * r, b, r
@@ -277,8 +284,8 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
     """
     num_fingers = state.units.shape[0]
     max_children = settings.max_children
-    start = data.child_start[level + 1][state.units]  # (K,)
-    count = data.child_count[level + 1][state.units]  # (K,)
+    start = data.child_start[level + 1, state.units]  # (K,)
+    count = data.child_count[level + 1, state.units]  # (K,)
     # Saturating product of the counts, so it cannot overflow for large cells.
     cap = max_children + 1
     total = jnp.int32(1)
@@ -327,8 +334,8 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     u = _draw_step(key)
     finger = _uniform_index(u[0], jnp.int32(num_fingers))
     node = state.units[finger]
-    start = data.nbr_start[level][node]
-    count = data.nbr_count[level][node]
+    start = data.nbr_start[level, node]
+    count = data.nbr_count[level, node]
     # Uniform over the neighbourhood without the node itself.
     offset = _uniform_index(u[1], jnp.maximum(count - 1, 1))
     candidate = start + offset
@@ -357,25 +364,44 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
     num_levels = data.num_levels if settings.levels is None else settings.levels
     top = num_levels - 1
     k_init, per_level = _level_keys(key, num_levels, settings.max_iter)
-    traces = []
-    state = None
-    for level in range(top, -1, -1):
-        k_ext, k_steps = per_level[level]
-        if level == top:
-            state = init(k_init, data, params, level=level, num_fingers=num_fingers, settings=settings)
-        else:
-            state = extend(k_ext, state, data, params, level=level, settings=settings)
+    state = init(k_init, data, params, level=top, num_fingers=num_fingers, settings=settings)
+    if settings.level_loop not in ("scan", "unrolled"):
+        raise ValueError(f"SearchSettings.level_loop must be 'scan' or 'unrolled', not {settings.level_loop!r}")
 
-        def body(s, k, level=level):
+    def refine(state, level, k_steps):
+        def body(s, k):
             s, info = step(k, s, data, params, level=level, settings=settings)
             return s, (info if settings.trace else None)
 
-        state, info = jax.lax.scan(body, state, k_steps)
-        traces.append(info)
+        return jax.lax.scan(body, state, k_steps)
+
+    if settings.level_loop == "unrolled":
+        traces = []
+        for level in range(top, -1, -1):
+            k_ext, k_steps = per_level[level]
+            if level != top:
+                state = extend(k_ext, state, data, params, level=level, settings=settings)
+            state, info = refine(state, level, k_steps)
+            traces.append(info)
+        info = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *traces) if settings.trace else None
+        return state, info
+
+    # One scan over the levels, top first; the level is a traced (unbatched) index, so the
+    # lax.cond stays a conditional under vmap and the top level skips the extension.
+    order = list(range(top, -1, -1))
+    xs = (jnp.asarray(order, jnp.int32), jnp.stack([per_level[lv][0] for lv in order]),
+          jnp.stack([per_level[lv][1] for lv in order]))
+
+    def level_body(state, x):
+        level, k_ext, k_steps = x
+        state = jax.lax.cond(
+            level == top, lambda s: s,
+            lambda s: extend(k_ext, s, data, params, level=jnp.minimum(level, top - 1), settings=settings), state)
+        return refine(state, level, k_steps)
+
+    state, info = jax.lax.scan(level_body, state, xs)
     if settings.trace:
-        info = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *traces)
-    else:
-        info = None
+        info = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), info)
     return state, info
 
 
