@@ -110,19 +110,25 @@ def main(argv=None):
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),
             "enumeration": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True)), (W,)),
             "tables": (jax.vmap(lambda w: jax.tree_util.tree_leaves(Q._reduced_tables(w, 8))), (W,)),
-            "enumeration fused": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True, fused=True)), (W,)),
+            "enumeration fused": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True, barriers=())), (W,)),
             "Q bound (tables)": (lambda u: Q.quality_bound_from_tables(
                 jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(fuse_enumeration=False)).bound, (units,)),
+                Q.QualitySettings(enumeration_barriers=Q.BARRIERS)).bound, (units,)),
             "Q bound fused (tables)": (lambda u: Q.quality_bound_from_tables(
                 jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(fuse_enumeration=True)).bound, (units,)),
+                Q.QualitySettings(enumeration_barriers=())).bound, (units,)),
+            "Q bound values-only (tables)": (lambda u: Q.quality_bound_from_tables(
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
+                Q.QualitySettings(enumeration_barriers=("values",))).bound, (units,)),
+            "Q bound edge+values (tables)": (lambda u: Q.quality_bound_from_tables(
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
+                Q.QualitySettings(enumeration_barriers=("edge_factors", "values"))).bound, (units,)),
             "R fast": (jax.vmap(lambda p, n: R.query_fast(d.reach, d.reach.encode(p, n))), (pos, nrm)),
             "search step": (jax.vmap(lambda k, s: search.step(k, s, d, params, level=0, settings=settings)[0]),
                             (keys, state)),
         }
-        exact = dataclasses.replace(settings, bound_gate=False, quality=Q.QualitySettings(fuse_enumeration=False))
-        fused = dataclasses.replace(settings, quality=Q.QualitySettings(fuse_enumeration=True, min_norm_chunk=4096))
+        exact = dataclasses.replace(settings, bound_gate=False, quality=Q.QualitySettings(enumeration_barriers=Q.BARRIERS))
+        fused = dataclasses.replace(settings, quality=Q.QualitySettings(enumeration_barriers=(), min_norm_chunk=4096))
         for name, st in (("search step exact", exact), ("search step fused chunk4096", fused)):
             parts[name] = (jax.vmap(lambda k, s, st=st: search.step(k, s, d, params, level=0, settings=st)[0]),
                            (keys, state))

@@ -28,17 +28,20 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import fsjax  # noqa: E402
 from fsjax import search  # noqa: E402
-from fsjax.quality import QualitySettings  # noqa: E402
+from fsjax.quality import BARRIERS, QualitySettings  # noqa: E402
 
 
 def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:
     """SearchSettings of a named variant: "default", or "+"-joined changes to ``base``.
 
     exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
-    enumeration's factors materialised or fused (QualitySettings.fuse_enumeration); chunkN:
+    enumeration's intermediates all materialised or all fused, matXYZ those of the letters
+    e (edge factors), g (gon factors), v (values) materialised
+    (QualitySettings.enumeration_barriers); chunkN:
     min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a
     quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; levels_scan /
-    levels_unrolled: SearchSettings.level_loop; no_min_norm; edges4.
+    levels_unrolled: SearchSettings.level_loop; memo / no_memo: SearchSettings.memo (the
+    problem's tabulated top levels, --memo-tuples); no_min_norm; edges4.
     """
     st, q = base, base.quality
     if name == "default":
@@ -49,7 +52,10 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
         elif part == "gate":
             st = dataclasses.replace(st, bound_gate=True)
         elif part in ("fused", "materialised"):
-            q = dataclasses.replace(q, fuse_enumeration=part == "fused")
+            q = dataclasses.replace(q, enumeration_barriers=() if part == "fused" else BARRIERS)
+        elif part.startswith("mat") and set(part[3:]) <= set("egv"):
+            names = {"e": "edge_factors", "g": "gon_factors", "v": "values"}
+            q = dataclasses.replace(q, enumeration_barriers=tuple(names[c] for c in part[3:]))
         elif part.startswith("chunk"):
             q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
         elif part.startswith("split"):
@@ -60,6 +66,8 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
             q = dataclasses.replace(q, min_norm_loop=part)
         elif part == "no_min_norm":
             q = dataclasses.replace(q, min_norm_steps=0)
+        elif part in ("memo", "no_memo"):
+            st = dataclasses.replace(st, memo=part == "memo")
         elif part in ("levels_scan", "levels_unrolled"):
             st = dataclasses.replace(st, level_loop=part[7:])
         elif part == "edges4":
@@ -81,13 +89,26 @@ def main(argv=None):
     ap.add_argument("--chain-block", type=int, default=None, help="SearchSettings.chain_block")
     ap.add_argument("--variants", nargs="*", default=None,
                     help="variants: default, no_min_norm, edges4, or +-joined changes (see variant_settings)")
+    ap.add_argument("--memo-tuples", type=int, default=None,
+                    help="prepare(memo_tuples=...): tabulate the top levels of at most this many K-tuples "
+                         "(default: search.default_memo_tuples())")
+    ap.add_argument("--profile", nargs="*", default=(),
+                    help="variants to run once more under the JAX profiler (summary in the JSON, printed)")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
 
     t0 = time.perf_counter()
-    problem = search.prepare(args.object, radius=args.radius)
+    problem = search.prepare(args.object, radius=args.radius, memo_tuples=0)
     t_prepare = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if args.memo_tuples is None:
+        args.memo_tuples = search.default_memo_tuples()
+    memo_data = jax.block_until_ready(search.build_memo(problem.data, problem.num_fingers, args.memo_tuples))
+    t_memo = time.perf_counter() - t0
+    problem = dataclasses.replace(problem, data=memo_data)
+    memo_shapes = [list(m.quality.shape) for m in memo_data.memo]
+    print(f"prepare {t_prepare:.1f} s; memo of the top levels {memo_shapes} {t_memo:.2f} s (compile included)")
     base = search.SearchSettings(chain_block=args.chain_block)
     # Q inside the search: the default, the kernel without its min-norm part (cheaper,
     # batch-dependent where not force closed), and a 4-edge cone (cheaper, coarser).  Any
@@ -109,6 +130,7 @@ def main(argv=None):
             benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
             platform=device.platform, device=str(getattr(device, "device_kind", device)), host=platform.node(),
             object=args.object, radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
+            memo_tuples=args.memo_tuples, memo_shapes=memo_shapes, memo_s=t_memo,
             settings=dict(max_iter=settings.max_iter, max_children=settings.max_children,
                           levels=problem.data.num_levels, chain_block=settings.chain_block),
             kernel=rows, reference_s_per_chain=t_ref,
@@ -161,10 +183,21 @@ def main(argv=None):
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
             rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
-                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate, level_loop=st.level_loop,
+                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate,
+                             level_loop=st.level_loop, memo=st.memo,
                              quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")
+            if name in args.profile:
+                import profile_summary  # experiments/profile_summary.py
+                try:
+                    summary = profile_summary.profile_call(
+                        lambda: search.run_chains(keys, problem.data, params, st, problem.num_fingers))
+                    profile_summary.print_summary(summary)
+                except Exception as error:  # a profiler that fails must not lose the timings
+                    summary = dict(error=f"{type(error).__name__}: {str(error)[:300]}")
+                    print(f"profile failed: {summary['error']}")
+                rows[-1]["profile"] = summary
 
         write(rows, t_ref)  # after every variant: a timeout keeps what was measured
 

@@ -64,7 +64,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +95,7 @@ __all__ = [
 MIN_NORM_STEPS_WARM = 16
 MIN_NORM_STEPS_COLD = 24
 
+BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
 METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
 
 
@@ -128,13 +129,16 @@ class QualitySettings:
             counts on a GPU for small chunks): dense needs (random grasps, half of them not
             force closed) want few large chunks, sparse ones (the search's bound-gated
             calls, under 1 % of a batch) smaller ones.
-        fuse_enumeration: let XLA fuse the K = 3 enumeration's shared per-axis factors and
-            its 896 candidate values into their consumers (recomputing the factors per
-            pattern) instead of materialising them.  Fewer bytes moved, more flops; the
-            values are the same up to rounding (bit-identical on the CPU).  None (the
-            default): fused on the CPU, where it measured 2.5x faster (the Q bound of 4,096
-            bunny triples, 0daa207), materialised elsewhere, the layout the GPU timings
-            were measured with (fused is not yet timed on a GPU).
+        enumeration_barriers: which intermediates of the K = 3 enumeration are materialised
+            (an optimisation barrier each) rather than fused by XLA into their consumers:
+            "edge_factors" (the shared per-axis factors of the E^3 edge-edge-edge grid, on
+            E^2 planes), "gon_factors" (those of the six E^2 gon-edge-vertex grids, where
+            fusing recomputes only per-axis terms) and "values" (the 896 candidate values
+            before their min).  Fused: fewer bytes moved, more flops; the values are the
+            same up to rounding (bit-identical on the CPU).  () fuses everything; None (the
+            default) picks by backend: () on the CPU, where it measured 2.5x faster than
+            all three (the Q bound of 4,096 bunny triples, 0daa207), all three elsewhere,
+            the layout of the GPU timings (experiments/results/gpu/README.md).
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -147,7 +151,7 @@ class QualitySettings:
     min_norm_loop: str = "scalars"
     min_norm_chunks: int = 4
     min_norm_chunk: int | None = None
-    fuse_enumeration: bool | None = None
+    enumeration_barriers: tuple | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -162,6 +166,10 @@ class QualitySettings:
         if self.min_norm_chunks < 1 or (self.min_norm_chunk is not None and self.min_norm_chunk < 1):
             raise ValueError(f"QualitySettings: min_norm_chunks must be >= 1 and min_norm_chunk >= 1 or None, "
                              f"got {self.min_norm_chunks}, {self.min_norm_chunk}")
+        if self.enumeration_barriers is not None and (
+                not isinstance(self.enumeration_barriers, tuple) or not set(self.enumeration_barriers) <= set(BARRIERS)):
+            raise ValueError(f"QualitySettings.enumeration_barriers must be None or a tuple of {BARRIERS}, "
+                             f"got {self.enumeration_barriers!r}")
         if self.num_directions < self.num_starts:
             raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
 
@@ -757,7 +765,7 @@ def _pattern_wrenches(num_edges: int) -> np.ndarray:
 
 
 def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
-                        tables: ContactTables | None = None, fused: bool = False):
+                        tables: ContactTables | None = None, barriers: tuple = BARRIERS):
     """min over the candidate facets of h(±y/|y|) for a K = 3 hull, by 3 x 3 solves.
 
     The candidates are those of :func:`_pattern_wrenches` (E^3 edge-edge-edge patterns and
@@ -766,7 +774,7 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
     instead of about 800.  Exact for a full-dimensional K = 3 hull with the origin inside; an
     upper bound of Q in every case (h is evaluated at the y obtained, whatever its error).
     ``valid_only`` scores only the patterns that are facets (:func:`_pattern_values_valid`).
-    ``fused`` drops the optimisation barriers (``QualitySettings.fuse_enumeration``).
+    ``barriers`` names the intermediates materialised (``QualitySettings.enumeration_barriers``).
 
     Returns:
         (the least value, the index of its pattern in :func:`_pattern_wrenches`).
@@ -779,7 +787,8 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
 
     if valid_only:
         def values(cols, vdirs, kinds):
-            return _pattern_values_valid(nu, cols, vdirs, y0, kinds, E, not fused).reshape(-1)
+            barrier = ("edge_factors" if kinds[1] == "edge" else "gon_factors") in barriers
+            return _pattern_values_valid(nu, cols, vdirs, y0, kinds, E, barrier).reshape(-1)
     else:
         def values(cols, vdirs, kinds):
             return _pattern_values(A, nu, cols, vdirs, y0, E).reshape(-1)
@@ -799,7 +808,7 @@ def _enumerated_quality(W: jax.Array, num_edges: int, valid_only: bool = False,
     # Materialise the candidates' values before reducing them: the min and the argmin fused
     # into the candidates' expression made XLA's CPU code many times slower.
     vals = jnp.concatenate(parts)
-    vals = vals if fused else jax.lax.optimization_barrier(vals)
+    vals = jax.lax.optimization_barrier(vals) if "values" in barriers else vals
     return jnp.min(vals), jnp.argmin(vals).astype(jnp.int32)
 
 
@@ -1031,9 +1040,10 @@ class QualityBound(NamedTuple):
 
     bound: jax.Array  # () upper bound of Q
     undecided: jax.Array  # () bool: the min-norm part may lower it
-    W: jax.Array  # (N, 6) the wrenches
-    rows: jax.Array  # (6,) int32 the warm start's wrenches (the farthest separating facet)
-    use: jax.Array  # () bool: the warm start holds
+    # What the gated min-norm part reads; None where Q has no gated part (the bound is Q):
+    W: Optional[jax.Array]  # (N, 6) the wrenches
+    rows: Optional[jax.Array]  # (6,) int32 the warm start's wrenches (the farthest separating facet)
+    use: Optional[jax.Array]  # () bool: the warm start holds
 
 
 def _hull_bound_one(
@@ -1058,7 +1068,7 @@ def _hull_bound_one(
         # not, so there they would only cost (about a tenth of the kernel's flops).
         h = jnp.max(dirs @ W.T, axis=1)  # (M,) (one real GEMM over the batch)
         if method == "sample":
-            return QualityBound(jnp.min(h), jnp.asarray(False), W, jnp.zeros(6, jnp.int32), jnp.asarray(False))
+            return QualityBound(jnp.min(h), jnp.asarray(False), None, None, None)
         cand.append(jnp.min(h))
     start = None
     if levers is not None:
@@ -1072,7 +1082,7 @@ def _hull_bound_one(
                 cand.append(_enumerated_quality_6x6(W, num_edges))
             else:
                 q_enum, best = _enumerated_quality(W, num_edges, valid_only=method == "enumerate",
-                                                   tables=tables, fused=_fuse_enumeration(settings))
+                                                   tables=tables, barriers=_enumeration_barriers(settings))
                 cand.append(q_enum)
                 if method == "enumerate":
                     # The farthest separating facet (value < 0) starts Wolfe's corral: the
@@ -1102,14 +1112,14 @@ def _hull_bound_one(
         return QualityBound(jnp.min(jnp.stack(cand)), ~decided, W, rows, use)
     u = _min_norm_direction(W, steps, start, settings.min_norm_loop)
     cand.append(jnp.max(jnp.sum(W * u, axis=1)))
-    return QualityBound(jnp.min(jnp.stack(cand)), jnp.asarray(False), W, jnp.zeros(6, jnp.int32), jnp.asarray(False))
+    return QualityBound(jnp.min(jnp.stack(cand)), jnp.asarray(False), None, None, None)
 
 
-def _fuse_enumeration(settings: QualitySettings) -> bool:
-    """``settings.fuse_enumeration``, None resolved for the default backend (at trace time)."""
-    if settings.fuse_enumeration is None:
-        return jax.default_backend() == "cpu"
-    return bool(settings.fuse_enumeration)
+def _enumeration_barriers(settings: QualitySettings) -> tuple:
+    """``settings.enumeration_barriers``, None resolved for the default backend (at trace time)."""
+    if settings.enumeration_barriers is None:
+        return () if jax.default_backend() == "cpu" else BARRIERS
+    return tuple(settings.enumeration_barriers)
 
 
 def _min_norm_steps(settings: QualitySettings, warm: bool) -> int:
@@ -1117,11 +1127,6 @@ def _min_norm_steps(settings: QualitySettings, warm: bool) -> int:
     if steps is None:
         steps = MIN_NORM_STEPS_WARM if warm else MIN_NORM_STEPS_COLD
     return steps
-
-
-def _gated(settings: QualitySettings, K: int) -> bool:
-    """Whether Q has a gated min-norm part (:func:`_hull_bound_one` may leave it undecided)."""
-    return K == 3 and settings.method in ("auto", "enumerate") and _min_norm_steps(settings, True) > 0
 
 
 def _finish_one(b: QualityBound, need, settings: QualitySettings, num_edges: int) -> jax.Array:
@@ -1132,7 +1137,7 @@ def _finish_one(b: QualityBound, need, settings: QualitySettings, num_edges: int
     test, its argmax over children) loses nothing.  Under vmap the min-norm part is solved
     only for the grasps that need it (:func:`_gated_min_norm`).
     """
-    if not _gated(settings, b.W.shape[-2] // num_edges):
+    if b.rows is None:  # no gated part: the bound is Q
         return b.bound
     steps = _min_norm_steps(settings, True)
     mn = _gated_min_norm(steps, settings.min_norm_loop, settings.min_norm_chunk, settings.min_norm_chunks)(

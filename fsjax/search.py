@@ -101,7 +101,22 @@ class SearchSettings:
     # extension; or "unrolled", a Python loop at trace time, one copy per level.  Both give
     # the same trajectories; "scan" compiles several times faster.
     level_loop: str = "scan"
+    # Read θ's Q and R from the problem's memo tables on the levels that have them (the top
+    # levels, whose every K-tuple prepare() evaluated once: SearchData.memo).  Used only when
+    # the memo was built with this setting's cone and QualitySettings; exact either way.
+    memo: bool = True
     chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
+
+
+# prepare()'s default bound on a tabulated level's K-tuples (memo_tuples=None), by backend: on
+# the bunny at r1 the top level (20^3) on a CPU, where tabulating the next (86^3) takes ~15 s,
+# and both on an accelerator.
+MEMO_TUPLES_CPU = 2 ** 16
+MEMO_TUPLES_ACCELERATOR = 2 ** 20
+
+
+def default_memo_tuples() -> int:
+    return MEMO_TUPLES_CPU if jax.default_backend() == "cpu" else MEMO_TUPLES_ACCELERATOR
 
 
 PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units
@@ -133,7 +148,17 @@ class Params:
         return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold))
 
 
-@jax.tree_util.register_dataclass
+class MemoLevel(NamedTuple):
+    """Q and R of every ordered K-tuple of one level's nodes, indexed [u_0, ..., u_{K-1}]."""
+
+    quality: jax.Array  # (s,)*K exact Q (the search's kernel, min-norm part included)
+    residual: jax.Array  # (s,)*K fast R
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["positions", "normals", "size", "child_start", "child_count", "nbr_start",
+                                "nbr_count", "center", "mu", "torque_scale", "reach", "tables", "memo"],
+                   meta_fields=["memo_key"])
 @dataclasses.dataclass(frozen=True)
 class SearchData:
     """Everything a chain reads, as device arrays (levels 0..L-1; L search levels)."""
@@ -150,6 +175,11 @@ class SearchData:
     torque_scale: jax.Array  # () ρ of the wrench, largest point distance from the centre
     reach: object  # ReachabilityManifold: its distance field serves the fast residual
     tables: _quality.ContactTables  # (L, Z, ...) each node's quality tables, built once
+    # MemoLevel of levels L-1, L-2, ... (top first): the top levels whose s^K tuples are few
+    # enough (prepare's memo_tuples) have θ's parts tabulated once, so a chain there pays a
+    # lookup instead of Q.  memo_key: (num_edges, QualitySettings) they were computed with.
+    memo: tuple = ()
+    memo_key: Optional[tuple] = None
 
     @property
     def num_levels(self) -> int:
@@ -209,6 +239,10 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
     point too.  For a cone other than the tables' (direct :func:`objective`), θ is exact
     already and the QualityBound is None.
     """
+    memo = _memo_level(data, level, settings)
+    if memo is not None:  # a tabulated level: θ exact from the lookup
+        q, r = memo.quality[tuple(units)], memo.residual[tuple(units)]
+        return q - params.alpha * r, None, (q, r)
     pos = data.positions[level, units]
     nrm = data.normals[level, units]
     if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
@@ -218,6 +252,22 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
     r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
     return b.bound - params.alpha * r, b, r
+
+
+def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
+    """The MemoLevel of a static ``level`` if it has one usable with ``settings``, else None."""
+    if not settings.memo or not isinstance(level, int) or data.memo_key != (settings.num_edges, settings.quality):
+        return None
+    j = data.num_levels - 1 - level
+    return data.memo[j] if 0 <= j < len(data.memo) else None
+
+
+def _memo_levels(data: SearchData, settings: SearchSettings, top: int) -> int:
+    """How many levels from ``top`` down a chain reads from the memo."""
+    m = 0
+    while top - m >= 0 and _memo_level(data, top - m, settings) is not None:
+        m += 1
+    return m
 
 
 def _finish_stage(params, theta_bound, b, r, need, settings: SearchSettings):
@@ -375,33 +425,38 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
 
         return jax.lax.scan(body, state, k_steps)
 
-    if settings.level_loop == "unrolled":
-        traces = []
-        for level in range(top, -1, -1):
-            k_ext, k_steps = per_level[level]
-            if level != top:
+    traces = []
+    # The tabulated top levels (memo) and, with level_loop="unrolled", all levels: a Python
+    # loop at trace time with the level static.
+    static = num_levels if settings.level_loop == "unrolled" else _memo_levels(data, settings, top)
+    for level in range(top, top - static, -1):
+        k_ext, k_steps = per_level[level]
+        if level != top:
+            state = extend(k_ext, state, data, params, level=level, settings=settings)
+        state, info = refine(state, level, k_steps)
+        traces.append(info)
+    # The other levels: one scan, the level a traced (unbatched) index, so the lax.cond stays
+    # a conditional under vmap and the top level skips the extension.
+    order = list(range(top - static, -1, -1))
+    if order:
+        xs = (jnp.asarray(order, jnp.int32), jnp.stack([per_level[lv][0] for lv in order]),
+              jnp.stack([per_level[lv][1] for lv in order]))
+
+        def level_body(state, x):
+            level, k_ext, k_steps = x
+            if static:
                 state = extend(k_ext, state, data, params, level=level, settings=settings)
-            state, info = refine(state, level, k_steps)
-            traces.append(info)
-        info = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *traces) if settings.trace else None
-        return state, info
+            else:
+                state = jax.lax.cond(
+                    level == top, lambda s: s,
+                    lambda s: extend(k_ext, s, data, params, level=jnp.minimum(level, top - 1), settings=settings),
+                    state)
+            return refine(state, level, k_steps)
 
-    # One scan over the levels, top first; the level is a traced (unbatched) index, so the
-    # lax.cond stays a conditional under vmap and the top level skips the extension.
-    order = list(range(top, -1, -1))
-    xs = (jnp.asarray(order, jnp.int32), jnp.stack([per_level[lv][0] for lv in order]),
-          jnp.stack([per_level[lv][1] for lv in order]))
-
-    def level_body(state, x):
-        level, k_ext, k_steps = x
-        state = jax.lax.cond(
-            level == top, lambda s: s,
-            lambda s: extend(k_ext, s, data, params, level=jnp.minimum(level, top - 1), settings=settings), state)
-        return refine(state, level, k_steps)
-
-    state, info = jax.lax.scan(level_body, state, xs)
-    if settings.trace:
-        info = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), info)
+        state, info = jax.lax.scan(level_body, state, xs)
+        if settings.trace:
+            traces.append(jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), info))
+    info = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *traces) if settings.trace else None
     return state, info
 
 
@@ -488,7 +543,7 @@ class Problem:
 
 def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
             mu: float = 0.5, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
-            progress: bool = False) -> Problem:
+            memo_tuples: Optional[int] = None, progress: bool = False) -> Problem:
     """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
 
     Args:
@@ -498,6 +553,10 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
       levels, top, eta: l, m_{l-1} and η of the hierarchy (Sec. III-B; paper: 4, 20, 1).
       mu: the (known) friction coefficient of the Coulomb model.
       num_edges: friction-cone edges of Q_mu.
+      memo_tuples: tabulate θ's Q and R once for every K-tuple of each top level with at most
+        this many (SearchData.memo; 0: none).  Exact, and a chain on those levels then pays a
+        lookup per evaluation.  None: :func:`default_memo_tuples` (2^16 on a CPU: the top
+        level, 20^3 tuples for the Barrett hand; 2^20 on an accelerator: also the next).
 
     The manifold is cached on disk (keyed by hand and settings); the rest is rebuilt, which
     takes about a second for the bunny.
@@ -509,6 +568,9 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     hand = hand_mod.barrett() if hand is None else hand
     if mu < 0 or not np.isfinite(mu):
         raise ValueError(f"friction coefficient mu must be finite and >= 0, got {mu}")
+    memo_tuples = default_memo_tuples() if memo_tuples is None else memo_tuples
+    if isinstance(memo_tuples, bool) or not isinstance(memo_tuples, (int, np.integer)) or memo_tuples < 0:
+        raise ValueError(f"memo_tuples must be an integer >= 0, got {memo_tuples!r}")
     r = fingertip.resolve_radius(radius)
     kwargs = {} if fingertip_settings is None else {"settings": fingertip_settings}
     space = fingertip.fingertip_space(cloud, r, **kwargs)
@@ -519,7 +581,45 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
     data = _search_data(tree.packed(), cloud, mu, manifold, num_edges)
+    data = build_memo(data, hand.num_fingers, int(memo_tuples), SearchSettings(num_edges=int(num_edges)))
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
+
+
+MEMO_BLOCK = 8192  # tuples evaluated at once while tabulating (one compile for every level)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _memo_block(data: SearchData, level, units, settings: SearchSettings):
+    params = Params.default()  # Q and R do not depend on the parameters
+    _, q, r = jax.vmap(lambda u: objective_units(data, params, level, u, settings))(units)
+    return q, r
+
+
+def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
+               settings: SearchSettings = SearchSettings()) -> SearchData:
+    """``data`` with :class:`MemoLevel` tables for its top levels of at most ``memo_tuples``
+    K-tuples: Q (exact, the kernel of ``settings.quality`` with its min-norm part) and R of
+    each, by the very code a chain runs (:func:`objective_units`), in blocks of MEMO_BLOCK."""
+    if isinstance(memo_tuples, bool) or not isinstance(memo_tuples, (int, np.integer)) or memo_tuples < 0:
+        raise ValueError(f"memo_tuples must be an integer >= 0, got {memo_tuples!r}")
+    K = int(num_fingers)
+    memo = []
+    sizes = np.asarray(data.size)
+    for level in range(data.num_levels - 1, -1, -1):
+        n = int(sizes[level])
+        if n ** K > memo_tuples:
+            break
+        grid = np.stack(np.meshgrid(*[np.arange(n)] * K, indexing="ij"), -1).reshape(-1, K).astype(np.int32)
+        q, r = [], []
+        for i in range(0, len(grid), MEMO_BLOCK):
+            block = grid[i:i + MEMO_BLOCK]
+            pad = MEMO_BLOCK - len(block)
+            block = np.concatenate([block, np.zeros((pad, K), np.int32)]) if pad else block
+            qb, rb = _memo_block(data, jnp.int32(level), jnp.asarray(block), settings)
+            q.append(qb[:MEMO_BLOCK - pad])
+            r.append(rb[:MEMO_BLOCK - pad])
+        memo.append(MemoLevel(jnp.concatenate(q).reshape((n,) * K), jnp.concatenate(r).reshape((n,) * K)))
+    return dataclasses.replace(data, memo=tuple(memo), memo_key=(settings.num_edges, settings.quality) if memo else None)
 
 
 def _search_data(packed, cloud, mu: float, manifold, num_edges: int = 8) -> SearchData:

@@ -237,11 +237,11 @@ def test_contact_tables_path_equals_direct(bunny_units):
             got = np.asarray(finish(b, jnp.asarray(some)))
             np.testing.assert_allclose(got[some], q_tab[some], atol=1e-7, rtol=0)
             np.testing.assert_array_equal(got[~some], bound[~some])
-            # the enumeration's factors fused or materialised (the default picks by backend):
-            # the same bound
-            fuse = jax.default_backend() != "cpu"  # the layout the default did not pick
+            # the enumeration's intermediates fused or materialised (the default picks by
+            # backend): the same bound
+            other = ("edge_factors", "values") if jax.default_backend() == "cpu" else ("gon_factors",)
             other = jax.jit(lambda t: Q.quality_bound_from_tables(
-                t, settings=Q.QualitySettings(fuse_enumeration=fuse)).bound)(gathered)
+                t, settings=Q.QualitySettings(enumeration_barriers=other)).bound)(gathered)
             np.testing.assert_allclose(np.asarray(other), bound, atol=1e-6, rtol=1e-6)
         else:  # the vertex walk (not exact): rounding may end a walk elsewhere, rarely
             assert np.mean(np.abs(q_tab - q_dir) <= 2e-6) > 0.97

@@ -34,14 +34,17 @@ def _jitted(name, **static):
 
 
 def _theta_oracle(problem, params):
-    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, SETTINGS)[0],
+    """θ of one grasp, computed (never read from the memo tables)."""
+    computed = dataclasses.replace(SETTINGS, memo=False)
+    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0],
                   static_argnums=0)
     return lambda level, units: float(obj(int(level), jnp.asarray(list(units), jnp.int32)))
 
 
 def test_kernel_matches_sequential_reference(problem, params):
-    """Same random numbers, same θ: the jitted vmapped kernel and plain Alg. 1 agree step by step;
-    the level loop as a scan and unrolled agree bit for bit."""
+    """Same random numbers, same θ: the jitted vmapped kernel (on the memo tables where it has
+    them) and plain Alg. 1 (every θ computed) agree step by step; the level loop as a scan
+    and unrolled agree bit for bit."""
     settings = SETTINGS
     keys = jax.random.split(jax.random.PRNGKey(3), CHAINS)
     state, info = search.run_chains(keys, problem.data, params, settings, problem.num_fingers)
@@ -64,9 +67,11 @@ def test_kernel_matches_sequential_reference(problem, params):
 
 
 def test_extension_is_true_argmax(problem, params):
-    """Extension returns the best of all child combinations when they fit the bound."""
+    """Extension returns the best of all child combinations when they fit the bound (on a
+    level without memo tables: the children's θ computed)."""
     data = problem.data
-    level = data.num_levels - 2
+    level = data.num_levels - 1 - len(data.memo)
+    assert level >= 0 and search._memo_level(data, level, SETTINGS) is None
     theta_fn = _theta_oracle(problem, params)
     cs, cc = np.asarray(data.child_start[level + 1]), np.asarray(data.child_count[level + 1])
     rng = np.random.default_rng(0)
@@ -90,6 +95,38 @@ def test_extension_is_true_argmax(problem, params):
             assert cs[parent[k]] <= int(out.units[k]) < cs[parent[k]] + counts[k]
         checked += 1
     assert checked >= 10
+
+
+def test_memo_tables_are_the_kernels_values(problem, params):
+    """prepare() tabulates the top levels with at most memo_tuples K-tuples (r2 on a CPU: 20^3
+    and 39^3), by the kernel's own Q and R; settings it was not built for do not read it."""
+    data = problem.data
+    sizes = np.asarray(data.size)
+    top = data.num_levels - 1
+    assert [m.quality.shape for m in data.memo] == [(int(sizes[top - j]),) * 3 for j in range(len(data.memo))]
+    assert int(sizes[top - len(data.memo)]) ** 3 > search.default_memo_tuples() >= int(sizes[top]) ** 3
+    assert data.memo_key == (SETTINGS.num_edges, SETTINGS.quality)
+    computed = dataclasses.replace(SETTINGS, memo=False)
+    rng = np.random.default_rng(4)
+    for j, memo in enumerate(data.memo):
+        level = top - j
+        units = jnp.asarray(rng.integers(0, int(sizes[level]), (64, 3)), jnp.int32)
+        theta, q, r = jax.vmap(lambda u: search.objective_units(data, params, level, u, computed))(units)
+        idx = tuple(np.asarray(units).T)
+        np.testing.assert_allclose(np.asarray(memo.quality)[idx], q, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(memo.residual)[idx], r, atol=1e-6, rtol=0)
+        got = search.objective_units(data, params, level, units[0], SETTINGS)
+        assert float(got[1]) == float(np.asarray(memo.quality)[idx][0])
+    assert search._memo_levels(data, SETTINGS, top) == len(data.memo) == 2
+    assert search._memo_levels(data, computed, top) == 0
+    other = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
+    assert search._memo_levels(data, other, top) == 0
+    assert search.build_memo(data, 3, 0).memo == ()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="memo_tuples"):
+            search.build_memo(data, 3, bad)
+    with pytest.raises(ValueError, match="memo_tuples"):
+        search.prepare("bunny", radius="r2", memo_tuples=-5)
 
 
 def test_proposals_are_valid_neighbours(problem, params):
