@@ -174,6 +174,18 @@ class QualitySettings:
             raise ValueError(f"QualitySettings: num_directions < num_starts: {self}")
 
 
+# The fields of QualitySettings that change how Q is computed but not its value (beyond float32
+# rounding): loop layouts, chunk sizes, what is materialised.
+LAYOUT_FIELDS = ("min_norm_loop", "min_norm_chunks", "min_norm_chunk", "enumeration_barriers")
+
+
+def value_settings(settings: QualitySettings) -> QualitySettings:
+    """``settings`` with its layout fields (LAYOUT_FIELDS) at their defaults: two settings with
+    the same value_settings compute the same Q up to rounding."""
+    defaults = QualitySettings()
+    return dataclasses.replace(settings, **{f: getattr(defaults, f) for f in LAYOUT_FIELDS})
+
+
 # --------------------------------------------------------------------------------------------
 # Wrenches
 # --------------------------------------------------------------------------------------------

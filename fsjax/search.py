@@ -103,7 +103,8 @@ class SearchSettings:
     level_loop: str = "scan"
     # Read θ's Q and R from the problem's memo tables on the levels that have them (the top
     # levels, whose every K-tuple prepare() evaluated once: SearchData.memo).  Used only when
-    # the memo was built with this setting's cone and QualitySettings; exact either way.
+    # the memo was built with this setting's cone and QualitySettings (layout fields aside:
+    # quality.value_settings); exact either way.
     memo: bool = True
     chain_block: Optional[int] = None  # chains run at once by run_chains (memory); None: all
 
@@ -177,7 +178,7 @@ class SearchData:
     tables: _quality.ContactTables  # (L, Z, ...) each node's quality tables, built once
     # MemoLevel of levels L-1, L-2, ... (top first): the top levels whose s^K tuples are few
     # enough (prepare's memo_tuples) have θ's parts tabulated once, so a chain there pays a
-    # lookup instead of Q.  memo_key: (num_edges, QualitySettings) they were computed with.
+    # lookup instead of Q.  memo_key: (num_edges, quality.value_settings) they were computed with.
     memo: tuple = ()
     memo_key: Optional[tuple] = None
 
@@ -256,10 +257,16 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
 
 def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
     """The MemoLevel of a static ``level`` if it has one usable with ``settings``, else None."""
-    if not settings.memo or not isinstance(level, int) or data.memo_key != (settings.num_edges, settings.quality):
+    if not settings.memo or not isinstance(level, int) or data.memo_key != _memo_key(settings):
         return None
     j = data.num_levels - 1 - level
     return data.memo[j] if 0 <= j < len(data.memo) else None
+
+
+def _memo_key(settings: SearchSettings) -> tuple:
+    """What memo tables must have been built with to serve ``settings``: the cone and Q's
+    value-relevant settings (a loop layout or chunk size changes rounding only)."""
+    return settings.num_edges, _quality.value_settings(settings.quality)
 
 
 def _memo_levels(data: SearchData, settings: SearchSettings, top: int) -> int:
@@ -619,7 +626,7 @@ def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
             q.append(qb[:MEMO_BLOCK - pad])
             r.append(rb[:MEMO_BLOCK - pad])
         memo.append(MemoLevel(jnp.concatenate(q).reshape((n,) * K), jnp.concatenate(r).reshape((n,) * K)))
-    return dataclasses.replace(data, memo=tuple(memo), memo_key=(settings.num_edges, settings.quality) if memo else None)
+    return dataclasses.replace(data, memo=tuple(memo), memo_key=_memo_key(settings) if memo else None)
 
 
 def _search_data(packed, cloud, mu: float, manifold, num_edges: int = 8) -> SearchData:

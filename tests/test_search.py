@@ -105,7 +105,7 @@ def test_memo_tables_are_the_kernels_values(problem, params):
     top = data.num_levels - 1
     assert [m.quality.shape for m in data.memo] == [(int(sizes[top - j]),) * 3 for j in range(len(data.memo))]
     assert int(sizes[top - len(data.memo)]) ** 3 > search.default_memo_tuples() >= int(sizes[top]) ** 3
-    assert data.memo_key == (SETTINGS.num_edges, SETTINGS.quality)
+    assert data.memo_key == (SETTINGS.num_edges, SETTINGS.quality)  # the defaults: no layout changed
     computed = dataclasses.replace(SETTINGS, memo=False)
     rng = np.random.default_rng(4)
     for j, memo in enumerate(data.memo):
@@ -121,6 +121,9 @@ def test_memo_tables_are_the_kernels_values(problem, params):
     assert search._memo_levels(data, computed, top) == 0
     other = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
     assert search._memo_levels(data, other, top) == 0
+    layout = dataclasses.replace(SETTINGS, quality=dataclasses.replace(  # rounding only: still served
+        SETTINGS.quality, enumeration_barriers=(), min_norm_loop="packed", min_norm_chunk=512))
+    assert search._memo_levels(data, layout, top) == 2
     assert search.build_memo(data, 3, 0).memo == ()
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="memo_tuples"):
