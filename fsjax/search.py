@@ -30,7 +30,10 @@ One chain runs Alg. 1:
 The kernel is written for one chain in the house style (``init`` / ``step`` / ``extend``),
 vmapped over chains once in :func:`run_chains`; the levels are a ``lax.scan`` with the level
 a traced index (or, with ``SearchSettings.level_loop="unrolled"``, unrolled at trace time),
-and the iterations of a level are a ``lax.scan``.  Randomness is drawn only through
+and the iterations of a level are a ``lax.scan``.  The top levels are small (20 cells per
+finger: 20^3 grasps), so :func:`prepare` tabulates θ's Q and R for every K-tuple of those with
+few enough (``memo_tuples``; :class:`MemoLevel`) and a chain there reads them: the same exact
+θ for a lookup.  Randomness is drawn only through
 :func:`_draw_init`, :func:`_draw_step` and :func:`_draw_extend`, so the sequential numpy
 reference in the tests can be fed the very same numbers.
 
