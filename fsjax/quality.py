@@ -86,6 +86,8 @@ __all__ = [
     "QualityBound",
     "quality_bound_from_tables",
     "quality_finish",
+    "BARRIERS",
+    "value_settings",
 ]
 
 
@@ -138,7 +140,8 @@ class QualitySettings:
             same up to rounding (bit-identical on the CPU).  () fuses everything; None (the
             default) picks by backend: () on the CPU, where it measured 2.5x faster than
             all three (the Q bound of 4,096 bunny triples, 0daa207), all three elsewhere,
-            the layout of the GPU timings (experiments/results/gpu/README.md).
+            the fastest on the H100 (the search of 1e5 chains: 1.647 s, against 1.66-1.86 s
+            for fusing some or all; experiments/results/gpu/README.md, session 6).
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 

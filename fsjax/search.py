@@ -569,7 +569,8 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         level, 20^3 tuples for the Barrett hand; 2^20 on an accelerator: also the next).
 
     The manifold is cached on disk (keyed by hand and settings); the rest is rebuilt, which
-    takes about a second for the bunny.
+    takes about a second for the bunny, and the memo tables (the bunny's top level: about 9 s
+    on a 2-core CPU, mostly the compile; its top two on an H100: 23 s, compile included).
     """
     from fsjax import fingertip, hand as hand_mod, hierarchy, pointcloud
 
@@ -578,9 +579,7 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     hand = hand_mod.barrett() if hand is None else hand
     if mu < 0 or not np.isfinite(mu):
         raise ValueError(f"friction coefficient mu must be finite and >= 0, got {mu}")
-    memo_tuples = default_memo_tuples() if memo_tuples is None else memo_tuples
-    if isinstance(memo_tuples, bool) or not isinstance(memo_tuples, (int, np.integer)) or memo_tuples < 0:
-        raise ValueError(f"memo_tuples must be an integer >= 0, got {memo_tuples!r}")
+    memo_tuples = _check_memo_tuples(default_memo_tuples() if memo_tuples is None else memo_tuples)
     r = fingertip.resolve_radius(radius)
     kwargs = {} if fingertip_settings is None else {"settings": fingertip_settings}
     space = fingertip.fingertip_space(cloud, r, **kwargs)
@@ -591,8 +590,14 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
     data = _search_data(tree.packed(), cloud, mu, manifold, num_edges)
-    data = build_memo(data, hand.num_fingers, int(memo_tuples), SearchSettings(num_edges=int(num_edges)))
+    data = build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
+
+
+def _check_memo_tuples(memo_tuples) -> int:
+    if isinstance(memo_tuples, bool) or not isinstance(memo_tuples, (int, np.integer)) or memo_tuples < 0:
+        raise ValueError(f"memo_tuples must be an integer >= 0, got {memo_tuples!r}")
+    return int(memo_tuples)
 
 
 MEMO_BLOCK = 8192  # tuples evaluated at once while tabulating (one compile for every level)
@@ -610,8 +615,7 @@ def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
     """``data`` with :class:`MemoLevel` tables for its top levels of at most ``memo_tuples``
     K-tuples: Q (exact, the kernel of ``settings.quality`` with its min-norm part) and R of
     each, by the very code a chain runs (:func:`objective_units`), in blocks of MEMO_BLOCK."""
-    if isinstance(memo_tuples, bool) or not isinstance(memo_tuples, (int, np.integer)) or memo_tuples < 0:
-        raise ValueError(f"memo_tuples must be an integer >= 0, got {memo_tuples!r}")
+    memo_tuples = _check_memo_tuples(memo_tuples)
     K = int(num_fingers)
     memo = []
     sizes = np.asarray(data.size)
