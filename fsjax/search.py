@@ -159,10 +159,7 @@ class MemoLevel(NamedTuple):
     residual: jax.Array  # (s,)*K fast R
 
 
-@functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=["positions", "normals", "size", "child_start", "child_count", "nbr_start",
-                                "nbr_count", "center", "mu", "torque_scale", "reach", "tables", "memo"],
-                   meta_fields=["memo_key"])
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class SearchData:
     """Everything a chain reads, as device arrays (levels 0..L-1; L search levels)."""
@@ -183,7 +180,7 @@ class SearchData:
     # enough (prepare's memo_tuples) have θ's parts tabulated once, so a chain there pays a
     # lookup instead of Q.  memo_key: (num_edges, quality.value_settings) they were computed with.
     memo: tuple = ()
-    memo_key: Optional[tuple] = None
+    memo_key: Optional[tuple] = dataclasses.field(default=None, metadata=dict(static=True))
 
     @property
     def num_levels(self) -> int:
@@ -446,7 +443,9 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
         state, info = refine(state, level, k_steps)
         traces.append(info)
     # The other levels: one scan, the level a traced (unbatched) index, so the lax.cond stays
-    # a conditional under vmap and the top level skips the extension.
+    # a conditional under vmap and the top level skips the extension.  (Without memo tables,
+    # taking the top level out of the scan instead compiled another copy of the step: 23-32 s
+    # against 20 s, and ran 20 % slower, on the 2-core CPU at 64 chains.)
     order = list(range(top - static, -1, -1))
     if order:
         xs = (jnp.asarray(order, jnp.int32), jnp.stack([per_level[lv][0] for lv in order]),
