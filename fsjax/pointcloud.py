@@ -62,19 +62,26 @@ _FILES = {
     "milk_box": "milk_box.stl",
 }
 
-# The Princeton benchmark normalises every model to a maximum extent of about 2 (no unit).  A
-# 0.20 m wingspan makes the plane a hand-sized toy that the Barrett hand (about 0.3 m span when
-# open) can hold, and it gives unit counts of the paper's order (Fig. 6: 579 at r1, 96 at r2).
-PLANE_SPAN = 0.20  # metres, wingspan (the file's y extent, 1.964948)
+# Every bundled file's coordinates are multiplied by per-axis factors (x, y, z): one
+# representation for all objects, a uniform scale being three equal factors.  The reasons for
+# each size are in fsjax/data/objects/README.md.
+
+# The Princeton benchmark normalises every model to a maximum extent of about 2 (no unit).
+PLANE_SPAN = 0.20  # metres, wingspan (the file's y extent)
 _PLANE_FILE_SPAN = 1.964948
 
+
+def _uniform(factor: float) -> tuple[float, float, float]:
+    return (factor, factor, factor)
+
+
 OBJECT_SCALES = {
-    "bunny": 1.0,
-    "plane": PLANE_SPAN / _PLANE_FILE_SPAN,
-    "waschmittel": 1.0,
-    "cup": 1.0,
-    "spoon": 1.0,
-    "milk_box": 1.0,
+    "bunny": _uniform(1.0),
+    "plane": _uniform(PLANE_SPAN / _PLANE_FILE_SPAN),
+    "waschmittel": _uniform(1.0),
+    "cup": _uniform(1.0),
+    "spoon": _uniform(1.0),
+    "milk_box": _uniform(1.0),
 }
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
@@ -170,10 +177,30 @@ def object_path(name_or_path) -> Path:
     return path
 
 
-def _scale_of(name_or_path) -> float:
-    if isinstance(name_or_path, str) and name_or_path in _FILES:
-        return OBJECT_SCALES[name_or_path]
-    return 1.0
+def _scale_of(name_or_path, scale=None) -> np.ndarray:
+    """``(3,)`` per-axis factors: ``scale`` (a number or three) if given, else the documented
+    scale of a bundled object, else 1."""
+    if scale is None:
+        bundled = isinstance(name_or_path, str) and name_or_path in _FILES
+        scale = OBJECT_SCALES[name_or_path] if bundled else 1.0
+    factors = np.asarray(scale, dtype=np.float64)
+    if factors.shape not in ((), (3,)) or not (np.isfinite(factors).all() and (factors > 0).all()):
+        raise ValueError(f"scale must be a positive number or three, got {scale!r}")
+    return np.broadcast_to(factors, (3,)).copy()
+
+
+def _scale_mesh(mesh, factors: np.ndarray) -> None:
+    """Scales a mesh in place by per-axis factors.  Positive factors keep the winding, and the
+    face normals follow from the scaled faces, which is the inverse transpose
+    ``diag(1 / factors)`` applied to the old normals."""
+    if (factors != 1.0).any():
+        mesh.apply_transform(np.diag([*factors, 1.0]))
+
+
+def _scale_cloud(points: np.ndarray, normals, factors: np.ndarray):
+    """Points times ``factors`` and normals by the inverse transpose ``diag(1 / factors)``
+    (unit length is restored by :class:`PointCloud`)."""
+    return points * factors, None if normals is None else np.asarray(normals) / factors
 
 
 def _load_geometry(path: Path):
@@ -205,13 +232,14 @@ def _load_geometry(path: Path):
     return geometry
 
 
-def load_mesh(name_or_path, *, scale: float | None = None):
+def load_mesh(name_or_path, *, scale=None):
     """The object's triangle mesh (a ``trimesh.Trimesh``) in the same frame and scale as
     :func:`load_object`.
 
     Args:
       name_or_path: one of :data:`OBJECTS` or a path to a ``.ply .obj .stl .off`` mesh.
-      scale: overrides the documented scale (bundled objects) or 1 (files).
+      scale: a positive number or per-axis factors ``(3,)``; overrides the documented scale
+        (bundled objects, :data:`OBJECT_SCALES`) or 1 (files).
     """
     path = object_path(name_or_path)
     if path.suffix.lower() not in MESH_SUFFIXES:
@@ -219,11 +247,7 @@ def load_mesh(name_or_path, *, scale: float | None = None):
     mesh = _load_geometry(path)
     if len(mesh.faces) == 0:
         raise ValueError(f"{path} holds no faces (a point cloud, not a mesh)")
-    s = _scale_of(name_or_path) if scale is None else float(scale)
-    if not (np.isfinite(s) and s > 0):
-        raise ValueError(f"scale must be a positive number, got {scale}")
-    if s != 1.0:
-        mesh.apply_scale(s)
+    _scale_mesh(mesh, _scale_of(name_or_path, scale))
     return mesh
 
 
@@ -259,7 +283,7 @@ def sample_surface(mesh, num_points: int, seed: int = 0):
 
 
 def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
-                scale: float | None = None, k_normals: int = 16) -> PointCloud:
+                scale=None, k_normals: int = 16) -> PointCloud:
     """A dense point cloud of an object, in the mesh's file frame times its documented scale.
 
     Args:
@@ -267,7 +291,9 @@ def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int
         ``.ply`` without faces, or an ``.npz`` with ``points (N,3)`` and optional ``normals (N,3)``.
       num_points: surface samples drawn from a mesh (area-weighted, seeded); ignored for clouds.
       seed: the sampling seed (same seed, same cloud).
-      scale: overrides the documented scale.
+      scale: a positive number or per-axis factors ``(3,)``; overrides the documented scale
+        (:data:`OBJECT_SCALES` for bundled objects, 1 for files).  Normals of a cloud file are
+        scaled by the inverse transpose, so they stay normal to the scaled surface.
       k_normals: neighbours for normal estimation when a cloud file has no normals.
 
     Returns:
@@ -275,16 +301,15 @@ def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int
     """
     path = object_path(name_or_path)
     name = name_or_path if isinstance(name_or_path, str) and name_or_path in _FILES else path.stem
-    s = _scale_of(name_or_path) if scale is None else float(scale)
-    if not (np.isfinite(s) and s > 0):
-        raise ValueError(f"scale must be a positive number, got {scale}")
+    s = _scale_of(name_or_path, scale)
     suffix = path.suffix.lower()
     if suffix == ".npz":
         with np.load(path) as data:
             if "points" not in data:
                 raise ValueError(f"{path}: .npz must hold an array 'points' (N, 3)")
-            points = _as_points(data["points"], f"{path.name}: points") * s
+            points = _as_points(data["points"], f"{path.name}: points")
             normals = data["normals"] if "normals" in data else None
+        points, normals = _scale_cloud(points, normals, s)
         if normals is None:
             return PointCloud(points, estimate_normals(points, k=k_normals), name=name)
         return PointCloud(points, normals, name=name)
@@ -300,12 +325,12 @@ def load_object(name_or_path, *, num_points: int = DEFAULT_NUM_POINTS, seed: int
         except Exception as error:  # trimesh raises a variety of types for unreadable files
             raise ValueError(f"cannot read {path}: {error}") from error
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
-            points = _as_points(np.asarray(geometry.vertices), f"{path.name}: vertices") * s
-            normals = _ply_normals(geometry)
+            points = _as_points(np.asarray(geometry.vertices), f"{path.name}: vertices")
+            points, normals = _scale_cloud(points, _ply_normals(geometry), s)
             if normals is None:
                 return PointCloud(points, estimate_normals(points, k=k_normals), name=name)
             return PointCloud(points, normals, name=name)
-        geometry.apply_scale(s)
+        _scale_mesh(geometry, s)
         points, normals = sample_surface(geometry, num_points, seed)
         return PointCloud(points, normals, name=name)
     mesh = load_mesh(path, scale=s)

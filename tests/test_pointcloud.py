@@ -100,6 +100,40 @@ def test_plane_scale_and_frames():
     assert bunny.bounds[0][1] == pytest.approx(0.0330, abs=1e-3)  # not recentred
 
 
+def test_non_uniform_scale_normals(tmp_path):
+    # an icosphere of radius 50 mm stretched into the ellipsoid with semi-axes 0.05 * factors
+    factors = np.array([2.0, 0.5, 1.0])
+    axes = 0.05 * factors
+    path = tmp_path / "ball.off"
+    trimesh.creation.icosphere(subdivisions=4, radius=0.05).export(path)
+    mesh = load_mesh(path, scale=factors)
+    np.testing.assert_allclose(mesh.extents, 2 * axes, rtol=1e-6)
+    cloud = load_object(path, num_points=3000, scale=factors)
+    np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1.0)
+    # the ellipsoid's normal is the gradient of sum((x / a)^2): the inverse transpose of the
+    # stretch; the stretch itself (normals times factors) would tilt them by up to 62 degrees
+    true = cloud.points / axes**2
+    true /= np.linalg.norm(true, axis=1, keepdims=True)
+    agree = np.einsum("ij,ij->i", cloud.normals, true)
+    assert agree.min() > 0.98 and np.median(agree) > 0.9995  # flat facets: a few degrees off
+    assert max(distance_to_mesh(mesh, q) for q in cloud.points[:20]) < 1e-9
+    outside = cloud.points[:100] + 2e-4 * cloud.normals[:100]
+    inside = cloud.points[:100] - 2e-4 * cloud.normals[:100]
+    assert np.mean(winding_number(mesh, outside) > 0.5) == 0.0
+    assert np.mean(winding_number(mesh, inside) > 0.5) == 1.0
+    # a cloud file's stored normals get the same inverse transpose
+    v = unit_sphere_points(1500)
+    np.savez(tmp_path / "with.npz", points=0.05 * v, normals=v)
+    stretched = load_object(tmp_path / "with.npz", scale=factors)
+    np.testing.assert_allclose(stretched.points, 0.05 * v * factors)
+    expected = v / factors
+    np.testing.assert_allclose(stretched.normals,
+                               expected / np.linalg.norm(expected, axis=1, keepdims=True))
+    for bad in ((1.0, 2.0), (1.0, -1.0, 1.0), (1.0, np.nan, 1.0)):
+        with pytest.raises(ValueError, match="scale"):
+            load_mesh(path, scale=bad)
+
+
 def test_sampling_is_seeded():
     mesh = trimesh.creation.box(extents=(0.1, 0.2, 0.3))
     a, na = sample_surface(mesh, 5000, seed=1)
