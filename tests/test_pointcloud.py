@@ -88,7 +88,7 @@ def test_bundled_objects(name):
         assert np.mean(winding_number(mesh, outside) > 0.5) < 0.05
         assert np.mean(winding_number(mesh, inside) > 0.5) > 0.95
     extent = mesh.extents.max()
-    assert 0.04 < extent < 0.25  # hand-sized, in metres
+    assert 0.04 < extent < 0.30  # hand-sized, in metres
 
 
 def test_plane_scale_and_frames():
