@@ -37,6 +37,7 @@ import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 
 __all__ = [
+    "MILK_BOX_SIZE",
     "OBJECTS",
     "OBJECT_SCALES",
     "PLANE_SPAN",
@@ -70,6 +71,11 @@ _FILES = {
 PLANE_SPAN = 0.20  # metres, wingspan (the file's y extent)
 _PLANE_FILE_SPAN = 1.964948
 
+# The robosuite carton (44 x 44 x 160 mm) stretched to a 1-litre gable-top carton: a non-uniform
+# scale, 1.586 across and 1.25 up.
+MILK_BOX_SIZE = (0.070, 0.070, 0.200)  # metres, base x, base y, height (gable and fin included)
+_MILK_BOX_FILE_SIZE = (0.04413386, 0.04413386, 0.16)
+
 
 def _uniform(factor: float) -> tuple[float, float, float]:
     return (factor, factor, factor)
@@ -81,7 +87,7 @@ OBJECT_SCALES = {
     "waschmittel": _uniform(1.0),
     "cup": _uniform(1.0),
     "spoon": _uniform(1.0),
-    "milk_box": _uniform(1.0),
+    "milk_box": tuple(size / file for size, file in zip(MILK_BOX_SIZE, _MILK_BOX_FILE_SIZE)),
 }
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")

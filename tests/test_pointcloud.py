@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from fsjax.pointcloud import (OBJECTS, PLANE_SPAN, PointCloud, estimate_normals, load_mesh,
-                              load_object, sample_surface, subsample, subsample_indices)
+from fsjax.fingertip import FINGERTIP_RADII
+from fsjax.pointcloud import (DATA_DIR, MILK_BOX_SIZE, OBJECT_SCALES, OBJECTS, PLANE_SPAN,
+                              PointCloud, estimate_normals, load_mesh, load_object, sample_surface,
+                              subsample, subsample_indices)
 
 
 def unit_sphere_points(num=2000, seed=0):
@@ -132,6 +134,24 @@ def test_non_uniform_scale_normals(tmp_path):
     for bad in ((1.0, 2.0), (1.0, -1.0, 1.0), (1.0, np.nan, 1.0)):
         with pytest.raises(ValueError, match="scale"):
             load_mesh(path, scale=bad)
+
+
+def test_documented_sizes():
+    r2_disc = 2 * FINGERTIP_RADII["r2"]
+    milk = load_mesh("milk_box")  # a 1-litre gable-top carton: 70 x 70 mm base, 200 mm tall
+    np.testing.assert_allclose(milk.extents, MILK_BOX_SIZE, rtol=1e-6)
+    np.testing.assert_allclose(MILK_BOX_SIZE, (0.070, 0.070, 0.200))
+    raw = load_mesh("milk_box", scale=1.0)
+    np.testing.assert_allclose(milk.vertices, raw.vertices * OBJECT_SCALES["milk_box"])
+    assert OBJECT_SCALES["milk_box"][0] > OBJECT_SCALES["milk_box"][2] * 1.2  # non-uniform
+    assert milk.volume == pytest.approx(raw.volume * np.prod(OBJECT_SCALES["milk_box"]), rel=1e-9)
+    assert milk.volume == pytest.approx(0.827e-3, rel=0.01)
+    bleach = load_mesh("waschmittel")  # YCB 021 at true size
+    assert bleach.extents[2] == pytest.approx(0.2506, abs=5e-4)
+    assert bleach.extents[:2].min() > r2_disc
+    assert OBJECT_SCALES["waschmittel"] == (1.0, 1.0, 1.0)
+    kit = load_mesh(DATA_DIR / "alternates" / "waschmittel_kit_dexnet_bathdetergent.obj")
+    np.testing.assert_allclose(kit.extents, [0.043468, 0.045, 0.131024], atol=1e-6)
 
 
 def test_sampling_is_seeded():
