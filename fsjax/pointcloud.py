@@ -67,8 +67,11 @@ _FILES = {
 # representation for all objects, a uniform scale being three equal factors.  The reasons for
 # each size are in fsjax/data/objects/README.md.
 
-# The Princeton benchmark normalises every model to a maximum extent of about 2 (no unit).
-PLANE_SPAN = 0.20  # metres, wingspan (the file's y extent)
+# The Princeton benchmark normalises every model to a maximum extent of about 2 (no unit).  A
+# 0.60 m wingspan, a 1:18 display model of a light aircraft, is the size of a model or toy
+# aircraft whose r1 / r2 unit counts come nearest to Fig. 6's 579 / 96
+# (experiments/results/object_scales.md).
+PLANE_SPAN = 0.60  # metres, wingspan (the file's y extent)
 _PLANE_FILE_SPAN = 1.964948
 
 # The robosuite carton (44 x 44 x 160 mm) stretched to a 1-litre gable-top carton: a non-uniform

@@ -90,7 +90,7 @@ def test_bundled_objects(name):
         assert np.mean(winding_number(mesh, outside) > 0.5) < 0.05
         assert np.mean(winding_number(mesh, inside) > 0.5) > 0.95
     extent = mesh.extents.max()
-    assert 0.04 < extent < 0.30  # hand-sized, in metres
+    assert 0.1 < extent < 0.61  # metres, not the file's units: the cup (0.12) to the plane (0.60)
 
 
 def test_plane_scale_and_frames():
@@ -152,6 +152,11 @@ def test_documented_sizes():
     assert OBJECT_SCALES["waschmittel"] == (1.0, 1.0, 1.0)
     kit = load_mesh(DATA_DIR / "alternates" / "waschmittel_kit_dexnet_bathdetergent.obj")
     np.testing.assert_allclose(kit.extents, [0.043468, 0.045, 0.131024], atol=1e-6)
+    plane = load_mesh("plane")  # a 1:18 model of a light aircraft
+    assert plane.extents[1] == pytest.approx(0.60, rel=1e-5)
+    np.testing.assert_allclose(plane.extents, [0.3288, 0.60, 0.1011], atol=2e-4)
+    spoon = load_mesh("spoon")  # the YCB spoon at its true size
+    np.testing.assert_allclose(spoon.extents, [0.18596, 0.082929, 0.020892], atol=1e-6)
 
 
 def test_sampling_is_seeded():
