@@ -1,10 +1,11 @@
 """Benchmark of the first stage: mesh -> point cloud -> fingertip space (Eq. 2) -> packed
 hierarchy (Eqs. 3-4), and the unit counts of the six paper objects (Fig. 6).
 
-    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results [--quick]
+    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results [--quick | --counts-only]
 
-Writes ``hierarchy_bench_<platform>.json`` (timings) and, unless ``--quick``,
-``units_counts.json`` and ``units_counts.md`` (counts beside the paper's) to ``--out``.
+Writes ``hierarchy_bench_<platform>.json`` (timings, not with ``--counts-only``) and, unless
+``--quick``, ``units_counts.json`` (counts beside the paper's; ``units_counts.md`` is written by
+hand from it) to ``--out``.
 The stage is host-side numpy/scipy; the only device work is the transfer of the packed arrays
 (``to_jax``), timed with ``block_until_ready``.
 """
@@ -30,7 +31,9 @@ from tqdm import tqdm
 
 from fsjax.fingertip import FINGERTIP_RADII, FingertipSettings, fingertip_space
 from fsjax.hierarchy import build_hierarchy, hierarchy_from_units
-from fsjax.pointcloud import OBJECTS, PointCloud, estimate_normals, load_object
+from fsjax.pointcloud import OBJECT_SCALES, OBJECTS, PointCloud, estimate_normals, load_object
+
+MIN_UNITS = 20  # rows with fewer units at a radius are flagged in the table
 
 PAPER_COUNTS = {  # Fig. 6 of the paper: units at r1 / r2
     "bunny": (3276, 293), "plane": (579, 96), "waschmittel": (4236, 644),
@@ -84,7 +87,9 @@ def unit_counts():
     rows = []
     for name in tqdm(OBJECTS, desc="unit counts", unit="object"):
         cloud = load_object(name)
-        row = {"object": name, "extent_mm": float(np.ptp(cloud.points, axis=0).max() * 1e3)}
+        row = {"object": name, "extent_mm": float(np.ptp(cloud.points, axis=0).max() * 1e3),
+               "extents_mm": (np.ptp(cloud.points, axis=0) * 1e3).round(1).tolist(),
+               "scale": list(OBJECT_SCALES[name])}
         for key, radius in FINGERTIP_RADII.items():
             try:
                 space = fingertip_space(cloud, radius)
@@ -103,7 +108,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="experiments/results", help="folder for the results")
     parser.add_argument("--quick", action="store_true", help="small sizes, no count table")
+    parser.add_argument("--counts-only", action="store_true", help="the count table, no timings")
     args = parser.parse_args(argv)
+    if args.quick and args.counts_only:
+        parser.error("--quick and --counts-only exclude each other")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     repeats = 1 if args.quick else 3
@@ -115,6 +123,14 @@ def main(argv=None):
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
         "load_average_1min_at_start": os.getloadavg()[0],
     }
+    if not args.counts_only:
+        run_timings(args, out, meta, repeats)
+    if not args.quick:
+        write_counts(out, meta)
+
+
+def run_timings(args, out, meta, repeats):
+    device = jax.devices()[0]
     results = {"meta": meta, "cases": []}
 
     # 1. bunny, mesh to packed hierarchy, at r1 and r2
@@ -174,19 +190,21 @@ def main(argv=None):
               f"{case['seconds']:8.2f} {cold:>6s}")
     print(f"wrote {out / name} ({meta['platform']}, {meta['device']}, commit {meta['commit']})")
 
-    if not args.quick:
-        rows = unit_counts()
-        (out / "units_counts.json").write_text(
-            json.dumps({"meta": meta, "lam": FingertipSettings().lam, "rows": rows},
-                       indent=2) + "\n")
-        print(f"{'object':12s} {'r1 units/cand':>14s} {'paper':>6s} {'r2 units/cand':>14s} "
-              f"{'paper':>6s}")
-        for row in rows:
-            p1, p2 = PAPER_COUNTS[row["object"]]
-            print(f"{row['object']:12s} {_cell(row['r1']):>14s} {p1:6d} {_cell(row['r2']):>14s} "
-                  f"{p2:6d}")
-        print(f"wrote {out / 'units_counts.json'} (the table in units_counts.md is written "
-              "by hand from it)")
+
+def write_counts(out, meta):
+    rows = unit_counts()
+    (out / "units_counts.json").write_text(
+        json.dumps({"meta": meta, "lam": FingertipSettings().lam, "min_units": MIN_UNITS,
+                    "rows": rows}, indent=2) + "\n")
+    print(f"{'object':12s} {'r1 units/cand':>14s} {'paper':>6s} {'r2 units/cand':>14s} "
+          f"{'paper':>6s}")
+    for row in rows:
+        p1, p2 = PAPER_COUNTS[row["object"]]
+        low = [key for key in FINGERTIP_RADII if row[key]["units"] < MIN_UNITS]
+        print(f"{row['object']:12s} {_cell(row['r1']):>14s} {p1:6d} {_cell(row['r2']):>14s} "
+              f"{p2:6d}" + (f"  fewer than {MIN_UNITS} units at {', '.join(low)}" if low else ""))
+    print(f"wrote {out / 'units_counts.json'} (the table in units_counts.md is written "
+          "by hand from it)")
 
 
 def _cell(entry):
