@@ -5,18 +5,26 @@ Host-side numpy only.  A :class:`PointCloud` holds points and OUTWARD unit norma
 gives the mesh in the same frame and scale, so that a grasp found on the cloud can be realised on
 the mesh without any further transform (the cloud is NOT recentred).
 
-Bundled objects and their scales (see ``fsjax/data/objects/README.md`` for the reasons):
+Bundled objects and their scales (see ``fsjax/data/objects/README.md`` for the reasons).  A scale
+is a factor per axis (:data:`OBJECT_SCALES`, ``(x, y, z)``); one number stands for three equal ones.
 
-======== ============================ ======================================================
-name     file                         scale applied to the file's coordinates
-======== ============================ ======================================================
-bunny    ``bunny.ply`` (Stanford)     1 (file is in metres)
-plane    ``plane.off`` (Princeton 61) ``PLANE_SPAN / 1.964948``: wingspan 0.20 m
-waschm.  ``waschmittel.obj`` (KIT)    1 (metres, but Dex-Net's rescale: median extent 45 mm)
-cup      ``cup.obj`` (YCB 025 mug)    1
-spoon    ``spoon.obj`` (YCB 031)      1
-milk_box ``milk_box.stl`` (robosuite) 1
-======== ============================ ======================================================
+======== ============================= ============================ ====================
+name     file                          scale of the file's coords   size (mm)
+======== ============================= ============================ ====================
+bunny    ``bunny.ply`` (Stanford)      1 (metres)                   156 x 154 x 121
+plane    ``plane.off`` (Princeton 61)  ``PLANE_SPAN / 1.964948``    329 x 600 x 101
+waschm.  ``waschmittel.obj`` (YCB 021) 1 (bleach bottle, true size) 102 x 68 x 251
+cup      ``cup.obj`` (YCB 025 mug)     1                            117 x 93 x 81
+spoon    ``spoon.obj`` (YCB 031)       1 (true size)                186 x 83 x 21
+milk_box ``milk_box.stl`` (robosuite)  ``MILK_BOX_SIZE`` / file:    70 x 70 x 200
+                                       (1.586, 1.586, 1.25)
+======== ============================= ============================ ====================
+
+The plane's 0.60 m wingspan (a 1:18 model) is the realistic size whose r1 / r2 unit counts come
+nearest to Fig. 6's ratio; the milk box is stretched to a 1-litre gable-top carton.  A mesh
+scaled per axis keeps outward unit normals: samples take the normals of the scaled faces, and the
+stored normals of a cloud file are mapped by the inverse transpose ``diag(1 / scale)``.  The
+Dex-Net KIT Waschmittel (43 x 45 x 131 mm) is ``data/objects/alternates/``, loadable by path.
 
 Normals of a cloud that comes without them are estimated by local PCA and oriented by
 propagation over a minimum spanning tree of the k-NN graph (Hoppe et al., SIGGRAPH 1992), the
