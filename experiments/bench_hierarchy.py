@@ -1,7 +1,8 @@
 """Benchmark of the first stage: mesh -> point cloud -> fingertip space (Eq. 2) -> packed
 hierarchy (Eqs. 3-4), and the unit counts of the six paper objects (Fig. 6).
 
-    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results [--quick | --counts-only]
+    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results [--quick]
+    .venv/bin/python experiments/bench_hierarchy.py --out experiments/results --counts-only
 
 Writes ``hierarchy_bench_<platform>.json`` (timings, not with ``--counts-only``) and, unless
 ``--quick``, ``units_counts.json`` (counts beside the paper's; ``units_counts.md`` is written by
