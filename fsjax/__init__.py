@@ -38,20 +38,25 @@ from fsjax.quality import QualitySettings
 from fsjax.quality import l1_quality
 from fsjax.quality import l1_quality_exact
 from fsjax.quality import l1_quality_unchecked
+from fsjax.quality import FORCE_CLOSURE_MARGIN
+from fsjax.quality import force_closed
 from fsjax.scene import ObjectModel
 from fsjax.scene import ObjectSettings
 from fsjax.scene import SceneSettings
 from fsjax.scene import object_model
-from fsjax.realisation import REASONS
-from fsjax.realisation import DynamicScene
-from fsjax.realisation import DynamicSettings
+from fsjax.grasps import REASONS
+from fsjax.grasps import GraspBatch
+from fsjax.grasps import Reason
 from fsjax.realisation import RealisationSettings
 from fsjax.realisation import Realiser
-from fsjax.realisation import dynamic_test
 from fsjax.realisation import make_collision_check
 from fsjax.realisation import positioning_tolerance
 from fsjax.realisation import realise
-from fsjax.realisation import replay
+from fsjax.realisation import realise_batch
+from fsjax.dynamic import DynamicScene
+from fsjax.dynamic import DynamicSettings
+from fsjax.dynamic import dynamic_test
+from fsjax.dynamic import replay
 
 __all__ = [
     "enable_compilation_cache",
@@ -85,11 +90,15 @@ __all__ = [
     "l1_quality",
     "l1_quality_exact",
     "l1_quality_unchecked",
+    "FORCE_CLOSURE_MARGIN",
+    "force_closed",
     "ObjectModel",
     "ObjectSettings",
     "SceneSettings",
     "object_model",
     "REASONS",
+    "GraspBatch",
+    "Reason",
     "DynamicScene",
     "DynamicSettings",
     "RealisationSettings",
@@ -98,5 +107,6 @@ __all__ = [
     "make_collision_check",
     "positioning_tolerance",
     "realise",
+    "realise_batch",
     "replay",
 ]

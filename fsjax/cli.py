@@ -123,7 +123,8 @@ def _search_args(parser, chains: int):
     parser.add_argument("--zeta", type=float, default=None, help="ζ of Eq. (6)")
     parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR")
     parser.add_argument("--threshold", type=float, default=None, help="largest accepted residual R")
-    parser.add_argument("--mu", type=float, default=0.5, help="friction coefficient μ")
+    parser.add_argument("--mu", type=float, default=None,
+                        help="friction coefficient μ (default: fsjax.search.DEFAULT_MU, 0.5)")
     parser.add_argument("--iters", type=int, default=100, help="maxIter of Alg. 1")
     parser.add_argument("--key", type=int, default=0, help="PRNG seed of the search")
     parser.add_argument("--out", default=None, help="folder to write the batch and figures to")
@@ -157,14 +158,15 @@ def _prepare_problem(args):
 
     settings = None if args.lam is None else FingertipSettings(lam=args.lam)
     manifold = None if args.manifold_samples is None else ReachabilitySettings(num_samples=args.manifold_samples)
-    return search.prepare(cloud, radius=radius, levels=args.levels, top=args.top, eta=args.eta,
-                          mu=args.mu, fingertip_settings=settings, manifold_settings=manifold, progress=True)
+    mu = search.DEFAULT_MU if args.mu is None else args.mu
+    return cloud, search.prepare(cloud, radius=radius, levels=args.levels, top=args.top, eta=args.eta, mu=mu,
+                                 fingertip_settings=settings, manifold_settings=manifold, progress=True)
 
 
 def _print_search_summary(problem, batch, seconds):
     import numpy as np
 
-    from fsjax import search
+    from fsjax.grasps import REASONS, Reason
 
     n = len(batch)
     acc = batch.accepted
@@ -181,7 +183,7 @@ def _print_search_summary(problem, batch, seconds):
     else:
         print("none found   no chain passed the final check")
     for code, count in zip(*np.unique(batch.reason[~acc], return_counts=True)):
-        print(f"rejected     {count} x {search.REASONS[int(code)]}")
+        print(f"rejected     {count} x {REASONS[Reason(int(code))]}")
     print(f"time         search {batch.stats['time_search']:.2f} s, final check "
           f"{batch.stats['time_check']:.2f} s, total {seconds:.2f} s")
 
@@ -195,7 +197,7 @@ def _run_synthesize(args) -> int:
         raise ValueError(f"num_chains must be >= 1, got {args.chains}")
     if not args.no_realise:
         return _run_pipeline(args, Path(args.out or "out/synthesize"))
-    problem = _prepare_problem(args)
+    _, problem = _prepare_problem(args)
     params = _search_params(args)
     settings = search.SearchSettings(max_iter=args.iters)
     t0 = time.perf_counter()
@@ -224,40 +226,56 @@ def _run_demo(args) -> int:
 
 
 def _run_pipeline(args, out: Path) -> int:
-    """Synthesis, realisation and the three verdicts; summary, picture and saved batch."""
+    """Synthesis with realisation, the verdicts; the funnel, a picture and the saved batch.
+
+    An object the hand cannot grasp (no fingertip units, too large or too small) still ends
+    with the funnel printed and a saved batch whose reason names the cause (exit status 1).
+    """
     import jax
     import numpy as np
 
     from fsjax import evaluation, search
+    from fsjax.fingertip import NoUnitsError
+    from fsjax.grasps import GraspBatch, Reason
     from fsjax.plotting import plot_grasps
 
-    problem = _prepare_problem(args)
     params = _search_params(args)
     settings = search.SearchSettings(max_iter=args.iters)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        cloud, problem = _prepare_problem(args)
+    except NoUnitsError as error:
+        mu = search.DEFAULT_MU if args.mu is None else args.mu
+        batch = GraspBatch.unrun(args.chains, 3, 4, Reason.NO_UNITS, object_name=str(args.object), mu=mu,
+                                 message=str(error))
+        print(f"none found   {error}")
+        print(f"wrote        {batch.save(out / 'grasps')}")
+        return 1
     t0 = time.perf_counter()
     result = evaluation.run_pipeline(problem, jax.random.PRNGKey(args.key), args.chains, params=params,
                                      settings=settings, max_rounds=args.rounds, progress=True)
     batch = result.batch
-    _print_search_summary(problem, batch, time.perf_counter() - t0)
+    if batch.stats.get("rounds_run"):
+        _print_search_summary(problem, batch, time.perf_counter() - t0)
     print()
     for line in evaluation.summary_lines(result):
         print(line)
-    out.mkdir(parents=True, exist_ok=True)
     path = batch.save(out / "grasps")
     print(f"wrote        {path}")
     r = batch.realised
-    if r is not None:
-        good = np.flatnonzero(np.asarray(r["force_closed"]))
-        if good.size:
-            best = good[np.argsort(-np.asarray(r["quality"])[good])][:3]
-            grasps = [dict(hand_rot=r["hand_rot"][i], hand_pos=r["hand_pos"][i], hand_qpos=r["hand_qpos"][i],
-                           planned=batch.positions[i], realised=r["contacts"][i]) for i in best]
-            titles = [f"Q planned {batch.quality[i]:.3f}, realised {r['quality'][i]:.3f}"
-                      + (", dynamic ok" if r.get("dynamic_stable") is not None and r["dynamic_stable"][i] else "")
-                      for i in best]
-            fig = plot_grasps(problem.cloud, result.realiser, grasps, out / "best_grasps.png", titles=titles,
-                              suptitle=f"{problem.cloud.name}: best realised grasps (r = {problem.radius * 1e3:.1f} mm)")
-            print(f"figure       {fig}")
+    if r is not None and batch.accepted.any():
+        good = np.flatnonzero(batch.accepted)
+        held = np.asarray(r.get("dynamic_stable", np.zeros(len(batch), bool)))
+        # the best by realised Q, those that held the dynamic test first
+        best = good[np.lexsort((-np.asarray(r["quality"])[good], ~held[good]))][:3]
+        grasps = [dict(hand_rot=r["hand_rot"][i], hand_pos=r["hand_pos"][i], hand_qpos=r["hand_qpos"][i],
+                       planned=batch.positions[i], realised=r["contacts"][i]) for i in best]
+        titles = [f"Q planned {batch.quality[i]:.3f}, realised {r['quality'][i]:.3f}"
+                  + (", held the dynamic test" if held[i] else ", dropped in the dynamic test")
+                  for i in best]
+        fig = plot_grasps(problem.cloud, result.realiser, grasps, out / "best_grasps.png", titles=titles,
+                          suptitle=f"{problem.cloud.name}: realised grasps (r = {problem.radius * 1e3:.1f} mm)")
+        print(f"figure       {fig}")
     return 0 if batch.accepted.any() else 1
 
 

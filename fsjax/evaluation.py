@@ -1,9 +1,10 @@
 """Evaluation (Sec. V): the whole pipeline on an object, and the paper's statistics.
 
 :func:`run_pipeline` is the main job: synthesis (Alg. 1 with the final check of Sec. V-A,
-restart rule (c) included), realisation of the accepted grasps (Sec. IV-D), the three
-stability verdicts (the paper's exact Q of the realised contacts, the dynamic test, and the
-positioning-error tolerance of Sec. V-C), with the time of every stage.
+whose rule (c) realises each hypothesis, so an accepted grasp is a realised one), then the
+dynamic test of the accepted grasps and, optionally, the positioning-error tolerance of
+Sec. V-C, with the time of every stage and the funnel (chains -> hypotheses -> force closed
+-> reachable -> collision free -> realised -> realised force closed -> accepted -> dynamic).
 :func:`fig6_row` turns one run into a row of the paper's Fig. 6 (Stable %, Rounds,
 Time/Round).
 """
@@ -17,9 +18,24 @@ from typing import Optional
 import jax
 import numpy as np
 
-from fsjax import realisation, search
+from fsjax import dynamic, realisation, search
+from fsjax.grasps import GraspBatch, Reason, REASONS
 
-__all__ = ["PipelineResult", "run_pipeline", "fig6_row", "summary_lines"]
+__all__ = ["PipelineResult", "run_pipeline", "fig6_row", "summary_lines", "FUNNEL_STAGES"]
+
+# The funnel as printed: (label, key of stats["funnel"]), each stage a subset of the one before
+# within a round; hypotheses count every round's, the last three count chains.
+FUNNEL_STAGES = (
+    ("chains", "chains"),
+    ("hypotheses (all rounds)", "hypotheses"),
+    ("  planned Q > margin", "force_closed"),
+    ("  reachable (R <= threshold)", "reachable"),
+    ("  aligned hand collision free", "collision_free"),
+    ("  realised, pads only", "realised"),
+    ("  realised force closed", "realised_force_closed"),
+    ("accepted chains", "accepted"),
+    ("dynamically stable", "dynamic"),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,8 +43,8 @@ class PipelineResult:
     """A synthesised, realised and validated batch with its timings (seconds per stage)."""
 
     problem: search.Problem
-    batch: object  # fsjax.grasps.GraspBatch, realised fields filled for the accepted grasps
-    realiser: realisation.Realiser
+    batch: GraspBatch  # realised fields filled for every chain's last realised hypothesis
+    realiser: Optional[realisation.Realiser]
     times: dict
     tolerance: Optional[dict]  # {factor: (n,) share of perturbed grasps still force closed}
 
@@ -36,91 +52,105 @@ class PipelineResult:
     def accepted(self) -> np.ndarray:
         return np.asarray(self.batch.accepted)
 
+    @property
+    def funnel(self) -> dict:
+        return self.batch.stats["funnel"]
+
 
 def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                  settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 10,
-                 dynamic: bool = True, tolerance: bool = True, use_mjx: Optional[bool] = None,
-                 collision: str = "palm", progress: bool = False) -> PipelineResult:
-    """Synthesise ``num_chains`` grasps, realise the accepted ones and give every verdict.
-
-    ``collision`` is the scope of restart rule (c) on the aligned hand: "palm" (palm and
-    knuckles must be clear: realisation opens colliding fingers, Sec. IV-D, so only what it
-    cannot cure restarts the search) or "all" (every geom but the pads, the literal Sec. V-A
-    rule).  The realised grasp is always held to "all": contact only at the pads.
+                 realisation_settings: realisation.RealisationSettings = realisation.RealisationSettings(),
+                 dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
+                 run_dynamic: bool = True, tolerance: bool = False, use_mjx: Optional[bool] = None,
+                 mesh=None, progress: bool = False) -> PipelineResult:
+    """Synthesise ``num_chains`` grasps with realisation in the final check, then test them.
 
     ``use_mjx`` picks MJX or plain MuJoCo for the dynamic test (default: MJX on an
     accelerator, plain MuJoCo on the CPU, where it is faster; both give the same verdicts).
+    An object the hand cannot grasp at all (``realisation.size_problem``) is not searched: every
+    chain gets ``Reason.SIZE`` and the batch says why.
     """
     times = {}
     t0 = time.perf_counter()
-    rz = realisation.prepare(problem.cloud, problem.hand)
-    check = realisation.search_collision_check(rz, which=collision)
+    rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
+    kernels = realisation.Kernels.build(rz)
     times["prepare_realisation"] = time.perf_counter() - t0
+    problem_text = realisation.size_problem(rz)
+    if problem_text:
+        batch = GraspBatch.unrun(num_chains, problem.num_fingers, problem.hand.num_actuated, Reason.SIZE,
+                                 object_name=getattr(problem.cloud, "name", ""), mu=problem.mu,
+                                 message=problem_text)
+        return PipelineResult(problem, batch, rz, times, None)
+
+    def realise(positions, normals):
+        return realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels)
+
     batch = search.synthesize(problem, key, num_chains, params, settings, max_rounds=max_rounds,
-                              collision_check=check, progress=progress)
+                              realise=realise, progress=progress)
     times["search"] = batch.stats["time_search"]
     times["final_check"] = batch.stats["time_check"]
-    acc = np.flatnonzero(batch.accepted)
+    times["realise"] = batch.stats["time_realise"]
+    funnel = dict(batch.stats["funnel"], chains=len(batch))
     tol = None
-    if acc.size:
-        sub = _take(batch, acc)
+    acc = np.flatnonzero(batch.accepted)
+    if run_dynamic and acc.size:
+        if use_mjx is None:
+            use_mjx = jax.default_backend() != "cpu"
         t0 = time.perf_counter()
-        sub = realisation.realise(sub, rz, np.asarray(problem.manifold.positions))
-        times["realise"] = time.perf_counter() - t0
-        if dynamic:
-            if use_mjx is None:
-                use_mjx = jax.default_backend() != "cpu"
-            t0 = time.perf_counter()
-            ds = realisation.DynamicScene.build(rz)
-            sub = realisation.dynamic_test(sub, rz, ds, use_mjx=use_mjx)
-            times["dynamic"] = time.perf_counter() - t0
-        if tolerance:
-            t0 = time.perf_counter()
-            cloud = problem.cloud
-            tol = realisation.positioning_tolerance(
-                sub.positions, cloud.points, cloud.normals, problem.radius, center=cloud.centroid,
-                mu=problem.mu, torque_radius=cloud.radius)
-            times["tolerance"] = time.perf_counter() - t0
+        ds = dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
+        sub = dynamic.dynamic_test(_take(batch, acc), rz, ds, use_mjx=use_mjx)
+        times["dynamic"] = time.perf_counter() - t0
         batch = _scatter(batch, acc, sub.realised)
+        funnel["dynamic"] = int(np.sum(batch.realised["dynamic_stable"]))
+    if tolerance and acc.size:
+        t0 = time.perf_counter()
+        cloud = problem.cloud
+        tol = realisation.positioning_tolerance(
+            batch.positions[acc], cloud.points, cloud.normals, problem.radius, center=cloud.centroid,
+            mu=problem.mu, torque_radius=cloud.radius)
+        times["tolerance"] = time.perf_counter() - t0
+    batch = dataclasses.replace(batch, stats=dict(batch.stats, funnel=funnel))
     return PipelineResult(problem, batch, rz, times, tol)
 
 
-def _take(batch, index):
-    """The sub-batch of grasps ``index``."""
+def _take(batch: GraspBatch, index) -> GraspBatch:
+    """The sub-batch of grasps ``index`` (its realised fields too)."""
     fields = {f.name: getattr(batch, f.name) for f in dataclasses.fields(batch)}
     for name, value in fields.items():
         if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(batch):
             fields[name] = value[index]
+    if batch.realised is not None:
+        fields["realised"] = {k: (v[index] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == len(batch)
+                                  else v) for k, v in batch.realised.items()}
     return dataclasses.replace(batch, **fields)
 
 
-def _scatter(batch, index, realised: dict):
-    """``batch`` with the realised fields of the grasps ``index``; NaN / False / -1 elsewhere."""
+def _scatter(batch: GraspBatch, index, realised: dict) -> GraspBatch:
+    """``batch`` with the realised fields of the grasps ``index`` replaced; new fields are
+    NaN / False / -1 elsewhere."""
     n = len(batch)
-    full = {}
+    full = dict(batch.realised or {})
     for name, value in realised.items():
         if not isinstance(value, np.ndarray) or value.ndim == 0 or value.shape[0] != len(index):
             full[name] = value
             continue
-        if value.dtype == bool:
-            out = np.zeros((n,) + value.shape[1:], bool)
-        elif np.issubdtype(value.dtype, np.integer):
-            out = np.full((n,) + value.shape[1:], -1, value.dtype)
-        else:
-            out = np.full((n,) + value.shape[1:], np.nan, value.dtype)
-        out[index] = value
-        full[name] = out
+        if name not in full:
+            full[name] = search._empty_like(value, n)
+        full[name] = full[name].copy()
+        full[name][index] = value
     return dataclasses.replace(batch, realised=full)
 
 
 def fig6_row(result: PipelineResult) -> dict:
     """One row of Fig. 6 from a pipeline run.
 
-    ``stable_pct``: of the accepted (synthesised) grasps, the share whose realisation is
-    collision free at every geom but the pads and whose realised contacts are force closed
-    (exact Q > 0), the paper's verdict; ``dynamic_pct`` the same with the dynamic test on top.
-    ``rounds``: mean runs of Alg. 1 per accepted grasp.  ``time_per_round``: the wall time of
-    one round of the whole batch (all chains in parallel) and that time per chain.
+    ``stable_pct``: of the accepted grasps, the share realised touching only at the pads with
+    force-closed realised contacts (exact Q > the margin), the paper's verdict; with
+    realisation in the final check this holds for every accepted grasp, and the share of
+    hypotheses it rejected is in the funnel.  ``dynamic_pct``: of the accepted grasps, the
+    share that holds in the dynamic test.  ``rounds``: mean runs of Alg. 1 per accepted grasp.
+    ``time_per_round``: the wall time of one round of the whole batch (all chains in
+    parallel, search, final check and realisation) and that time per chain.
     """
     b = result.batch
     acc = b.accepted
@@ -128,48 +158,49 @@ def fig6_row(result: PipelineResult) -> dict:
     n_acc = int(acc.sum())
     fc = np.asarray(r.get("force_closed", np.zeros(len(b), bool)))
     dyn = np.asarray(r.get("dynamic_stable", np.zeros(len(b), bool)))
-    rounds_run = b.stats["rounds_run"]
-    round_time = b.stats["time_search"] / rounds_run
+    rounds_run = max(1, b.stats.get("rounds_run", 1))
+    round_time = sum(b.stats.get(k, 0.0) for k in ("time_search", "time_check", "time_realise")) / rounds_run
     row = dict(
         object=result.problem.cloud.name, radius_mm=1e3 * result.problem.radius, units=len(result.problem.space),
-        chains=len(b), accepted=n_acc,
+        chains=len(b), accepted=n_acc, mu=float(result.problem.mu),
         stable_pct=100.0 * fc[acc].mean() if n_acc else float("nan"),
         dynamic_pct=100.0 * dyn[acc].mean() if n_acc else float("nan"),
         rounds=float(b.rounds[acc].mean()) if n_acc else float("nan"),
         time_per_round_batch_s=round_time, time_per_round_per_chain_s=round_time / len(b),
-        times=result.times,
+        funnel=dict(b.stats["funnel"]), times=result.times,
     )
     if result.tolerance is not None:
         for factor, share in result.tolerance.items():
-            ok = np.asarray(fc[acc])
-            row[f"tolerance_{factor:g}r_pct"] = 100.0 * float(np.mean(share[ok])) if ok.any() else float("nan")
+            row[f"tolerance_{factor:g}r_pct"] = 100.0 * float(np.mean(share)) if len(share) else float("nan")
     return row
 
 
 def summary_lines(result: PipelineResult) -> list[str]:
-    """The main job's summary table, as printed by ``fsjax demo`` and ``fsjax synthesize``."""
-    row = fig6_row(result)
+    """The main job's summary, as printed by ``fsjax demo`` and ``fsjax synthesize``: the
+    funnel stage by stage, where the rejected went, rounds and times."""
     b = result.batch
+    funnel = b.stats["funnel"]
+    lines = [f"{'funnel':<34}{'count':>8}"]
+    message = b.stats.get("message")
+    if message:
+        lines.append(f"none found: {message}")
+    for label, key in FUNNEL_STAGES:
+        if key in funnel:
+            lines.append(f"{label:<34}{funnel[key]:>8}")
+    acc = b.accepted
+    if acc.any():
+        lines.append(f"{'accepted share of chains':<34}{100.0 * acc.mean():>7.1f}%")
+        if "dynamic" in funnel:
+            lines.append(f"{'dynamic share of accepted':<34}{100.0 * funnel['dynamic'] / acc.sum():>7.1f}%")
+    codes, counts = np.unique(b.reason[~acc], return_counts=True)
+    for code, count in zip(codes, counts):
+        lines.append(f"  chain left at: {REASONS[Reason(int(code))]:<44} {count}")
     r = b.realised or {}
-    lines = [
-        f"{'stage':<28}{'count':>8}{'share':>9}",
-        f"{'chains (synthesised)':<28}{len(b):>8}",
-        f"{'accepted by final check':<28}{row['accepted']:>8}{100.0 * row['accepted'] / len(b):>8.1f}%",
-    ]
-    if r:
-        acc = b.accepted
-        for label, name in [("realised, pads only", "collision_free"), ("stable: exact Q > 0", "force_closed"),
-                            ("stable: dynamic test", "dynamic_stable")]:
-            if name in r:
-                n = int(np.asarray(r[name])[acc].sum())
-                lines.append(f"{label:<28}{n:>8}{100.0 * n / max(1, row['accepted']):>8.1f}%")
-        for key, value in row.items():
-            if key.startswith("tolerance_"):
-                lines.append(f"{'tolerance ' + key.split('_')[1] + ' (mean)':<28}{'':>8}{value:>8.1f}%")
-        reasons, counts = np.unique(np.asarray(r["reason"])[acc], return_counts=True)
-        for code, count in zip(reasons, counts):
-            if code != realisation.OK:
-                lines.append(f"  rejected: {realisation.REASONS[int(code)]:<40} {count}")
-    lines.append(f"rounds per accepted grasp   {row['rounds']:.2f}")
+    if "dynamic_stable" in r:
+        dropped = int(np.sum(acc & ~np.asarray(r["dynamic_stable"])))
+        if dropped:
+            lines.append(f"  accepted, {REASONS[Reason.DROPPED]:<36} {dropped}")
+    if acc.any():
+        lines.append(f"rounds per accepted grasp   {b.rounds[acc].mean():.2f}")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.times.items()))
     return lines

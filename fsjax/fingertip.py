@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 from fsjax.pointcloud import PointCloud, subsample_indices
 
 __all__ = [
+    "NoUnitsError",
     "BARRETT_PAD_LENGTH",
     "BARRETT_PAD_WIDTH",
     "FINGERTIP_RADII",
@@ -66,6 +67,11 @@ __all__ = [
     "neighbourhood_variance",
     "resolve_radius",
 ]
+
+
+class NoUnitsError(ValueError):
+    """The object has no fingertip unit at this radius: no fingertip grasp can be planned."""
+
 
 BARRETT_PAD_LENGTH = 0.052  # m, along the distal link (inner pad)
 BARRETT_PAD_WIDTH = 0.023  # m, across the distal link (inner pad)
@@ -287,7 +293,7 @@ def fingertip_space(cloud: PointCloud, radius, settings: FingertipSettings = Fin
     if not accepted.any():
         finite = variance[np.isfinite(variance)]
         best = f"smallest Var {finite.min():.3g}" if finite.size else "no candidate covered"
-        raise ValueError(
+        raise NoUnitsError(
             f"no fingertip unit passes Eq. (2) at radius {r:.4g} m with lambda "
             f"{settings.lam:g} ({best}, {centres.shape[0]} candidates): the pad does not fit "
             f"on {cloud.name or 'the object'}; use a smaller radius")

@@ -121,6 +121,86 @@ def body_frames(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array
     return jnp.stack(rots), jnp.stack(poss)
 
 
+def box_sdf(local: jax.Array, half: jax.Array) -> jax.Array:
+    """Signed distance of points (..., 3) in a box's frame to the box of half sizes (3,)."""
+    q = jnp.abs(local) - half
+    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
+    inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    return outside + inside
+
+
+def capsule_sdf(local, size):
+    z = jnp.clip(local[..., 2], -size[1], size[1])
+    d = local - jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], axis=-1)
+    return jnp.linalg.norm(d, axis=-1) - size[0]
+
+
+def sphere_sdf(local, size):
+    return jnp.linalg.norm(local, axis=-1) - size[0]
+
+
+def cylinder_sdf(local, size):
+    dxy = jnp.linalg.norm(local[..., :2], axis=-1) - size[0]
+    dz = jnp.abs(local[..., 2]) - size[1]
+    d = jnp.stack([dxy, dz], axis=-1)
+    return jnp.minimum(jnp.max(d, axis=-1), 0.0) + jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
+
+
+# Signed distance functions of the geom types a hand may use, by mjtGeom.
+GEOM_SDF = {
+    int(mujoco.mjtGeom.mjGEOM_BOX): box_sdf,
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE): capsule_sdf,
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): sphere_sdf,
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER): cylinder_sdf,
+}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Geometry:
+    """The hand's collision geoms as numpy tables (static): frames on their bodies, shapes,
+    and which finger link (if any) carries each one."""
+
+    body: np.ndarray  # (G,) body of each geom
+    rot: np.ndarray  # (G, 3, 3) geom frame in its body frame
+    pos: np.ndarray  # (G, 3)
+    type: np.ndarray  # (G,) mjtGeom
+    size: np.ndarray  # (G, 3)
+    finger: np.ndarray  # (G,) finger k whose proximal or distal link holds the geom, -1 palm
+    distal: np.ndarray  # (G,) bool, on a distal link (the one holding site fingertip_k)
+
+    @staticmethod
+    def from_hand(hand: "Hand") -> "_Geometry":
+        model = hand.model
+        rot = np.zeros((model.ngeom, 3, 3))
+        for g in range(model.ngeom):
+            mujoco.mju_quat2Mat(rot[g].reshape(9), model.geom_quat[g])
+        finger = np.full(model.ngeom, -1)
+        distal = np.zeros(model.ngeom, bool)
+        for k, b in enumerate(hand.kinematics.site_body):
+            on_dist = model.geom_bodyid == b
+            finger[on_dist | (model.geom_bodyid == model.body_parentid[b])] = k
+            distal |= on_dist
+        gtype = np.asarray(model.geom_type)
+        for g in range(model.ngeom):
+            if int(gtype[g]) not in GEOM_SDF:
+                raise ValueError(f"hand geom {model.geom(g).name!r}: type {gtype[g]} not supported "
+                                 "(use boxes, capsules, spheres or cylinders)")
+        return _Geometry(body=np.array(model.geom_bodyid), rot=rot, pos=np.array(model.geom_pos, float),
+                         type=gtype, size=np.array(model.geom_size, float), finger=finger, distal=distal)
+
+    def distances(self, xpos, xmat, points, geoms=None) -> jax.Array:
+        """Signed distance (G', P) of each of ``geoms`` (static indices; default all) to points (P, 3)."""
+        geoms = np.arange(len(self.body)) if geoms is None else np.asarray(geoms)
+        out = jnp.zeros((len(geoms), points.shape[0]), points.dtype)
+        for gtype in np.unique(self.type[geoms]):
+            sel = np.nonzero(self.type[geoms] == gtype)[0]
+            idx = geoms[sel]
+            local = jnp.einsum("gji,gpj->gpi", xmat[idx], points[None] - xpos[idx][:, None])
+            size = jnp.asarray(self.size[idx], points.dtype)
+            out = out.at[sel].set(jax.vmap(GEOM_SDF[int(gtype)])(local, size))
+        return out
+
+
 def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
     """MuJoCo's mj_kinematics for one qpos (J,): fingertip site positions and z-axes (K,3)."""
     dtype = qpos.dtype
@@ -156,6 +236,27 @@ class Hand:
     actuator_names: tuple[str, ...]  # (U,) model actuator order
     actuator_coupling: np.ndarray  # (U, A) nominal ctrl = actuator_coupling @ q
     site_names: tuple[str, ...]  # (K,) "fingertip_0", ...
+    # The part of [lower, upper] in which the pads can face each other for a fingertip grasp:
+    # what the reachability manifold samples (default the whole range).
+    grasp_lower: np.ndarray = None  # (A,) radians
+    grasp_upper: np.ndarray = None  # (A,) radians
+    # Permutations of the finger roles that the hand's symmetry allows: a contact tuple may be
+    # realised with fingers i and j swapped (mirrored grasps); the identity comes first.
+    symmetries: tuple[tuple[int, ...], ...] = ()
+
+    def __post_init__(self):
+        lo = self.lower if self.grasp_lower is None else self.grasp_lower
+        hi = self.upper if self.grasp_upper is None else self.grasp_upper
+        object.__setattr__(self, "grasp_lower", np.asarray(lo, float))
+        object.__setattr__(self, "grasp_upper", np.asarray(hi, float))
+        if np.any(self.grasp_lower < self.lower - LIMIT_TOL) or np.any(self.grasp_upper > self.upper + LIMIT_TOL) \
+                or np.any(self.grasp_lower > self.grasp_upper):
+            raise ValueError(f"hand {self.name!r}: the grasp range must lie within the joint limits")
+        identity = tuple(range(self.num_fingers))
+        perms = tuple(tuple(int(i) for i in p) for p in self.symmetries) or (identity,)
+        if perms[0] != identity or any(sorted(p) != list(identity) for p in perms):
+            raise ValueError(f"hand {self.name!r}: symmetries must be permutations of the fingers, identity first")
+        object.__setattr__(self, "symmetries", perms)
 
     @cached_property
     def model(self) -> mujoco.MjModel:
@@ -252,9 +353,29 @@ class Hand:
                     f"got {qa.shape}; vmap it for batches")
         return self.fingertip_poses_qpos(self.qpos(q))
 
-    def sample_q(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """n configurations drawn uniformly within the limits, (n, A) float64 (host)."""
-        return rng.uniform(self.lower, self.upper, size=(n, self.num_actuated))
+    def sample_q(self, rng: np.random.Generator, n: int, *, grasp_range: bool = False) -> np.ndarray:
+        """n configurations drawn uniformly within the limits (or the grasp range), (n, A) (host)."""
+        lo, hi = (self.grasp_lower, self.grasp_upper) if grasp_range else (self.lower, self.upper)
+        return rng.uniform(lo, hi, size=(n, self.num_actuated))
+
+    # -- geometry of the links (jittable) -----------------------------------------------------
+    @cached_property
+    def geometry(self) -> "_Geometry":
+        """Where the collision geoms sit on the bodies, which are fingers, and their shapes."""
+        return _Geometry.from_hand(self)
+
+    def link_frames(self, qpos) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """One forward kinematics for joints qpos (J,): geom positions (G, 3), geom rotations
+        (G, 3, 3) and fingertip site positions (K, 3), as ``mj_kinematics`` gives them."""
+        g = self.geometry
+        kin = self._kin
+        rot_b, pos_b = body_frames(kin, qpos)
+        dtype = qpos.dtype
+        xmat = rot_b[g.body] @ jnp.asarray(g.rot, dtype)
+        xpos = pos_b[g.body] + jnp.einsum("gij,gj->gi", rot_b[g.body], jnp.asarray(g.pos, dtype))
+        sb = np.asarray(kin.site_body)
+        site = pos_b[sb] + jnp.einsum("kij,kj->ki", rot_b[sb], jnp.asarray(kin.site_pos, dtype))
+        return xpos, xmat, site
 
 
 def _joint_index(names: tuple[str, ...], name: str) -> int:
@@ -263,7 +384,8 @@ def _joint_index(names: tuple[str, ...], name: str) -> int:
 
 def _hand_from_model(name: str, path: Path, num_fingers: int, actuated: tuple[str, ...],
                      lower, upper, pad_size, joint_rules: dict[str, tuple[str, float]],
-                     actuator_rules: dict[str, tuple[str, float]]) -> Hand:
+                     actuator_rules: dict[str, tuple[str, float]], grasp_upper=None,
+                     symmetries: tuple = ()) -> Hand:
     """Build a Hand from an MJCF path and {joint: (actuated coord, ratio)} coupling rules."""
     model = mujoco.MjModel.from_xml_path(str(path))
     joint_names = tuple(model.joint(j).name for j in range(model.njnt))
@@ -293,6 +415,8 @@ def _hand_from_model(name: str, path: Path, num_fingers: int, actuated: tuple[st
         actuator_names=act_names,
         actuator_coupling=act,
         site_names=tuple(f"fingertip_{k}" for k in range(num_fingers)),
+        grasp_upper=None if grasp_upper is None else np.asarray(grasp_upper, float),
+        symmetries=symmetries,
     )
 
 
@@ -302,6 +426,10 @@ _HANDS: dict = {}
 BARRETT_DISTAL_RATIO = 1.0 / 3.0  # distal / proximal flexion before breakaway
 BARRETT_FLEX_MAX = np.deg2rad(140.0)
 BARRETT_PAD = (0.052, 0.023)  # distal inner pad, length x width (jhu-lcsr primitive model)
+# The authors' planner samples its Barrett hand within these upper limits (kth-ros-pkg/
+# hfts_grasp_planner, models/barrett/hand_config.yaml: flexions of fingers 0, 1, 2, then the
+# spread): past about 1 rad of flexion the distal pad turns towards the palm.
+BARRETT_GRASP_UPPER = (1.5357, 0.99756358, 0.97930328, 0.98726626)  # spread, flex_0, flex_1, flex_2
 
 
 def barrett() -> Hand:
@@ -309,7 +437,8 @@ def barrett() -> Hand:
 
     q = (spread in [0, pi], flex_0, flex_1, flex_2 in [0, 140 deg]); qpos maps spread to both
     spread joints (mirrored by their axes) and each flexion to its proximal joint and, at
-    1/3, to its distal joint.
+    1/3, to its distal joint.  Fingertip grasps use the range ``BARRETT_GRASP_UPPER``; fingers
+    0 and 1 sit on the shared spread as mirror images, so a grasp may swap their roles.
     """
     if "barrett" not in _HANDS:
         r = BARRETT_DISTAL_RATIO
@@ -330,6 +459,8 @@ def barrett() -> Hand:
                 "f0_prox": ("flex_0", 1.0), "f1_prox": ("flex_1", 1.0), "f2_prox": ("flex_2", 1.0),
                 "f0_dist": ("flex_0", r), "f1_dist": ("flex_1", r), "f2_dist": ("flex_2", r),
             },
+            grasp_upper=BARRETT_GRASP_UPPER,
+            symmetries=((0, 1, 2), (1, 0, 2)),
         )
     return _HANDS["barrett"]
 
@@ -419,5 +550,6 @@ def synthetic_hand(num_fingers: int) -> Hand:
         _HANDS[key] = _hand_from_model(
             key, path, num_fingers, tuple(f"flex_{k}" for k in range(num_fingers)),
             lower=np.zeros(num_fingers), upper=np.full(num_fingers, SYNTH_FLEX_MAX),
-            pad_size=SYNTH_PAD, joint_rules=rules, actuator_rules=arules)
+            pad_size=SYNTH_PAD, joint_rules=rules, actuator_rules=arules,
+            symmetries=tuple(tuple((k + j) % num_fingers for k in range(num_fingers)) for j in range(num_fingers)))
     return _HANDS[key]

@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see module doc)
-MANIFOLD_VERSION = 1  # bump when the sampler or the file layout changes (cache key)
+MANIFOLD_VERSION = 2  # bump when the sampler or the file layout changes (cache key)
 DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest temporary array held (see _plan)
 SUB_BLOCK = 128  # brute-force exact query: samples per recheck group (see _nearest_kernel)
 PRUNE_MAX_DIM = 8  # exact query: the k-d branch and bound serves codes of at most this D ("auto")
@@ -74,12 +74,17 @@ TILE = 32  # T: queries per (leaf, queries) work item of the pruned exact query
 # --------------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class ReachabilitySettings:
-    """How the manifold M̂ of Sec. IV-B is sampled (rejection sampling of feasible grasps).
+    """How the manifold M̂ of Sec. IV-B is sampled: hand configurations that can make a
+    fingertip grasp (rejection sampling).
 
-    A configuration q, uniform within the joint limits, is kept iff
-      * its fingertip pads face a common grasp interior: for every finger k the push normal
-        n_k makes an angle of at most arccos(min_facing_cos) with the direction from p_k to
-        the centroid of the fingertips;
+    A configuration q, uniform within the hand's grasp range (``Hand.grasp_lower`` /
+    ``grasp_upper``; for the Barrett hand the limits of the authors' planner), is kept iff
+      * its pads can hold an object between them: the K pad contacts (fingertip sites with
+        their push normals) are force closed at the problem's friction coefficient μ (exact
+        Q_μ above ``quality.FORCE_CLOSURE_MARGIN``, torques about the fingertips' centroid
+        over their largest distance from it);
+      * the palm is clear of the grasp: the fingertips, their centroid and the midpoints of
+        every pair of them are at least ``palm_clearance`` from every geom not on a finger;
       * it is not degenerate: every pair of fingertips is at least ``min_distance`` apart;
       * the hand does not collide with itself (MuJoCo collision of the hand model alone,
         nominal coupling, any penetrating contact rejects).
@@ -90,8 +95,9 @@ class ReachabilitySettings:
     # (experiments/manifold_size.py, experiments/results/reach_manifold_size.json)
     num_samples: int = 1_048_576
     normal_weight: float = NORMAL_WEIGHT  # w of the code
-    min_facing_cos: float = 0.2  # pads face the centroid within ~78 degrees
+    normal_code: str = "difference"  # the code's normal half (NORMAL_CODES)
     min_distance: float = 0.01  # metres between any two fingertips
+    palm_clearance: float = 0.01  # metres from the grasp to the palm and knuckles
     seed: int = 0
     batch: int = 65_536  # candidates per rejection round (host memory only)
 
@@ -146,7 +152,25 @@ def _check_poses(positions, normals, num_fingers: int | None = None) -> None:
             f"the grasps have K = {p_shape[-2]}")
 
 
-def encode(positions, normals, normal_weight: float = NORMAL_WEIGHT) -> jax.Array:
+NORMAL_CODES = ("difference", "opposition")
+
+
+def _normal_part(xp, positions, normals, kind: str):
+    """The code's normal half for pairs (i, j), i < j: ``difference`` |n_i - n_j| (Eq. 5's
+    normal differences) or ``opposition`` (n_i - n_j) . e_ij with e_ij the unit vector from
+    p_i to p_j, which says how squarely the two pads push towards each other along their edge."""
+    i, j = _pairs(positions.shape[-2])
+    dn = normals[..., i, :] - normals[..., j, :]
+    if kind == "difference":
+        return xp.linalg.norm(dn, axis=-1)
+    if kind == "opposition":
+        e = positions[..., j, :] - positions[..., i, :]
+        e = e / xp.maximum(xp.linalg.norm(e, axis=-1, keepdims=True), 1e-12)
+        return xp.sum(dn * e, axis=-1)
+    raise ValueError(f"normal code must be one of {NORMAL_CODES}, got {kind!r}")
+
+
+def encode(positions, normals, normal_weight: float = NORMAL_WEIGHT, normal_code: str = "difference") -> jax.Array:
     """Affine-invariant code m (..., D) of fingertip poses (..., K, 3) (Eq. 5; module doc).
 
     Jittable; ``normals`` are push / inward contact normals (unit).
@@ -156,20 +180,18 @@ def encode(positions, normals, normal_weight: float = NORMAL_WEIGHT) -> jax.Arra
     normals = jnp.asarray(normals)
     i, j = _pairs(positions.shape[-2])
     dist = jnp.linalg.norm(positions[..., i, :] - positions[..., j, :], axis=-1)
-    ndiff = jnp.linalg.norm(normals[..., i, :] - normals[..., j, :], axis=-1)
-    return jnp.concatenate([dist, normal_weight * ndiff], axis=-1)
+    return jnp.concatenate([dist, normal_weight * _normal_part(jnp, positions, normals, normal_code)], axis=-1)
 
 
-def encode_np(positions: np.ndarray, normals: np.ndarray,
-              normal_weight: float = NORMAL_WEIGHT) -> np.ndarray:
+def encode_np(positions: np.ndarray, normals: np.ndarray, normal_weight: float = NORMAL_WEIGHT,
+              normal_code: str = "difference") -> np.ndarray:
     """numpy float64 twin of :func:`encode` (host builds and references)."""
     _check_poses(positions, normals)
     positions = np.asarray(positions, np.float64)
     normals = np.asarray(normals, np.float64)
     i, j = _pairs(positions.shape[-2])
     dist = np.linalg.norm(positions[..., i, :] - positions[..., j, :], axis=-1)
-    ndiff = np.linalg.norm(normals[..., i, :] - normals[..., j, :], axis=-1)
-    return np.concatenate([dist, normal_weight * ndiff], axis=-1)
+    return np.concatenate([dist, normal_weight * _normal_part(np, positions, normals, normal_code)], axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -220,7 +242,7 @@ class LeafPartition:
 
 @partial(jax.tree_util.register_dataclass,
          data_fields=["codes", "joints", "positions", "normals", "field", "partition"],
-         meta_fields=["settings", "hand_name", "num_fingers", "key"])
+         meta_fields=["settings", "hand_name", "num_fingers", "key", "mu"])
 @dataclasses.dataclass(frozen=True)
 class ReachabilityManifold:
     """The sampled reachability manifold M̂ = {m_ĝ} of Sec. IV-B, on the device (float32)."""
@@ -235,6 +257,7 @@ class ReachabilityManifold:
     num_fingers: int
     key: str  # cache key of the samples
     partition: LeafPartition | None = None  # exact query's leaves (with_partition); None: none
+    mu: float = float("nan")  # friction coefficient the samples' pads are force closed at
 
     @property
     def size(self) -> int:
@@ -247,21 +270,52 @@ class ReachabilityManifold:
     def encode(self, positions, normals) -> jax.Array:
         """The code of grasps (..., K, 3) with this manifold's weighting."""
         _check_poses(positions, normals, self.num_fingers)
-        return encode(positions, normals, self.settings.normal_weight)
+        return encode(positions, normals, self.settings.normal_weight, self.settings.normal_code)
 
 
 # --------------------------------------------------------------------------------------------
 # Host side: rejection sampling
 # --------------------------------------------------------------------------------------------
-def _geometric_ok(pos: np.ndarray, nrm: np.ndarray, s: ReachabilitySettings) -> np.ndarray:
-    """Pads face the fingertip centroid, fingertips apart: (n,) bool for (n, K, 3) poses."""
-    centroid = pos.mean(axis=1, keepdims=True)
-    to_c = centroid - pos
-    dist_c = np.linalg.norm(to_c, axis=-1)
-    cos = np.einsum("nkd,nkd->nk", to_c, nrm) / np.maximum(dist_c, 1e-12)
+def _apart(pos: np.ndarray, s: ReachabilitySettings) -> np.ndarray:
+    """(n,) bool: every pair of fingertips (n, K, 3) at least ``min_distance`` apart."""
     i, j = _pairs(pos.shape[1])
-    pair_d = np.linalg.norm(pos[:, i] - pos[:, j], axis=-1)
-    return (cos.min(axis=1) >= s.min_facing_cos) & (pair_d.min(axis=1) >= s.min_distance)
+    return np.linalg.norm(pos[:, i] - pos[:, j], axis=-1).min(axis=1) >= s.min_distance
+
+
+def _grasp_points(pos: jax.Array) -> jax.Array:
+    """(P, 3) points an object held by fingertips (K, 3) occupies: the tips, their centroid
+    and the midpoint of every pair."""
+    i, j = _pairs(pos.shape[0])
+    return jnp.concatenate([pos, pos.mean(axis=0, keepdims=True), 0.5 * (pos[i] + pos[j])])
+
+
+def _palm_clearance_fn(hand: Hand):
+    """Jitted (n, A) q -> (n,) least distance of the grasp points to the non-finger geoms."""
+    geometry = hand.geometry
+    palm = np.flatnonzero(geometry.finger < 0)
+    if palm.size == 0:
+        return jax.jit(lambda q: jnp.full(q.shape[:1], jnp.inf, q.dtype))
+
+    def one(q):
+        xpos, xmat, site = hand.link_frames(hand.qpos(q))
+        return jnp.min(geometry.distances(xpos, xmat, _grasp_points(site), palm))
+
+    return jax.jit(jax.vmap(one))
+
+
+def _pads_force_closed(pos: np.ndarray, nrm: np.ndarray, mu: float) -> np.ndarray:
+    """(n,) bool: the pad contacts (n, K, 3) are force closed at μ (batched Q, exact for K = 3).
+
+    Each grasp is moved to its fingertips' centroid and scaled by their largest distance from
+    it, so that one call serves all (the torque scale of each is its own size).
+    """
+    from fsjax import quality
+
+    centroid = pos.mean(axis=1, keepdims=True)
+    size = np.linalg.norm(pos - centroid, axis=-1).max(axis=1)[:, None, None]
+    q = np.asarray(quality.l1_quality((pos - centroid) / np.maximum(size, 1e-9), nrm, center=np.zeros(3),
+                                      mu=mu, radius=1.0))
+    return quality.force_closed(q)
 
 
 def _self_collision(hand: Hand, qpos: np.ndarray) -> np.ndarray:
@@ -282,37 +336,56 @@ def _fk_batch(hand: Hand):
     return jax.jit(jax.vmap(hand.fingertip_poses))
 
 
-def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
-                    *, verbose: bool = False) -> dict[str, np.ndarray]:
-    """Rejection-sample ``settings.num_samples`` feasible configurations (host, float64).
+def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(), *, mu: float,
+                    verbose: bool = False) -> dict[str, np.ndarray]:
+    """Rejection-sample ``settings.num_samples`` fingertip-grasp configurations (host, float64).
+
+    Args:
+        hand: the hand.
+        settings: sample count and rejection rules (:class:`ReachabilitySettings`).
+        mu: the friction coefficient the pads' force closure is judged at (the problem's).
+        verbose: a progress bar.
 
     Returns named arrays: ``joints (M,A)``, ``positions (M,K,3)``, ``normals (M,K,3)``,
-    ``codes (M,D)``, and ``acceptance`` (the fraction of candidates kept).
+    ``codes (M,D)``, ``acceptance`` (the fraction of candidates kept) and ``survival`` (the
+    fraction passing each rule in turn: apart, palm clear, force closed, no self-collision).
     """
+    from tqdm import tqdm
+
     if settings.num_samples < 1:
         raise ValueError(f"an empty manifold: num_samples = {settings.num_samples} must be >= 1")
+    if not (np.isfinite(mu) and mu > 0):
+        raise ValueError(f"the manifold needs a friction coefficient mu > 0, got {mu}")
     rng = np.random.default_rng(settings.seed)
     fk = _fk_batch(hand)
+    clearance = _palm_clearance_fn(hand)
     kept_q, kept_p, kept_n = [], [], []
     total, tried = 0, 0
-    t0 = time.perf_counter()
-    with jax.enable_x64(True):
+    passed = np.zeros(4, np.int64)
+    bar = tqdm(total=settings.num_samples, desc=f"manifold {hand.name}", unit="sample", disable=not verbose)
+    with bar:
         while total < settings.num_samples:
-            q = hand.sample_q(rng, settings.batch)
-            pos, nrm = (np.asarray(a) for a in fk(jnp.asarray(q)))
+            q = hand.sample_q(rng, settings.batch, grasp_range=True)
+            with jax.enable_x64(True):
+                pos, nrm = (np.asarray(a) for a in fk(jnp.asarray(q)))
             tried += len(q)
-            ok = _geometric_ok(pos, nrm, settings)
-            idx = np.flatnonzero(ok)
+            idx = np.flatnonzero(_apart(pos, settings))
+            passed[0] += idx.size
+            idx = idx[np.asarray(clearance(jnp.asarray(q[idx], jnp.float32))) >= settings.palm_clearance]
+            passed[1] += idx.size
+            if idx.size:
+                idx = idx[_pads_force_closed(pos[idx], nrm[idx], mu)]
+            passed[2] += idx.size
             idx = idx[~_self_collision(hand, q[idx] @ hand.coupling.T + hand.coupling_offset)]
+            passed[3] += idx.size
             kept_q.append(q[idx])
             kept_p.append(pos[idx])
             kept_n.append(nrm[idx])
             total += len(idx)
-            if verbose:
-                print(f"  sampled {total}/{settings.num_samples} "
-                      f"({time.perf_counter() - t0:.1f} s)", flush=True)
+            bar.update(min(len(idx), settings.num_samples - bar.n))
             if tried >= 200 * settings.batch and total == 0:
-                raise ValueError(f"hand {hand.name!r}: no feasible configuration in {tried} tries")
+                raise ValueError(f"hand {hand.name!r}: no configuration can make a fingertip grasp at "
+                                 f"mu = {mu} in {tried} tries")
     m = settings.num_samples
     joints = np.concatenate(kept_q)[:m]
     positions = np.concatenate(kept_p)[:m]
@@ -321,8 +394,9 @@ def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySet
         "joints": joints,
         "positions": positions,
         "normals": normals,
-        "codes": encode_np(positions, normals, settings.normal_weight),
+        "codes": encode_np(positions, normals, settings.normal_weight, settings.normal_code),
         "acceptance": np.float64(total / tried),
+        "survival": passed / tried,
     }
 
 
@@ -330,11 +404,11 @@ def _mjcf_digest(hand: Hand) -> str:
     return hashlib.sha256(Path(hand.mjcf_path).read_bytes()).hexdigest()[:16]
 
 
-def _manifold_key(hand: Hand, settings: ReachabilitySettings) -> str:
+def _manifold_key(hand: Hand, settings: ReachabilitySettings, mu: float) -> str:
     s = dataclasses.asdict(settings)  # batch included: it sets the order of the draws
     return cache_key(hand=hand.name, mjcf=_mjcf_digest(hand), coupling=hand.coupling.tolist(),
-                     lower=hand.lower.tolist(), upper=hand.upper.tolist(), settings=s,
-                     version=MANIFOLD_VERSION)
+                     lower=hand.grasp_lower.tolist(), upper=hand.grasp_upper.tolist(), settings=s,
+                     mu=float(mu), version=MANIFOLD_VERSION)
 
 
 def _atomic_savez(path: Path, **arrays) -> None:
@@ -545,14 +619,14 @@ def with_partition(manifold: ReachabilityManifold,
 
 
 def build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
-                   field: FieldSettings | None = FieldSettings(), *, verbose: bool = False):
-    """Sample M̂ and its distance field (no cache); returns a :class:`ReachabilityManifold`."""
-    data = sample_manifold(hand, settings, verbose=verbose)
+                   field: FieldSettings | None = FieldSettings(), *, mu: float, verbose: bool = False):
+    """Sample M̂ at friction ``mu`` and its distance field (no cache): a :class:`ReachabilityManifold`."""
+    data = sample_manifold(hand, settings, mu=mu, verbose=verbose)
     fdata = build_distance_field(data["codes"], field) if field is not None else None
-    return _to_device(data, fdata, hand, settings, field, _manifold_key(hand, settings))
+    return _to_device(data, fdata, hand, settings, field, _manifold_key(hand, settings, mu), mu)
 
 
-def _to_device(data, fdata, hand, settings, field_settings, key) -> ReachabilityManifold:
+def _to_device(data, fdata, hand, settings, field_settings, key, mu) -> ReachabilityManifold:
     codes = np.asarray(data["codes"])
     if codes.ndim != 2 or len(codes) == 0:
         raise ValueError(f"an empty manifold for hand {hand.name!r}: codes {codes.shape}")
@@ -573,22 +647,23 @@ def _to_device(data, fdata, hand, settings, field_settings, key) -> Reachability
         positions=jnp.asarray(data["positions"], jnp.float32),
         normals=jnp.asarray(data["normals"], jnp.float32),
         field=f, settings=settings, hand_name=hand.name, num_fingers=hand.num_fingers, key=key,
-        partition=_partition_to_device(codes))
+        partition=_partition_to_device(codes), mu=float(mu))
 
 
 def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
-                           field: FieldSettings | None = FieldSettings(), *,
+                           field: FieldSettings | None = FieldSettings(), *, mu: float,
                            verbose: bool = False) -> ReachabilityManifold:
-    """The manifold of ``hand`` from the disk cache, building (and caching) it if missing.
+    """The manifold of ``hand`` at friction ``mu`` from the disk cache, building (and caching)
+    it if missing.
 
     Cache: ``cache_dir("reachability")``, one ``.npz`` for the samples keyed by the hand (name,
-    MJCF digest, coupling, limits) and ``settings``, one for the field keyed additionally by
-    ``field``.
+    MJCF digest, coupling, grasp range), ``settings`` and ``mu``, one for the field keyed
+    additionally by ``field``.
     """
     if settings.num_samples < 1:
         raise ValueError(f"an empty manifold: num_samples = {settings.num_samples} must be >= 1")
     folder = cache_dir("reachability")
-    key = _manifold_key(hand, settings)
+    key = _manifold_key(hand, settings, mu)
     path = folder / f"{hand.name}_{key}.npz"
     if path.exists():
         with np.load(path) as z:
@@ -596,7 +671,7 @@ def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = Reachabi
     else:
         if verbose:
             print(f"building reachability manifold {path.name}", flush=True)
-        data = sample_manifold(hand, settings, verbose=verbose)
+        data = sample_manifold(hand, settings, mu=mu, verbose=verbose)
         _atomic_savez(path, **{k: (v.astype(np.float32) if k != "joints" and v.ndim else v)
                                for k, v in data.items()})
     fdata = None
@@ -613,7 +688,7 @@ def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = Reachabi
                 print(f"building distance field {fpath.name}", flush=True)
             fdata = build_distance_field(data["codes"], field)
             _atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
-    return _to_device(data, fdata, hand, settings, field, key)
+    return _to_device(data, fdata, hand, settings, field, key, mu)
 
 
 # --------------------------------------------------------------------------------------------

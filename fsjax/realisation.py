@@ -26,7 +26,7 @@ All stages are pure functions of one grasp in the functional style ``s = stage(m
 vmapped once over the batch; the host API :func:`realise` validates input, chunks, and turns
 every failure into a reason code (never an exception in the middle of a batch).
 
-The dynamic test (:func:`dynamic_test`) and the positioning-error tolerance of Fig. 9
+The dynamic test (:mod:`fsjax.dynamic`) and the positioning-error tolerance of Fig. 9
 (:func:`positioning_tolerance`) are separate verdicts.
 
 Shapes: C grasps, K fingers, A actuated coordinates, J joints, U actuators, G hand geoms,
@@ -44,46 +44,32 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import optax
-from mujoco import mjx
+from scipy.spatial import cKDTree
 
+from fsjax import quality as _quality
+from fsjax.grasps import Reason
+from fsjax.hand import GEOM_SDF
 from fsjax.scene import ObjectModel
 
 __all__ = [
-    "REASONS",
-    "DynamicScene",
-    "DynamicSettings",
     "RealisationSettings",
     "Realiser",
-    "SceneFiles",
-    "dynamic_test",
-    "dynamic_test_mujoco",
     "hand_boxes",
     "kabsch",
     "make_collision_check",
-    "make_dynamic_kernel",
     "make_realise_kernel",
     "positioning_tolerance",
     "prepare",
+    "candidates",
     "realise",
-    "replay",
-    "search_collision_check",
+    "realise_batch",
     "size_problem",
 ]
 
-# Reason codes of a realised grasp (int8); the first failing check wins, in this order.
-REASONS = {
-    0: "ok",
-    1: "contact not on the object",
-    2: "alignment failed",
-    3: "object too large or too small for the hand",
-    4: "palm or knuckle collides with the object",
-    5: "a finger collides even fully open",
-    6: "a finger closed without touching the object",
-    7: "contact other than at the fingertip pads",
-    8: "realised contacts not force closed (Q <= 0)",
-    9: "dynamically unstable",
-}
-OK, OFF_OBJECT, ALIGN_FAILED, SIZE, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, UNSTABLE = range(10)
+# The verdicts realisation gives (fsjax.grasps.Reason); the first failing check wins.
+OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, COLLIDING = (
+    Reason.ACCEPTED, Reason.OFF_OBJECT, Reason.ALIGN_FAILED, Reason.PALM, Reason.BLOCKED, Reason.MISSED,
+    Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.COLLIDING)
 
 # geom roles in the hand
 _PAD, _DISTAL, _PROXIMAL, _PALM = 0, 1, 2, 3
@@ -99,6 +85,7 @@ class RealisationSettings:
     align_tol: float = 0.03  # rms Kabsch residual above which the alignment failed
     surface_tol: float = 0.005  # a planned contact farther than this from the surface is off it
     contact_tol: float = 0.001  # a distal link within this of the object touches it
+    link_clearance: float = 0.005  # least gap between the object and the proximal links and palm
     opt_steps: int = 12  # optax steps of the contact optimisation (0 switches it off)
     opt_lr: float = 0.05  # Adam learning rate, in the scaled variables below
     pos_scale: float = 0.01  # m per unit of the translation variables
@@ -106,7 +93,11 @@ class RealisationSettings:
     joint_scale: float = 0.1  # rad per unit of the non-flexion joint variables
     gradient: str = "implicit"  # "implicit" (autodiff + implicit function) or "fd" (central)
     fd_step: float = 0.1  # central-difference step, scaled units (1 mm, 0.01 rad)
-    mu: float = 0.5  # Coulomb friction coefficient of the paper's Q verdict
+    # Candidates per hypothesis: the `neighbours` nearest manifold samples for each finger
+    # assignment the hand's symmetry allows; the `realised` best of them (collision free
+    # first, then by residual) are realised and the one whose verdict is best is kept.
+    neighbours: int = 4
+    realised: int = 4
 
 
 # ----------------------------------------------------------------------------------------
@@ -145,69 +136,9 @@ def _rotvec(w: jax.Array) -> jax.Array:
     return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
 
 
-def _box_sdf(local: jax.Array, half: jax.Array) -> jax.Array:
-    """Signed distance of points (..., 3) in a box's frame to the box of half sizes (3,)."""
-    q = jnp.abs(local) - half
-    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
-    inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
-    return outside + inside
-
-
-def _capsule_sdf(local, size):
-    z = jnp.clip(local[..., 2], -size[1], size[1])
-    d = local - jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], axis=-1)
-    return jnp.linalg.norm(d, axis=-1) - size[0]
-
-
-def _sphere_sdf(local, size):
-    return jnp.linalg.norm(local, axis=-1) - size[0]
-
-
-def _cylinder_sdf(local, size):
-    dxy = jnp.linalg.norm(local[..., :2], axis=-1) - size[0]
-    dz = jnp.abs(local[..., 2]) - size[1]
-    d = jnp.stack([dxy, dz], axis=-1)
-    return jnp.minimum(jnp.max(d, axis=-1), 0.0) + jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
-
-
-_SDF = {
-    int(mujoco.mjtGeom.mjGEOM_BOX): _box_sdf,
-    int(mujoco.mjtGeom.mjGEOM_CAPSULE): _capsule_sdf,
-    int(mujoco.mjtGeom.mjGEOM_SPHERE): _sphere_sdf,
-    int(mujoco.mjtGeom.mjGEOM_CYLINDER): _cylinder_sdf,
-}
-
-
 # ----------------------------------------------------------------------------------------
 # The static structure of hand + object (host side, built once)
 # ----------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Tree:
-    """Where the hand's geoms and fingertip sites sit on its bodies (numpy, static); the
-    body frames themselves come from :func:`fsjax.hand.body_frames`."""
-
-    geom_body: np.ndarray  # (G,)
-    geom_rot: np.ndarray  # (G, 3, 3)
-    geom_pos: np.ndarray  # (G, 3)
-    site_body: np.ndarray  # (K,)
-    site_pos: np.ndarray  # (K, 3)
-
-    @staticmethod
-    def from_model(model: mujoco.MjModel, site_ids: np.ndarray) -> "_Tree":
-        def mat(q):
-            out = np.zeros(9)
-            mujoco.mju_quat2Mat(out, q)
-            return out.reshape(3, 3)
-
-        return _Tree(
-            geom_body=np.array(model.geom_bodyid),
-            geom_rot=np.stack([mat(model.geom_quat[g]) for g in range(model.ngeom)]),
-            geom_pos=np.array(model.geom_pos, float),
-            site_body=np.array(model.site_bodyid[site_ids]),
-            site_pos=np.array(model.site_pos[site_ids], float),
-        )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -220,7 +151,6 @@ class Realiser:
     hand: object  # fsjax.hand.Hand
     obj: ObjectModel
     settings: RealisationSettings
-    tree: _Tree  # the hand's kinematic tree
     geom_type: np.ndarray  # (G,) mjtGeom
     geom_size: np.ndarray  # (G, 3)
     geom_role: np.ndarray  # (G,) _PAD/_DISTAL/_PROXIMAL/_PALM
@@ -276,20 +206,11 @@ class Realiser:
         jnt_of_qpos = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
         dist_upper = np.array([model.jnt_range[jnt_of_qpos[j], 1] for j in dist_joint])
 
-        G = model.ngeom
-        role = np.full(G, _PALM)
-        finger = np.full(G, -1)
-        for k in range(K):
-            role[model.geom_bodyid == prox_body[k]] = _PROXIMAL
-            finger[model.geom_bodyid == prox_body[k]] = k
-            role[model.geom_bodyid == dist_body[k]] = _DISTAL
-            finger[model.geom_bodyid == dist_body[k]] = k
-            role[pad_geom[k]] = _PAD
-        gtype = np.asarray(model.geom_type)
-        for g in range(G):
-            if int(gtype[g]) not in _SDF:
-                raise ValueError(f"hand geom {model.geom(g).name!r}: type {gtype[g]} not supported "
-                                 "(use boxes, capsules, spheres or cylinders)")
+        geometry = hand.geometry  # raises on geom types without a distance function
+        finger = geometry.finger
+        role = np.where(finger < 0, _PALM, np.where(geometry.distal, _DISTAL, _PROXIMAL))
+        role[pad_geom] = _PAD
+        gtype = geometry.type
         act_joint = np.array([int(model.jnt_qposadr[model.actuator_trnid[u, 0]]) for u in range(model.nu)])
 
         # The largest fingertip spread, from random configurations (host, once).
@@ -300,7 +221,7 @@ class Realiser:
 
         hand.kinematics  # raises unless the hand is a fixed-base tree of hinges
         return Realiser(
-            hand=hand, obj=obj, settings=settings, tree=_Tree.from_model(model, site_id),
+            hand=hand, obj=obj, settings=settings,
             geom_type=gtype, geom_size=np.asarray(model.geom_size, np.float64), geom_role=role,
             geom_finger=finger, pad_geom=pad_geom, site_id=site_id, flex_coord=flex_coord,
             shape_coords=shape_coords, prox_joint=prox_joint, dist_joint=dist_joint,
@@ -328,22 +249,11 @@ class Realiser:
 def _kinematics(rz: Realiser, qpos: jax.Array):
     """Forward kinematics of the hand for one qpos (J,): geom frames (G,3), (G,3,3), sites (K,3).
 
-    The same computation as ``mj_kinematics`` / ``mjx.kinematics`` for a fixed-base tree of
-    hinges (tested against MuJoCo), written out over the static tree: a much smaller graph
-    than ``mjx.kinematics`` (which also fills every other Data field), so the many closing
-    evaluations compile in seconds instead of minutes.
+    :meth:`fsjax.hand.Hand.link_frames`, written out over the static tree: a much smaller
+    graph than ``mjx.kinematics`` (which also fills every other Data field), so the many
+    closing evaluations compile in seconds instead of minutes.
     """
-    from fsjax.hand import body_frames
-
-    t = rz.tree
-    dtype = qpos.dtype
-    rot_b, pos_b = body_frames(rz.hand.kinematics, qpos)
-    gb = t.geom_body
-    geom_xmat = rot_b[gb] @ jnp.asarray(t.geom_rot, dtype)
-    geom_xpos = pos_b[gb] + jnp.einsum("gij,gj->gi", rot_b[gb], jnp.asarray(t.geom_pos, dtype))
-    sb = t.site_body
-    site_xpos = pos_b[sb] + jnp.einsum("kij,kj->ki", rot_b[sb], jnp.asarray(t.site_pos, dtype))
-    return geom_xpos, geom_xmat, site_xpos
+    return rz.hand.link_frames(qpos)
 
 
 def _geom_phi(rz: Realiser, geom_xpos, geom_xmat, centres_h, geoms=None) -> tuple[jax.Array, jax.Array]:
@@ -358,7 +268,7 @@ def _geom_phi(rz: Realiser, geom_xpos, geom_xmat, centres_h, geoms=None) -> tupl
     for gtype in np.unique(rz.geom_type[geoms]):
         idx = geoms[rz.geom_type[geoms] == gtype]
         local = jnp.einsum("gji,gsj->gsi", geom_xmat[idx], centres_h[None] - geom_xpos[idx][:, None])
-        phi = phi.at[idx].set(jax.vmap(_SDF[int(gtype)])(local, size[idx]) - rz.radii[None])
+        phi = phi.at[idx].set(jax.vmap(GEOM_SDF[int(gtype)])(local, size[idx]) - rz.radii[None])
     return jnp.min(phi, axis=1), jnp.argmin(phi, axis=1)
 
 
@@ -382,7 +292,7 @@ def _generic_contact(rz: Realiser, g: int, local: jax.Array) -> jax.Array:
     """Direction from geom g (its frame) to the point ``local``: the SDF gradient."""
     if int(rz.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX):
         return _box_contact(local, jnp.asarray(rz.geom_size[g], local.dtype))
-    grad = jax.grad(lambda x: _SDF[int(rz.geom_type[g])](x, jnp.asarray(rz.geom_size[g], x.dtype)))(local)
+    grad = jax.grad(lambda x: GEOM_SDF[int(rz.geom_type[g])](x, jnp.asarray(rz.geom_size[g], x.dtype)))(local)
     return grad / jnp.maximum(jnp.linalg.norm(grad), 1e-12)
 
 
@@ -569,8 +479,12 @@ def _contacts(rz: Realiser, c: Closure, centres_h: jax.Array) -> Contacts:
         normals.append(jnp.stack(nrms)[j])
     touching = _masked_min(c.phi, m_dist) <= s.contact_tol
     on_pad = c.phi[rz.pad_geom] <= s.contact_tol
-    non_pad_mask = jnp.asarray(rz.geom_role != _PAD)
-    non_pad = jnp.min(jnp.where(non_pad_mask, c.phi, jnp.inf)) <= 0.0
+    # The distal shells must not touch; every other link must keep its clearance, because the
+    # squeeze settles the object by millimetres and a link it then meets knocks it out.
+    shell = jnp.asarray(rz.geom_role == _DISTAL)
+    links = jnp.asarray(np.isin(rz.geom_role, (_PROXIMAL, _PALM)))
+    non_pad = ((jnp.min(jnp.where(shell, c.phi, jnp.inf)) <= 0.0)
+               | (jnp.min(jnp.where(links, c.phi, jnp.inf)) <= s.link_clearance))
     return Contacts(jnp.stack(positions), jnp.stack(normals), on_pad, touching, non_pad)
 
 
@@ -795,24 +709,18 @@ def make_realise_kernel(rz: Realiser):
     return jax.jit(jax.vmap(lambda a, b, c: realise_one(rz, Problem(a, b, c))))
 
 
-def make_collision_check(rz: Realiser, which: str = "all"):
-    """Restart rule (c) of Sec. V-A as a pure, jittable function for the search.
-
-    ``which = "all"`` (the paper's rule): every geom but the pads must be clear of the object.
-    ``which = "palm"``: only the palm and knuckle geoms (what opening the fingers in
-    realisation cannot cure).
+def make_collision_check(rz: Realiser):
+    """Restart rule (c) of Sec. V-A as a pure, jittable function.
 
     Returns ``check(targets (..., K, 3), tips (..., K, 3), q (..., A)) -> (...,) bool``: True
     when the hand, aligned by Kabsch (sample fingertips ``tips`` in the hand frame onto the
     contacts ``targets`` in the object frame) with the sample's joints ``q`` (nominal coupling),
-    touches the object nowhere but at its fingertip pads.  "Touches" is a signed distance
-    <= -``settings.contact_tol`` (a pad sitting exactly on the surface puts its own distal
-    link within that tolerance).  Cost: one kinematics and G x S box distances per grasp.
+    touches the object at no link but the fingertip (distal) links, which realisation opens
+    if they collide (Sec. IV-D).  "Touches" is a signed distance <= -``settings.contact_tol``.
+    Cost: one kinematics and G x S box distances per grasp.
     """
     tol = rz.settings.contact_tol
-    if which not in ("all", "palm"):
-        raise ValueError(f"which must be 'all' or 'palm', got {which!r}")
-    non_pad = jnp.asarray(rz.geom_role != _PAD if which == "all" else rz.geom_role == _PALM)
+    others = jnp.asarray(~np.isin(rz.geom_role, (_PAD, _DISTAL)))
 
     def one(targets, tips, q):
         r, t, rms, cond = kabsch(tips, targets)
@@ -820,7 +728,7 @@ def make_collision_check(rz: Realiser, which: str = "all"):
         centres_h = (rz.centres - t) @ r
         xpos, xmat, _ = _kinematics(rz, rz.hand.qpos(q))
         phi, _ = _geom_phi(rz, xpos, xmat, centres_h)
-        return ok & (jnp.min(jnp.where(non_pad, phi, jnp.inf)) > -tol)
+        return ok & (jnp.min(jnp.where(others, phi, jnp.inf)) > -tol)
 
     def check(targets, tips, q):
         batch = targets.shape[:-2]
@@ -860,375 +768,200 @@ def size_problem(rz: Realiser) -> str:
     return ""
 
 
-def realise(batch, rz: Realiser, manifold_positions: np.ndarray, *, chunk: int = 256,
-            kernel=None, exact_quality: bool = True):
-    """Realise a :class:`~fsjax.grasps.GraspBatch` (Sec. IV-D) and give the paper's verdict.
+_CODE_TREES: dict = {}
+
+
+def _code_tree(manifold) -> cKDTree:
+    """k-d tree of the manifold's codes (host), built once per manifold (by its samples' key)."""
+    key = (manifold.key, manifold.size)
+    if key not in _CODE_TREES:
+        if len(_CODE_TREES) >= 4:
+            _CODE_TREES.pop(next(iter(_CODE_TREES)))
+        _CODE_TREES[key] = cKDTree(np.asarray(manifold.codes, np.float64))
+    return _CODE_TREES[key]
+
+
+def candidates(manifold, symmetries, positions: np.ndarray, normals: np.ndarray, neighbours: int):
+    """Hand configurations to realise the contacts with: Sec. IV-D's nearest sample, widened.
+
+    For every finger assignment ``perm`` the hand's symmetry allows (finger f takes contact
+    ``perm[f]``), the ``neighbours`` manifold samples nearest to the assigned contacts' code.
 
     Args:
-        batch: grasps from the search: ``positions`` (C,K,3) planned contacts, ``sample`` (C,)
-            manifold indices, ``joints`` (C,A) their actuated values.
-        rz: the prepared hand + object (:meth:`Realiser.build`).
-        manifold_positions: (M, K, 3) fingertip positions of the manifold samples, hand frame.
-        chunk: grasps per device call (the last chunk is padded, so one compile serves all).
-        kernel: a kernel from :func:`make_realise_kernel` to reuse (built if None).
-        exact_quality: the verdict's Q by :func:`fsjax.quality.l1_quality_exact` (host, exact);
-            False uses the batched JAX :func:`fsjax.quality.l1_quality` (an upper bound).
+        manifold: the :class:`fsjax.reachability.ReachabilityManifold`.
+        symmetries: the hand's finger permutations (``Hand.symmetries``), identity first.
+        positions, normals: (n, K, 3) contacts and inward normals.
+        neighbours: samples per assignment.
 
     Returns:
-        a copy of ``batch`` whose ``realised`` dict holds (C, ...) arrays: ``hand_pos``,
-        ``hand_quat`` (wxyz), ``hand_rot``, ``hand_q`` (C,A), ``hand_qpos`` (C,J), ``contacts``,
-        ``contact_normals``, ``on_pad``, ``breakaway``, ``rho_init``, ``rho``, ``align_rms``,
-        ``surface_dist``, ``quality`` (realised Q, NaN where not all fingers touch at pads),
-        ``collision_free``, ``force_closed`` and ``reason`` (int8, :data:`REASONS`).
-
-    Bad rows (non-finite contacts, sample index out of range) get a reason code, not an error;
-    inconsistent shapes raise ValueError.
+        ``sample (n, P)``, ``perm (n, P)`` (index into ``symmetries``) and the exact code
+        ``residual (n, P)``, P = len(symmetries) x neighbours, nearest first per assignment.
     """
-    import dataclasses as _dc
+    from fsjax.reachability import encode_np
 
-    from fsjax import quality as _quality
+    tree = _code_tree(manifold)
+    k = int(min(neighbours, manifold.size))
+    samples, perms, residuals = [], [], []
+    for j, perm in enumerate(symmetries):
+        perm = list(perm)
+        codes = encode_np(positions[:, perm], normals[:, perm], manifold.settings.normal_weight,
+                          manifold.settings.normal_code)
+        dist, idx = tree.query(codes, k=k)
+        dist, idx = dist.reshape(len(codes), k), idx.reshape(len(codes), k)
+        samples.append(idx)
+        residuals.append(dist)
+        perms.append(np.full_like(idx, j))
+    return (np.concatenate(samples, 1).astype(np.int32), np.concatenate(perms, 1).astype(np.int32),
+            np.concatenate(residuals, 1))
 
-    hand = rz.hand
-    pos = np.asarray(batch.positions, np.float64)
-    C = pos.shape[0] if pos.ndim else 0
-    if C == 0:
-        raise ValueError("realise needs a non-empty batch")
-    K, A = rz.num_fingers, hand.num_actuated
-    if pos.shape != (C, K, 3):
-        raise ValueError(f"batch.positions must be (C, {K}, 3) for hand {hand.name!r}, got {pos.shape}")
-    joints = np.asarray(batch.joints, np.float64)
-    sample = np.asarray(batch.sample)
-    mp = np.asarray(manifold_positions, np.float64)
-    if joints.shape != (C, A) or sample.shape != (C,):
-        raise ValueError(f"batch.joints must be (C, {A}) and batch.sample (C,), got {joints.shape}, {sample.shape}")
-    if mp.ndim != 3 or mp.shape[1:] != (K, 3):
-        raise ValueError(f"manifold_positions must be (M, {K}, 3), got {mp.shape}")
-    bad_row = ~np.all(np.isfinite(pos).reshape(C, -1), axis=1) | ~np.all(np.isfinite(joints), axis=1)
-    bad_sample = (sample < 0) | (sample >= mp.shape[0])
-    tips = mp[np.clip(sample, 0, mp.shape[0] - 1)]
-    pos_in = np.where(bad_row[:, None, None], rz.obj.com, pos)
-    q_in = np.clip(np.where(bad_row[:, None], hand.lower, joints), hand.lower, hand.upper)
-    if kernel is None:
-        kernel = make_realise_kernel(rz)
+
+def _padded_calls(fn, args, chunk: int):
+    """fn on (n, ...) arrays in chunks, each padded to a power of two (at least 64, at most
+    ``chunk``) so that calls of any size share a few compiled shapes; outputs (n, ...)."""
+    n = len(args[0])
+    size = min(int(chunk), max(64, 1 << max(n - 1, 0).bit_length()))
     outs = []
-    for s in range(0, max(C, 1), chunk):
-        n = min(chunk, C - s)
-        if n <= 0:
-            break
-        pad = chunk - n if C > chunk else 0
-
-        def padded(x):
-            x = x[s:s + n]
-            return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
-
-        o = kernel(jnp.asarray(padded(pos_in), jnp.float32), jnp.asarray(padded(tips), jnp.float32),
-                   jnp.asarray(padded(q_in), jnp.float32))
-        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], o))
-    o = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
-    reason = o.reason.astype(np.int8)
-    reason = np.where(bad_row, OFF_OBJECT, np.where(bad_sample & (reason == OK), ALIGN_FAILED, reason))
-    problem = size_problem(rz)
-    if problem:  # no grasp of this object can work: overrides every later check
-        reason = np.where(reason > ALIGN_FAILED, SIZE, np.where(reason == OK, SIZE, reason))
-    reason = reason.astype(np.int8)
-    realised_ok = reason == OK
-    quality = np.full(C, np.nan)
-    if realised_ok.any():
-        args = dict(center=rz.obj.com, mu=rz.settings.mu, radius=rz.obj.radius)
-        p_ok, n_ok = o.positions[realised_ok].astype(np.float64), o.normals[realised_ok].astype(np.float64)
-        n_ok = n_ok / np.linalg.norm(n_ok, axis=-1, keepdims=True)
-        if exact_quality:
-            quality[realised_ok] = _quality.l1_quality_exact(p_ok, n_ok, **args)
-        else:
-            quality[realised_ok] = np.asarray(_quality.l1_quality(p_ok, n_ok, **args))
-    force_closed = realised_ok & (quality > 0)
-    reason = np.where(realised_ok & ~force_closed, NOT_FC, reason).astype(np.int8)
-    realised = dict(
-        hand_pos=o.trans.astype(np.float64),
-        hand_quat=_mat_to_quat(o.rot.astype(np.float64)),
-        hand_rot=o.rot.astype(np.float64),
-        hand_q=o.q.astype(np.float64),
-        hand_qpos=o.qpos.astype(np.float64),
-        contacts=o.positions.astype(np.float64),
-        contact_normals=o.normals.astype(np.float64),
-        on_pad=o.on_pad.astype(bool),
-        breakaway=o.breakaway.astype(bool),
-        rho_init=o.rho_init.astype(np.float64),
-        rho=o.rho.astype(np.float64),
-        align_rms=o.align_rms.astype(np.float64),
-        surface_dist=o.surface_dist.astype(np.float64),
-        quality=quality,
-        collision_free=(reason == OK) | (reason == NOT_FC),
-        force_closed=force_closed,
-        reason=reason,
-    )
-    return _dc.replace(batch, realised=realised)
-
-
-# ----------------------------------------------------------------------------------------
-# Dynamic test (object free, external forces along +-x, +-y, +-z one after another)
-# ----------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class DynamicSettings:
-    """Constants of the dynamic stability test (DexGraspBench-style, sequential).
-
-    Gravity is OFF in the scene (``SceneSettings.gravity``): the object's weight is one of the
-    six test loads (-z), and the others are the same force along +-x, +-y, +z, so no direction
-    is privileged by where "down" happens to be in the object's file frame.
-    """
-
-    force_factor: float = 2.0  # external force = force_factor x object weight (m g)
-    gravity: float = 9.81  # m/s^2, for the weight only
-    settle_time: float = 0.1  # s of squeezing with no external force first
-    phase_time: float = 0.5  # s per direction, six directions in the order +x -x +y -y +z -z
-    squeeze: float = 0.3  # rad added to the position targets of every flexion joint (closing)
-    max_displacement: float = 0.02  # m, object centre-of-mass travel allowed (from the grasp)
-    max_rotation_deg: float = 15.0  # deg, object rotation allowed
-
-    def steps(self, timestep: float) -> tuple[int, int]:
-        return int(round(self.settle_time / timestep)), int(round(self.phase_time / timestep))
-
-
-_DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    for s in range(0, n, size):
+        k = min(size, n - s)
+        part = [np.concatenate([a[s:s + k], np.repeat(a[s:s + 1], size - k, axis=0)]) for a in args]
+        o = fn(*[jnp.asarray(a, jnp.float32) for a in part])
+        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:k], o))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class DynamicScene:
-    """The compiled scene and the index tables the dynamic test needs."""
+class Kernels:
+    """The compiled pieces realisation runs (built once per Realiser, reused across rounds)."""
 
-    model: mujoco.MjModel
-    hand_qpos_adr: np.ndarray  # (J,) scene qpos address of each hand joint (hand model order)
-    object_qpos_adr: int  # first qpos address of the object's free joint
-    object_body: int
-    actuator_joint: np.ndarray  # (U,) hand joint index (hand model order) driven by actuator u
-    flexion_actuator: np.ndarray  # (U,) bool, the actuator closes a finger (prox or distal)
-    settings: DynamicSettings
+    check: object  # jitted make_collision_check
+    realise: object  # jitted make_realise_kernel
 
     @staticmethod
-    def build(rz: Realiser, scene_settings=None, settings: DynamicSettings = DynamicSettings()) -> "DynamicScene":
-        from fsjax.scene import SceneSettings, scene_model
-
-        scene_settings = SceneSettings() if scene_settings is None else scene_settings
-        model = scene_model(rz.hand, rz.obj, scene_settings)
-        names = rz.hand.joint_names
-        adr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in names])
-        oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
-        ob = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
-        hm = rz.hand.model
-        act_joint = np.array([int(hm.jnt_qposadr[hm.actuator_trnid[u, 0]]) for u in range(hm.nu)])
-        flex = np.isin(act_joint, np.concatenate([rz.prox_joint, rz.dist_joint]))
-        return DynamicScene(model, adr, int(model.jnt_qposadr[oj]), ob, act_joint, flex, settings)
-
-    def ctrl(self, hand_qpos: np.ndarray, rz: Realiser) -> np.ndarray:
-        """Position targets (C, U): the realised joints, flexions pushed on by ``squeeze``."""
-        hm = rz.hand.model
-        target = hand_qpos[:, self.actuator_joint] + self.settings.squeeze * self.flexion_actuator
-        lo = hm.actuator_ctrlrange[:, 0]
-        hi = hm.actuator_ctrlrange[:, 1]
-        return np.clip(target, lo, hi)
-
-    def schedule(self) -> np.ndarray:
-        """(T, 3) external force on the object at every step."""
-        s = self.settings
-        n0, n1 = s.steps(self.model.opt.timestep)
-        f = s.force_factor * float(self.model.body_mass[self.object_body]) * s.gravity
-        return np.concatenate([np.zeros((n0, 3))] + [np.tile(f * d, (n1, 1)) for d in _DIRECTIONS])
+    def build(rz: Realiser) -> "Kernels":
+        return Kernels(check=jax.jit(make_collision_check(rz)), realise=make_realise_kernel(rz))
 
 
-def _quat_angle(q):
-    w = jnp.clip(jnp.abs(q[..., 0]) / jnp.linalg.norm(q, axis=-1), 0.0, 1.0)
-    return 2.0 * jnp.arccos(w)
+def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Q of realised contacts (n, K, 3): the batched kernel where it is exact (K = 3), else the
+    exact reference (the walk for K >= 4 is only an upper bound)."""
+    if len(positions) == 0:
+        return np.zeros(0)
+    normals = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
+    args = dict(center=rz.obj.com, mu=rz.obj.mu, radius=rz.obj.radius)
+    if rz.num_fingers == 3:
+        return np.asarray(_quality.l1_quality(positions, normals, **args), np.float64)
+    return _quality.l1_quality_exact(positions, normals, **args)
 
 
-def make_dynamic_kernel(ds: DynamicScene):
-    """Jitted, vmapped MJX dynamic test: ``(hand_pos, hand_quat, hand_qpos, ctrl) -> Info``.
+def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | None = None,
+            chunk: int = 1024) -> dict:
+    """Realise planned contacts (Sec. IV-D) and give the paper's verdict, several candidates each.
 
-    Returns per grasp the largest object displacement (m) and rotation (rad) over the whole
-    test and the stable flag.  One ``lax.scan`` over the force schedule; ``d = mjx.step(m, d)``.
+    Per hypothesis: the :func:`candidates`, restart rule (c) on each one's aligned hand
+    (:func:`make_collision_check`), then the ``settings.realised`` best (collision free
+    first, then nearest) are aligned, closed and optimised (:func:`realise_one`), and the one
+    with the best verdict is kept: clean and force closed with the largest realised Q, else the
+    one that got furthest.
+
+    Args:
+        rz: the prepared hand + object (:func:`prepare`).
+        manifold: the problem's reachability manifold.
+        positions, normals: (n, K, 3) planned contacts C_g* and inward normals (object frame).
+        kernels: compiled :class:`Kernels` to reuse (built if None).
+        chunk: grasps per device call (one compiled size).
+
+    Returns:
+        named (n, ...) arrays: ``ok`` (realised cleanly and force closed), ``reason``
+        (:class:`fsjax.grasps.Reason`), the chosen candidate's ``perm (n, K)`` (finger f took
+        contact perm[f]), ``sample``, ``joints (n, A)``, ``residual``, and its realisation:
+        ``hand_pos``, ``hand_quat`` (wxyz), ``hand_rot``, ``hand_q``, ``hand_qpos``,
+        ``contacts``, ``contact_normals``, ``on_pad``, ``breakaway``, ``rho_init``, ``rho``,
+        ``align_rms``, ``surface_dist``, ``quality`` (realised Q, NaN unless clean), and the
+        funnel of the candidates: ``any_free``, ``any_clean`` (n,) bool.
+
+    Bad rows (non-finite contacts) get a reason code, not an error; inconsistent shapes raise.
     """
-    m = mjx.put_model(ds.model)
-    d0 = mjx.make_data(m)
-    sched = jnp.asarray(ds.schedule(), jnp.float32)
-    ob = ds.object_body
-    s = ds.settings
-    adr = jnp.asarray(ds.hand_qpos_adr)
-    oadr = ds.object_qpos_adr
-    qpos0 = np.array(ds.model.qpos0, np.float64)
+    hand = rz.hand
+    s = rz.settings
+    pos = np.asarray(positions, np.float64)
+    nrm = np.asarray(normals, np.float64)
+    K = rz.num_fingers
+    if pos.ndim != 3 or pos.shape[1:] != (K, 3) or nrm.shape != pos.shape:
+        raise ValueError(f"positions and normals must be (n, {K}, 3) for hand {hand.name!r}, got "
+                         f"{pos.shape}, {nrm.shape}")
+    if manifold.num_fingers != K:
+        raise ValueError(f"the manifold is for K = {manifold.num_fingers} fingers, the hand has {K}")
+    n = len(pos)
+    kernels = Kernels.build(rz) if kernels is None else kernels
+    bad = ~np.all(np.isfinite(pos).reshape(n, -1) & np.isfinite(nrm).reshape(n, -1), axis=1)
+    pos = np.where(bad[:, None, None], rz.obj.com, pos)
+    nrm = np.where(bad[:, None, None], np.array([0.0, 0.0, 1.0]), nrm)
+    sample, perm_id, resid = candidates(manifold, hand.symmetries, pos, nrm, s.neighbours)
+    P = sample.shape[1]
+    perms = np.asarray(hand.symmetries)[perm_id]  # (n, P, K)
+    targets = np.take_along_axis(pos[:, None], perms[..., None], axis=2)  # (n, P, K, 3)
+    tips = np.asarray(manifold.positions)[sample]
+    q0 = np.asarray(manifold.joints)[sample]
+    free = _padded_calls(kernels.check, [targets.reshape(-1, K, 3), tips.reshape(-1, K, 3),
+                                         q0.reshape(-1, q0.shape[-1])], chunk).reshape(n, P)
+    M = int(min(max(s.realised, 1), P))
+    order = np.argsort(np.where(free, 0.0, 1e3) + resid, axis=1, kind="stable")[:, :M]  # (n, M)
 
-    def one(hand_pos, hand_quat, hand_qpos, ctrl):
-        qpos = jnp.asarray(qpos0, jnp.float32).at[adr].set(hand_qpos)
-        d = d0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=hand_pos[None], mocap_quat=hand_quat[None])
-        d = mjx.forward(m, d)
-        com0 = d.xipos[ob]
+    def pick(a):
+        return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
 
-        def step(carry, f):
-            d, dmax, rmax = carry
-            d = d.replace(xfrc_applied=d.xfrc_applied.at[ob, :3].set(f))
-            d = mjx.step(m, d)
-            disp = jnp.linalg.norm(d.xipos[ob] - com0)
-            rot = _quat_angle(d.qpos[oadr + 3:oadr + 7])
-            bad = ~jnp.isfinite(disp) | ~jnp.isfinite(rot)
-            return (d, jnp.where(bad, jnp.inf, jnp.maximum(dmax, disp)),
-                    jnp.where(bad, jnp.inf, jnp.maximum(rmax, rot))), None
+    t_m, tips_m, q_m, free_m = pick(targets), pick(tips), pick(q0), pick(free)
+    o = _padded_calls(kernels.realise, [t_m.reshape(-1, K, 3), tips_m.reshape(-1, K, 3),
+                                        q_m.reshape(-1, q_m.shape[-1])], chunk)
+    o = jax.tree_util.tree_map(lambda x: x.reshape((n, M) + x.shape[1:]), o)
+    reason = np.where(free_m, o.reason, COLLIDING).astype(np.int64)
+    reason[bad] = OFF_OBJECT
+    clean = reason == OK
+    quality = np.full((n, M), np.nan)
+    quality[clean] = _realised_quality(rz, o.positions[clean].astype(np.float64), o.normals[clean].astype(np.float64))
+    reason[clean & ~_quality.force_closed(quality)] = NOT_FC
+    # The best candidate: accepted ones by realised Q, the others by how far they got.
+    score = np.where(reason == OK, 1e6 + np.nan_to_num(quality, nan=0.0), reason.astype(np.float64))
+    best = np.argmax(score, axis=1)
 
-        (d, dmax, rmax), _ = jax.lax.scan(step, (d, jnp.zeros(()), jnp.zeros(())), sched)
-        stable = (dmax < s.max_displacement) & (rmax < np.deg2rad(s.max_rotation_deg))
-        return dmax, rmax, stable
+    def chosen(a):
+        return np.take_along_axis(a, best.reshape((n, 1) + (1,) * (a.ndim - 2)), axis=1)[:, 0]
 
-    return jax.jit(jax.vmap(one))
-
-
-def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, hand_qpos, ctrl):
-    """The same dynamic test in plain MuJoCo (``mj_step``, one grasp after another, host).
-
-    Returns (displacement (C,), rotation (C,), stable (C,)); the reference for the MJX kernel
-    and the replay of saved grasps.
-    """
-    m = ds.model
-    sched = ds.schedule()
-    s = ds.settings
-    C = len(hand_pos)
-    disp = np.zeros(C)
-    rot = np.zeros(C)
-    d = mujoco.MjData(m)
-    for c in range(C):
-        mujoco.mj_resetData(m, d)
-        d.qpos[ds.hand_qpos_adr] = hand_qpos[c]
-        d.ctrl[:] = ctrl[c]
-        d.mocap_pos[0] = hand_pos[c]
-        d.mocap_quat[0] = hand_quat[c]
-        mujoco.mj_forward(m, d)
-        com0 = d.xipos[ds.object_body].copy()
-        dmax = rmax = 0.0
-        for f in sched:
-            d.xfrc_applied[ds.object_body, :3] = f
-            mujoco.mj_step(m, d)
-            q = d.qpos[ds.object_qpos_adr + 3:ds.object_qpos_adr + 7]
-            dmax = max(dmax, float(np.linalg.norm(d.xipos[ds.object_body] - com0)))
-            rmax = max(rmax, 2.0 * float(np.arccos(np.clip(abs(q[0]) / np.linalg.norm(q), 0.0, 1.0))))
-            if not np.isfinite(dmax) or dmax > 10 * s.max_displacement:
-                dmax = dmax if np.isfinite(dmax) else np.inf
-                break  # clearly lost; nothing later can bring it back under the threshold
-        disp[c], rot[c] = dmax, rmax
-    stable = (disp < s.max_displacement) & (rot < np.deg2rad(s.max_rotation_deg))
-    return disp, rot, stable
-
-
-def dynamic_test(batch, rz: Realiser, ds: DynamicScene, *, kernel=None, use_mjx: bool = True,
-                 chunk: int = 256):
-    """Run the dynamic test on realised grasps; adds ``ctrl``, ``displacement``, ``rotation``
-    (rad), ``dynamic_stable`` to ``batch.realised`` and the replayable scene (``scene``).
-
-    Grasps whose geometric verdict failed (reason 1..7) are not simulated: their displacement
-    and rotation are NaN and ``dynamic_stable`` is False.  ``use_mjx=False`` runs plain MuJoCo.
-    """
-    import dataclasses as _dc
-
-    r = dict(batch.realised)
-    C = len(r["reason"])
-    ctrl = ds.ctrl(r["hand_qpos"], rz)
-    run = (r["reason"] == OK) | (r["reason"] == NOT_FC)
-    disp = np.full(C, np.nan)
-    rot = np.full(C, np.nan)
-    stable = np.zeros(C, bool)
-    idx = np.nonzero(run)[0]
-    if idx.size:
-        args = (r["hand_pos"][idx], r["hand_quat"][idx], r["hand_qpos"][idx], ctrl[idx])
-        if use_mjx:
-            kernel = make_dynamic_kernel(ds) if kernel is None else kernel
-            outs = []
-            for s in range(0, idx.size, chunk):
-                n = min(chunk, idx.size - s)
-                pad = chunk - n if idx.size > chunk else 0
-                part = [np.concatenate([a[s:s + n], np.repeat(a[s:s + 1], pad, axis=0)]) for a in args]
-                o = kernel(*[jnp.asarray(a, jnp.float32) for a in part])
-                outs.append([np.asarray(x)[:n] for x in o])
-            d_, r_, s_ = [np.concatenate(x) for x in zip(*outs)]
-        else:
-            d_, r_, s_ = dynamic_test_mujoco(ds, *args)
-        disp[idx], rot[idx], stable[idx] = d_, r_, s_
-    reason = r["reason"].copy()
-    reason[(reason == OK) & ~stable] = UNSTABLE
-    r.update(ctrl=ctrl, displacement=disp, rotation=rot, dynamic_stable=stable, reason=reason.astype(np.int8),
-             scene=scene_files(rz, ds))
-    return _dc.replace(batch, realised=r)
+    rot = chosen(o.rot).astype(np.float64)
+    out = dict(
+        ok=chosen(reason) == OK,
+        reason=chosen(reason).astype(np.int8),
+        perm=chosen(pick(perms)).astype(np.int32),
+        sample=chosen(pick(sample)).astype(np.int32),
+        joints=chosen(q_m).astype(np.float64),
+        residual=chosen(pick(resid)),
+        hand_pos=chosen(o.trans).astype(np.float64),
+        hand_quat=_mat_to_quat(rot),
+        hand_rot=rot,
+        hand_q=chosen(o.q).astype(np.float64),
+        hand_qpos=chosen(o.qpos).astype(np.float64),
+        contacts=chosen(o.positions).astype(np.float64),
+        contact_normals=chosen(o.normals).astype(np.float64),
+        on_pad=chosen(o.on_pad).astype(bool),
+        breakaway=chosen(o.breakaway).astype(bool),
+        rho_init=chosen(o.rho_init).astype(np.float64),
+        rho=chosen(o.rho).astype(np.float64),
+        align_rms=chosen(o.align_rms).astype(np.float64),
+        surface_dist=chosen(o.surface_dist).astype(np.float64),
+        quality=chosen(quality),
+        any_free=np.any(free, axis=1) & ~bad,
+        any_clean=np.any(np.isin(reason, (OK, NOT_FC)), axis=1),
+    )
+    return out
 
 
-@dataclasses.dataclass(frozen=True)
-class SceneFiles:
-    """A replayable MuJoCo scene: the MJCF text and its asset files (name -> bytes)."""
-
-    xml: str
-    assets: dict
-    dynamic: DynamicSettings
-    mu: float
-    scale: float
-
-
-def scene_files(rz: Realiser, ds: DynamicScene) -> SceneFiles:
-    """The scene of ``ds`` as MJCF text (mesh ``object.obj`` beside it, if the object has one)."""
-    import io
-
-    from fsjax.scene import SceneSettings, scene_spec
-
-    obj = rz.obj
-    assets = {}
-    mesh_file = ""
-    if obj.mesh_vertices is not None:
-        buf = io.StringIO()
-        buf.write("# fsjax object mesh (object frame, metres)\n")
-        np.savetxt(buf, obj.mesh_vertices, fmt="v %.7f %.7f %.7f")
-        np.savetxt(buf, obj.mesh_faces + 1, fmt="f %d %d %d")
-        assets["object.obj"] = buf.getvalue().encode()
-        mesh_file = "object.obj"
-    m = ds.model
-    settings = SceneSettings(timestep=float(m.opt.timestep), gravity=bool(np.any(m.opt.gravity != 0)),
-                             solver_iterations=int(m.opt.iterations), ls_iterations=int(m.opt.ls_iterations))
-    spec = scene_spec(rz.hand, obj, settings, mesh_file=mesh_file)
-    if mesh_file:
-        spec.assets = {mesh_file: assets[mesh_file]}
-    xml = spec.to_xml()
-    return SceneFiles(xml=xml, assets=assets, dynamic=ds.settings, mu=float(obj.mu), scale=float(getattr(obj, "scale", 1.0)))
-
-
-def replay(folder, *, use_mjx: bool = False):
-    """Replay saved grasps (``GraspBatch.save``) in the saved ``scene.xml``: the dynamic test.
-
-    Only ``scene.xml`` and ``grasps.npz`` are read (no fsjax model objects), so this is what
-    anyone with MuJoCo can do.  Returns (displacement (C,), rotation (C,), stable (C,)) for the
-    grasps that were simulated (``displacement`` saved finite), NaN/False elsewhere.
-    """
-    from pathlib import Path
-
-    folder = Path(folder)
-    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
-    with np.load(folder / "grasps.npz") as f:
-        g = {k: f[k] for k in f.files}
-    settings = DynamicSettings(**{k[len("dynamic_"):]: g[k].item() for k in g if k.startswith("dynamic_")
-                                  and k != "dynamic_stable"})
-    hand_joints = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-    adr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in hand_joints])
-    oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
-    ob = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
-    ds = DynamicScene(model, adr, int(model.jnt_qposadr[oj]), ob, np.zeros(model.nu, int), np.zeros(model.nu, bool),
-                      settings)
-    C = len(g["hand_pos"])
-    run = np.isfinite(g["displacement"]) if "displacement" in g else np.ones(C, bool)
-    disp = np.full(C, np.nan)
-    rot = np.full(C, np.nan)
-    stable = np.zeros(C, bool)
-    idx = np.nonzero(run)[0]
-    if idx.size:
-        args = (g["hand_pos"][idx], g["hand_quat"][idx], g["hand_qpos"][idx], g["ctrl"][idx])
-        if use_mjx:
-            o = make_dynamic_kernel(ds)(*[jnp.asarray(a, jnp.float32) for a in args])
-            d_, r_, s_ = [np.asarray(x) for x in o]
-        else:
-            d_, r_, s_ = dynamic_test_mujoco(ds, *args)
-        disp[idx], rot[idx], stable[idx] = d_, r_, s_
-    return disp, rot, stable
+def realise_batch(batch, rz: Realiser, manifold, **kwargs):
+    """:func:`realise` the planned contacts of a :class:`~fsjax.grasps.GraspBatch`: a copy whose
+    ``realised`` dict holds the results (``ok`` as ``force_closed``, ``collision_free``)."""
+    r = realise(rz, manifold, batch.positions, batch.normals, **kwargs)
+    r["force_closed"] = r.pop("ok")
+    r["collision_free"] = np.isin(r["reason"], (OK, NOT_FC))
+    return dataclasses.replace(batch, realised=r)
 
 
 # ----------------------------------------------------------------------------------------
@@ -1301,53 +1034,21 @@ def positioning_tolerance(positions, cloud_points, cloud_normals, unit_radius, *
 # ----------------------------------------------------------------------------------------
 
 
-def prepare(cloud, hand, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
-            mesh=None, scale: float = 1.0) -> Realiser:
-    """Object model (cached sphere fit) of ``cloud`` (a PointCloud, outward normals) + hand.
+def prepare(problem, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
+            mesh=None) -> Realiser:
+    """The hand and object of a prepared synthesis problem, ready for realisation.
 
-    ``settings.mu`` is made the object's friction too when ``object_settings`` is not given.
+    The object model (:func:`fsjax.scene.object_model`, a cached sphere fit) is built from the
+    problem's cloud with the problem's friction coefficient, so that realisation, the verdicts
+    and the dynamic test's scene share the planner's μ.
     """
     from fsjax.scene import ObjectSettings, object_model
 
-    if object_settings is None:
-        object_settings = ObjectSettings(mu=settings.mu)
-    obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
-                       mesh=mesh, scale=scale)
-    return Realiser.build(hand, obj, settings)
-
-
-def search_collision_check(rz: Realiser, chunk: int = 1024, which: str = "all"):
-    """Restart rule (c) in the form :func:`fsjax.search.synthesize` takes (``collision_check``).
-
-    Returns ``fn(problem, positions (n,K,3), normals (n,K,3), sample (n,)) -> (n,) bool``,
-    True where the hand aligned on the sample's fingertips touches the object only at its pads
-    (see :func:`make_collision_check`); the sample's fingertips and joints are read from
-    ``problem.manifold``.  One compiled shape (``chunk``), padded.
-    """
-    check = jax.jit(make_collision_check(rz, which))
-
-    def fn(problem, positions, normals, sample):
-        del normals  # the pads' push directions come from the aligned hand itself
-        man = problem.manifold
-        tips = np.asarray(man.positions)[np.asarray(sample)]
-        q = np.asarray(man.joints)[np.asarray(sample)]
-        pos = np.asarray(positions, np.float32)
-        n = len(pos)
-        out = np.zeros(n, bool)
-        for s in range(0, n, chunk):
-            m = min(chunk, n - s)
-            pad = chunk - m
-
-            def padded(x):
-                x = x[s:s + m]
-                return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if pad else x
-
-            r = check(jnp.asarray(padded(pos), jnp.float32), jnp.asarray(padded(tips), jnp.float32),
-                      jnp.asarray(padded(q), jnp.float32))
-            out[s:s + m] = np.asarray(r)[:m]
-        return out
-
-    return fn
+    cloud = problem.cloud
+    obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""),
+                       settings=ObjectSettings() if object_settings is None else object_settings,
+                       mu=problem.mu, mesh=mesh, scale=getattr(cloud, "scale", 1.0))
+    return Realiser.build(problem.hand, obj, settings)
 
 
 def hand_boxes(rz: Realiser, rot, trans, qpos) -> np.ndarray:

@@ -13,9 +13,9 @@ surface at one point of the (possibly noisy, partial) point cloud and lying insi
 - their surface error is measured and bounded (mean and worst distance to the mesh, both ways).
 
 The object is one free body with the paper's assumptions: the centre of mass is the centroid of
-the point cloud (Sec. I), the friction coefficient mu is known (default 0.5, the same default as
-:mod:`fsjax.quality`), and its inertia is that of a solid box of the cloud's bounding box (axes of
-the object frame) with the stated mass.  Everything is built once per object on the host and
+the point cloud (Sec. I), the friction coefficient mu is known (the prepared problem owns it and
+passes it here), and its inertia is that of a solid box of the cloud's bounding box (axes of the
+object frame) with the stated mass.  Everything is built once per object on the host and
 cached on disk (:func:`object_model`).
 """
 
@@ -60,7 +60,6 @@ class ObjectSettings:
     neighbours: int = 24  # cloud points tested per shrinking-ball iteration
     max_points: int = 20000  # a larger cloud is subsampled (deterministically) before fitting
     mass: float = 0.1  # kg, object mass (DexGraspBench's 100 g)
-    mu: float = 0.5  # Coulomb friction coefficient (paper: "known"; quality's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +228,7 @@ def object_model(
     *,
     name: str = "",
     settings: ObjectSettings = ObjectSettings(),
+    mu: float,
     mesh=None,
     scale: float = 1.0,
     use_cache: bool = True,
@@ -240,6 +240,7 @@ def object_model(
         normals: (N, 3) outward unit normals.
         name: object name (kept in the model and the saved scene).
         settings: collision model and body settings.
+        mu: the Coulomb friction coefficient of its surface (the problem's).
         mesh: optional ``trimesh.Trimesh`` in the same frame, used only for drawing.
         use_cache: read/write the sphere fit under the fsjax cache folder.
 
@@ -248,8 +249,8 @@ def object_model(
     """
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
-    if settings.mass <= 0 or settings.mu <= 0:
-        raise ValueError(f"mass and mu must be positive, got {settings.mass}, {settings.mu}")
+    if settings.mass <= 0 or not mu > 0:
+        raise ValueError(f"mass and mu must be positive, got {settings.mass}, {mu}")
     digest = hashlib.sha256(points.tobytes() + normals.tobytes()).hexdigest()[:16]
     key = cache_key(kind="spheres-v1", cloud=digest, settings=dataclasses.asdict(settings))
     path = cache_dir("objects") / f"{key}.npz" if use_cache else None
@@ -275,7 +276,7 @@ def object_model(
         com=com,
         inertia=_box_inertia(settings.mass, extent),
         mass=float(settings.mass),
-        mu=float(settings.mu),
+        mu=float(mu),
         extent=extent,
         radius=float(np.linalg.norm(points - com, axis=1).max()),
         mesh_vertices=verts,
@@ -294,10 +295,24 @@ def _write_mesh_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None
 
 @dataclasses.dataclass(frozen=True)
 class SceneSettings:
-    """Simulation options of the hand + object scene (the dynamic test of Sec. V)."""
+    """Simulation options of the hand + object scene (the dynamic test, :mod:`fsjax.dynamic`).
 
-    timestep: float = 0.002  # s
-    gravity: bool = False  # the test applies +-x, +-y, +-z forces instead (see realisation)
+    DexGraspBench's force-closure protocol (``src/util/hand_util.py`` there): a 4 ms step, no
+    gravity, elliptic friction cones with impratio 10, condim 4 (sliding and torsional
+    friction) and the same friction on every geom, stiff hand geoms (``hand_solref``,
+    ``hand_solimp``: large forces at small penetration) against an object with MuJoCo's
+    default contact softness; the contact mixes the two (no geom has priority).  MJX and
+    plain MuJoCo read the same compiled model, and the saved scene is it.
+    """
+
+    timestep: float = 0.004  # s
+    gravity: bool = False  # the test applies one body weight along +-x, +-y, +-z instead
+    cone: str = "elliptic"  # friction cone model: "elliptic" or "pyramidal"
+    impratio: float = 10.0  # frictional-to-normal impedance ratio (less slip under load)
+    condim: int = 4  # contact dimensionality: 3 sliding, 4 also torsional friction
+    torsional_friction: float = 0.005  # m, torsional coefficient: a pad's contact patch radius
+    hand_solref: tuple = (0.005, 1.0)  # time constant (s) and damping ratio of the hand's geoms
+    hand_solimp: tuple = (0.5, 0.99, 1e-4)  # their impedance: dmin, dmax, width (m)
     solver_iterations: int = 20  # Newton iterations (MJX cost grows with them)
     ls_iterations: int = 8  # line search iterations
     max_geom_pairs: int = 48  # MJX: nearest sphere-box pairs collided per step (-1: all)
@@ -305,16 +320,18 @@ class SceneSettings:
     draw_mesh: bool = True  # add the object's mesh as a visual-only geom (if the model has one)
 
 
+_CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+
+
 def scene_spec(hand, obj: ObjectModel, settings: SceneSettings = SceneSettings(), mesh_file: str = ""):
     """The MJCF scene as an ``mujoco.MjSpec``: the hand (its base a mocap body) and the object.
 
     The object is the free body ``object`` at the origin of the object frame, with the sphere
-    union as its collision geoms (``object_sphere_i``; contype 2, conaffinity 1, priority 1 so
-    that its friction mu and condim 3, the paper's point contact with Coulomb friction, are
-    the contact's), and an explicit inertial: mass, centre of mass at the cloud centroid, box
+    union as its collision geoms (``object_sphere_i``; contype 2, conaffinity 1), and an explicit inertial: mass, centre of mass at the cloud centroid, box
     inertia (:class:`ObjectModel`).  The hand keeps its MJCF, its root body becomes a mocap body
     (moved with ``mocap_pos`` / ``mocap_quat``); its geoms get contype 1, conaffinity 2, so the
-    hand collides with the object but not with itself.
+    hand collides with the object but not with itself.  Every geom has the object's friction
+    coefficient mu and the settings' condim (SceneSettings).
 
     Args:
         hand: an :class:`fsjax.hand.Hand`.
@@ -330,11 +347,20 @@ def scene_spec(hand, obj: ObjectModel, settings: SceneSettings = SceneSettings()
     spec.option.iterations = settings.solver_iterations
     spec.option.ls_iterations = settings.ls_iterations
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    if settings.cone not in _CONES:
+        raise ValueError(f"cone must be one of {sorted(_CONES)}, got {settings.cone!r}")
+    spec.option.cone = _CONES[settings.cone]
+    spec.option.impratio = float(settings.impratio)
     root = spec.worldbody.first_body()
     root.mocap = True
+    friction = [float(obj.mu), float(settings.torsional_friction), 0.0001]
     for g in spec.geoms:
         g.contype = 1
         g.conaffinity = 2
+        g.condim = int(settings.condim)
+        g.friction = friction
+        g.solref = [float(x) for x in settings.hand_solref]
+        g.solimp = [float(x) for x in settings.hand_solimp] + [0.5, 2.0]
     body = spec.worldbody.add_body(name="object")
     body.add_freejoint(name="object_free")
     body.explicitinertial = True
@@ -343,8 +369,8 @@ def scene_spec(hand, obj: ObjectModel, settings: SceneSettings = SceneSettings()
     body.inertia = [float(x) for x in obj.inertia]
     for i, (c, r) in enumerate(zip(obj.centres, obj.radii)):
         body.add_geom(name=f"object_sphere_{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[float(r), 0, 0],
-                      pos=[float(x) for x in c], contype=2, conaffinity=1, condim=3, priority=1,
-                      friction=[float(obj.mu), 0.005, 0.0001], rgba=[0.9, 0.6, 0.3, 0.35], group=3)
+                      pos=[float(x) for x in c], contype=2, conaffinity=1, condim=int(settings.condim),
+                      friction=friction, rgba=[0.9, 0.6, 0.3, 0.35], group=3)
     if mesh_file and settings.draw_mesh:
         spec.add_mesh(name="object_mesh", file=mesh_file)
         body.add_geom(name="object_visual", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh",

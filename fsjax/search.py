@@ -54,21 +54,12 @@ import numpy as np
 
 from fsjax import quality as _quality
 from fsjax import reachability as _reach
-from fsjax.grasps import GraspBatch
+from fsjax.grasps import GraspBatch, Reason
 
-# Reason codes of GraspBatch.reason.
-ACCEPTED = 0
-UNSTABLE = 1  # exact Q <= 0
-UNREACHABLE = 2  # exact residual above the threshold
-COLLIDING = 3  # aligned hand touches the object away from the pads
-NOT_RUN = 4
-REASONS = {
-    ACCEPTED: "accepted",
-    UNSTABLE: "not force closed (exact Q <= 0)",
-    UNREACHABLE: "reachability residual above threshold",
-    COLLIDING: "aligned hand collides away from the fingertips",
-    NOT_RUN: "not run",
-}
+# The friction coefficient of a problem unless the caller says otherwise.  The paper only says μ
+# is known; the authors' planner uses 1.0.  0.5 is rubber on a dry, smooth household surface at
+# its low end, so a grasp held at 0.5 is held at any larger μ as well.
+DEFAULT_MU = 0.5
 
 
 # ----------------------------------------------------------------------------------------
@@ -551,7 +542,7 @@ class Problem:
 
 
 def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
-            mu: float = 0.5, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
+            mu: float = DEFAULT_MU, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
             memo_tuples: Optional[int] = None, progress: bool = False) -> Problem:
     """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
 
@@ -560,7 +551,9 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
       hand: a :class:`fsjax.hand.Hand`; default the Barrett hand.
       radius: fingertip unit radius in metres, or "r1" / "r2" (Sec. V-B).
       levels, top, eta: l, m_{l-1} and η of the hierarchy (Sec. III-B; paper: 4, 20, 1).
-      mu: the (known) friction coefficient of the Coulomb model.
+      mu: the (known) friction coefficient of the Coulomb model (``DEFAULT_MU``): the problem
+        owns it and every later stage (manifold, quality, realisation, the dynamic test's
+        scene, the saved batch) reads it from here.
       num_edges: friction-cone edges of Q_mu.
       memo_tuples: tabulate θ's Q and R once for every K-tuple of each top level with at most
         this many (SearchData.memo; 0: none).  Exact, and a chain on those levels then pays a
@@ -576,8 +569,8 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     if not isinstance(cloud, pointcloud.PointCloud):
         cloud = pointcloud.load_object(cloud)
     hand = hand_mod.barrett() if hand is None else hand
-    if mu < 0 or not np.isfinite(mu):
-        raise ValueError(f"friction coefficient mu must be finite and >= 0, got {mu}")
+    if not (np.isfinite(mu) and mu > 0):
+        raise ValueError(f"friction coefficient mu must be finite and > 0, got {mu}")
     memo_tuples = _check_memo_tuples(default_memo_tuples() if memo_tuples is None else memo_tuples)
     r = fingertip.resolve_radius(radius)
     kwargs = {} if fingertip_settings is None else {"settings": fingertip_settings}
@@ -585,7 +578,7 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     tree = hierarchy.build_hierarchy(space, levels=levels, top=top, eta=eta)
     manifold = _reach.load_or_build_manifold(
         hand, _reach.ReachabilitySettings() if manifold_settings is None else manifold_settings,
-        verbose=progress)
+        mu=float(mu), verbose=progress)
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
     data = _search_data(tree.packed(), cloud, mu, manifold, num_edges)
@@ -663,17 +656,17 @@ def _search_data(packed, cloud, mu: float, manifold, num_edges: int = 8) -> Sear
     )
 
 
-def final_check(problem: Problem, units: np.ndarray, params: Params, collision_check: Optional[Callable] = None,
-                quality_bound: Optional[np.ndarray] = None):
-    """The final check of Sec. V-A on level-0 unit tuples ``units (C, K)``.
+def final_check(problem: Problem, units: np.ndarray, params: Params, quality: Optional[np.ndarray] = None):
+    """The final check of Sec. V-A, rules (a) and (b), on level-0 unit tuples ``units (C, K)``.
 
-    Returns a dict of named arrays: ``positions``, ``normals`` (inward), exact ``quality`` and
-    ``residual``, nearest manifold ``sample`` and its ``joints``, ``reason`` (0 = passed).
-    R is the exact nearest neighbour of Eq. (5); Q the exact L1 quality (qhull), computed
-    only where it decides: not where the residual already fails, nor where
-    ``quality_bound`` (the search's own Q: for K = 3 exact up to float32 rounding, about
-    1e-6, for the walk an upper bound) is already <= -1e-4; there ``quality`` is NaN
-    ("not needed").
+    Returns a dict of named arrays: ``positions``, ``normals`` (inward), ``quality`` and exact
+    ``residual``, nearest manifold ``sample`` and its ``joints``, ``reason``
+    (:class:`fsjax.grasps.Reason`; ACCEPTED = passed).  R is the exact nearest neighbour of
+    Eq. (5).  Q decides force closure with :data:`fsjax.quality.FORCE_CLOSURE_MARGIN`: for
+    K = 3 ``quality`` may be the search's own Q of these tuples (its facet enumeration and
+    min-norm part are exact up to float32 rounding, far below the margin); otherwise, and for
+    the walk of K >= 4, the exact reference is computed where the residual passes (NaN
+    elsewhere: "not needed").
     """
     units = np.asarray(units)
     packed_pos = np.asarray(problem.data.positions[0], np.float64)
@@ -681,38 +674,41 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, collision_c
     positions, normals = packed_pos[units], packed_nrm[units]
     residual, joints, sample = _reach.query_grasps(
         problem.manifold, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32))
-    residual, joints, sample = np.asarray(residual, np.float64), np.asarray(joints), np.asarray(sample)
+    residual, joints, sample = np.array(residual, np.float64), np.array(joints, np.float64), np.array(sample)
     reach_ok = residual <= float(params.residual_threshold)
-    need = reach_ok.copy()
-    if quality_bound is not None:
-        need &= np.asarray(quality_bound) > -1e-4
-    quality = np.full(len(units), np.nan)
-    if need.any():
-        quality[need] = _quality.l1_quality_exact(
-            positions[need], normals[need], center=np.asarray(problem.cloud.centroid), mu=problem.mu,
-            radius=float(problem.cloud.radius), num_edges=problem.num_edges)
-    stable = need & (np.nan_to_num(quality, nan=-1.0) > 0)
-    reason = np.where(~reach_ok, UNREACHABLE, np.where(stable, ACCEPTED, UNSTABLE)).astype(np.int8)
-    if collision_check is not None and (reason == ACCEPTED).any():
-        ok = reason == ACCEPTED
-        free = np.ones(len(units), bool)
-        free[ok] = np.asarray(collision_check(problem, positions[ok], normals[ok], sample[ok]))
-        reason = np.where(ok & ~free, COLLIDING, reason).astype(np.int8)
+    if quality is not None and problem.num_fingers == 3:
+        quality = np.asarray(quality, np.float64)
+    else:
+        quality = np.full(len(units), np.nan)
+        if reach_ok.any():
+            quality[reach_ok] = _quality.l1_quality_exact(
+                positions[reach_ok], normals[reach_ok], center=np.asarray(problem.cloud.centroid), mu=problem.mu,
+                radius=float(problem.cloud.radius), num_edges=problem.num_edges)
+    stable = _quality.force_closed(quality)
+    reason = np.where(~stable, Reason.UNSTABLE, np.where(reach_ok, Reason.ACCEPTED, Reason.UNREACHABLE))
     return dict(positions=positions, normals=normals, quality=quality, residual=residual,
-                sample=sample.astype(np.int32), joints=joints, reason=reason)
+                sample=sample.astype(np.int32), joints=joints, reason=reason.astype(np.int8))
+
+
+FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed")
 
 
 def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
                settings: SearchSettings = SearchSettings(), *, max_rounds: int = 10,
-               collision_check: Optional[Callable] = None, progress: bool = False) -> GraspBatch:
+               realise: Optional[Callable] = None, progress: bool = False) -> GraspBatch:
     """Synthesise ``num_chains`` grasps: Alg. 1 on every chain, the final check, restarts.
 
-    Every round runs all C chains in one jitted call (one compile per shape); chains whose
-    hypothesis fails the final check of Sec. V-A (exact Q <= 0, residual above
-    ``params.residual_threshold``, or ``collision_check`` reporting a collision) take the
-    next round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per
-    chain (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
-    ``accepted = False`` and the ``reason`` code of its failure (see ``REASONS``).
+    Every round runs all C chains in one jitted call (one compile per shape).  A chain's
+    hypothesis passes the final check of Sec. V-A if (a) its contacts are force closed,
+    (b) its exact residual is under ``params.residual_threshold``, and (c) ``realise``
+    (if given: ``realise(positions (n,K,3), normals (n,K,3)) -> dict``, see
+    :func:`fsjax.realisation.realise`) realises it cleanly, with force-closed contacts; so
+    with ``realise`` an accepted grasp is a realised one.  Chains that fail take the next
+    round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per chain
+    (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
+    ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
+    ``stats["funnel"]`` counts, over all rounds, the hypotheses and how many passed each
+    stage (``FUNNEL``); ``realised`` holds each chain's last realisation.
     """
     if int(num_chains) < 1:
         raise ValueError(f"num_chains must be >= 1, got {num_chains}")
@@ -727,37 +723,77 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     num_fingers = problem.num_fingers
     num_chains = int(num_chains)
     result = None
+    realised = None
     rounds = np.zeros(num_chains, np.int32)
     pending = np.arange(num_chains)
-    times = {"search": 0.0, "check": 0.0}
+    times = {"search": 0.0, "check": 0.0, "realise": 0.0}
+    funnel = dict.fromkeys(FUNNEL, 0)
     for round_index in range(max_rounds):
         keys = jax.random.split(jax.random.fold_in(key, round_index), num_chains)
         t0 = time.perf_counter()
         state, _ = run_chains(keys, problem.data, params, settings, num_fingers)
         units = np.asarray(jax.block_until_ready(state.units))
-        theta, bound = np.asarray(state.theta), np.asarray(state.quality)
+        theta, q_search = np.asarray(state.theta), np.asarray(state.quality)
         t1 = time.perf_counter()
-        checked = final_check(problem, units[pending], params, collision_check, bound[pending])
+        checked = final_check(problem, units[pending], params, q_search[pending])
+        checked["units"], checked["theta"] = units[pending].copy(), theta[pending].copy()
         times["search"] += t1 - t0
         times["check"] += time.perf_counter() - t1
-        checked["units"], checked["theta"] = units[pending], theta[pending]
+        passed = np.flatnonzero(checked["reason"] == Reason.ACCEPTED)
+        funnel["hypotheses"] += len(pending)
+        funnel["force_closed"] += int(np.sum(checked["reason"] != Reason.UNSTABLE))
+        funnel["reachable"] += passed.size
+        if realise is not None and passed.size:
+            t2 = time.perf_counter()
+            r = realise(checked["positions"][passed], checked["normals"][passed])
+            times["realise"] += time.perf_counter() - t2
+            funnel["collision_free"] += int(np.sum(r["any_free"]))
+            funnel["realised"] += int(np.sum(r["any_clean"]))
+            funnel["realised_force_closed"] += int(np.sum(r["ok"]))
+            checked["reason"][passed] = np.where(r["ok"], Reason.ACCEPTED, r["reason"])
+            perm = r.pop("perm")
+            for name in ("positions", "normals", "units"):  # finger f took contact perm[f]
+                v = checked[name][passed]
+                checked[name][passed] = np.take_along_axis(v, perm.reshape(perm.shape + (1,) * (v.ndim - 2)), axis=1)
+            for name in ("sample", "joints", "residual"):
+                checked[name][passed] = r.pop(name)
+            if realised is None:
+                realised = {k: _empty_like(v, num_chains) for k, v in r.items()}
+            for k, v in r.items():
+                realised[k][pending[passed]] = v
         if result is None:
             result = {k: np.zeros((num_chains,) + v.shape[1:], v.dtype) for k, v in checked.items()}
-            result["reason"][:] = NOT_RUN
+            result["reason"][:] = Reason.NOT_RUN
         for name, value in checked.items():
             result[name][pending] = value
         rounds[pending] += 1
-        pending = pending[checked["reason"] != ACCEPTED]
+        pending = pending[checked["reason"] != Reason.ACCEPTED]
         if progress:
-            print(f"round {round_index + 1}: {num_chains - len(pending)}/{num_chains} accepted")
+            print(f"round {round_index + 1}: {num_chains - len(pending)}/{num_chains} accepted", flush=True)
         if len(pending) == 0:
             break
     evals = evaluations_per_chain(settings, problem.data.num_levels)
+    accepted = result["reason"] == Reason.ACCEPTED
+    funnel["accepted"] = int(accepted.sum())
+    if realised is not None:
+        realised["force_closed"] = realised.pop("ok") & accepted
+        realised["collision_free"] = np.isin(realised["reason"], (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED))
     return GraspBatch(
         units=result["units"].astype(np.int32), positions=result["positions"], normals=result["normals"],
         quality=result["quality"], residual=result["residual"], theta=result["theta"],
-        sample=result["sample"], joints=result["joints"], accepted=result["reason"] == ACCEPTED,
+        sample=result["sample"], joints=result["joints"], accepted=accepted,
         rounds=rounds, reason=result["reason"], object_name=getattr(problem.cloud, "name", ""),
-        stats=dict(time_search=times["search"], time_check=times["check"], rounds_run=round_index + 1,
-                   evaluations_per_run=evals),
+        mu=problem.mu, realised=realised,
+        stats=dict(time_search=times["search"], time_check=times["check"], time_realise=times["realise"],
+                   rounds_run=round_index + 1, evaluations_per_run=evals, funnel=funnel),
     )
+
+
+def _empty_like(value: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) array of ``value``'s trailing shape: False, -1 or NaN (no result yet)."""
+    shape = (n,) + value.shape[1:]
+    if value.dtype == bool:
+        return np.zeros(shape, bool)
+    if np.issubdtype(value.dtype, np.integer):
+        return np.full(shape, -1, value.dtype)
+    return np.full(shape, np.nan, value.dtype)

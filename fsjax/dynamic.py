@@ -1,0 +1,369 @@
+"""The dynamic test: does a realised grasp hold the free object under external loads?
+
+The protocol is DexGraspBench's force-closure test (``src/task/eval_func/fc_mocap.py`` there),
+in the scene of :func:`fsjax.scene.scene_model` (4 ms step, no gravity, elliptic cones,
+impratio 10, condim 4, stiff contacts): for each of the six directions +-x, +-y, +-z the hand
+starts at its realised pose with every flexion opened by ``open_angle`` (the pre-grasp), its
+position targets move linearly to the realised joints (the grasp) and on by ``squeeze`` (the
+squeeze), and then one body weight pulls on the object along that direction for ``hold_time``.
+The grasp holds if in every direction the object's centre of mass stays within
+``max_displacement`` of where the squeezing hand left it and its orientation within
+``max_rotation_deg`` (the squeeze itself may settle the object by a few millimetres; that
+shift is reported as ``settle_shift``).
+
+The simulation is deterministic, so the six runs share their first two phases exactly: the
+MJX kernel closes the hand once and forks the squeezed state into the six loaded holds (one
+``vmap``), while :func:`dynamic_test_mujoco`, the plain-MuJoCo reference and the replay of a
+saved batch, resets and replays every direction literally.
+
+Shapes: C grasps, J hand joints, U actuators.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from fsjax.grasps import Reason
+
+__all__ = [
+    "DIRECTIONS",
+    "DynamicScene",
+    "DynamicSettings",
+    "SceneFiles",
+    "dynamic_test",
+    "dynamic_test_mujoco",
+    "make_dynamic_kernel",
+    "replay",
+    "scene_files",
+]
+
+DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicSettings:
+    """The dynamic test's protocol (DexGraspBench's force-closure test; stricter limits)."""
+
+    force_factor: float = 1.0  # external force = force_factor x the object's weight m g
+    gravity: float = 9.81  # m/s^2, for the weight only (the scene itself has no gravity)
+    open_angle: float = 0.2  # rad, the pre-grasp opens every flexion joint by this much
+    approach_time: float = 0.4  # s, targets move from the pre-grasp to the realised joints
+    squeeze_time: float = 0.4  # s, then on to the squeeze targets
+    squeeze: float = 0.3  # rad added to the target of every flexion joint (grip force)
+    hold_time: float = 2.0  # s under the load, per direction
+    max_displacement: float = 0.02  # m of centre-of-mass travel allowed (DexGraspBench: 0.05)
+    max_rotation_deg: float = 15.0  # deg of object rotation allowed
+
+    def steps(self, timestep: float) -> tuple[int, int, int]:
+        """Steps of the approach, squeeze and hold phases at ``timestep``."""
+        n = [max(1, int(round(t / timestep))) for t in (self.approach_time, self.squeeze_time, self.hold_time)]
+        return n[0], n[1], n[2]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DynamicScene:
+    """The compiled scene and the index tables the dynamic test needs (host side, static)."""
+
+    model: mujoco.MjModel
+    hand_qpos_adr: np.ndarray  # (J,) scene qpos address of each hand joint (hand model order)
+    object_qpos_adr: int  # first qpos address of the object's free joint
+    object_body: int
+    actuator_joint: np.ndarray  # (U,) hand joint index (hand model order) driven by actuator u
+    flexion_actuator: np.ndarray  # (U,) bool, the actuator closes a finger (proximal or distal)
+    flexion_joint: np.ndarray  # (J,) bool, the joint closes a finger
+    joint_lower: np.ndarray  # (J,) hand joint limits
+    ctrl_range: np.ndarray  # (U, 2) actuator target limits
+    settings: DynamicSettings
+    scene_settings: object = None  # fsjax.scene.SceneSettings the model was built with (None: read from a file)
+
+    @staticmethod
+    def build(rz, scene_settings=None, settings: DynamicSettings = DynamicSettings()) -> "DynamicScene":
+        """The scene of a :class:`fsjax.realisation.Realiser` (its hand and object)."""
+        from fsjax.scene import SceneSettings, scene_model
+
+        scene_settings = SceneSettings() if scene_settings is None else scene_settings
+        model = scene_model(rz.hand, rz.obj, scene_settings)
+        flex_joints = np.concatenate([rz.prox_joint, rz.dist_joint])
+        ds = DynamicScene.from_model(model, rz.hand.joint_names, flex_joints, settings)
+        return dataclasses.replace(ds, scene_settings=scene_settings)
+
+    @staticmethod
+    def from_model(model: mujoco.MjModel, joint_names, flexion_joints, settings: DynamicSettings) -> "DynamicScene":
+        """Index tables of a compiled scene whose hand joints are ``joint_names`` (hand order)."""
+        adr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+                        for n in joint_names])
+        oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+        ob = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
+        if oj < 0 or ob < 0:
+            raise ValueError("the scene has no free body 'object' with joint 'object_free'")
+        jid = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
+        act_joint = np.array([list(adr).index(int(model.jnt_qposadr[model.actuator_trnid[u, 0]]))
+                              for u in range(model.nu)])
+        flex_joint = np.isin(np.arange(len(adr)), np.asarray(flexion_joints))
+        lower = np.array([model.jnt_range[jid[int(a)], 0] for a in adr])
+        return DynamicScene(model, adr, int(model.jnt_qposadr[oj]), ob, act_joint, flex_joint[act_joint],
+                            flex_joint, lower, np.array(model.actuator_ctrlrange), settings)
+
+    def targets(self, hand_qpos: np.ndarray) -> dict:
+        """The protocol's states of realised joints ``hand_qpos (C, J)``: named (C, J) / (C, U).
+
+        ``qpos_pregrasp``: the starting joints (flexions opened by ``open_angle``);
+        ``ctrl_pregrasp``, ``ctrl_grasp``, ``ctrl_squeeze``: position targets of the phases.
+        """
+        s = self.settings
+        hand_qpos = np.asarray(hand_qpos, np.float64)
+        pre = np.maximum(hand_qpos - s.open_angle * self.flexion_joint, self.joint_lower)
+        lo, hi = self.ctrl_range[:, 0], self.ctrl_range[:, 1]
+        grasp = np.clip(hand_qpos[:, self.actuator_joint], lo, hi)
+        return dict(qpos_pregrasp=pre, ctrl_pregrasp=np.clip(pre[:, self.actuator_joint], lo, hi),
+                    ctrl_grasp=grasp, ctrl_squeeze=np.clip(grasp + s.squeeze * self.flexion_actuator, lo, hi))
+
+    @property
+    def load(self) -> float:
+        """Magnitude of the external force, N."""
+        s = self.settings
+        return s.force_factor * float(self.model.body_mass[self.object_body]) * s.gravity
+
+    def control_schedule(self, ctrl_pregrasp, ctrl_grasp, ctrl_squeeze):
+        """(T, U) position targets of the approach and squeeze phases (linear ramps)."""
+        na, ns, _ = self.settings.steps(self.model.opt.timestep)
+        fa = ((np.arange(na) + 1) / na)[:, None]
+        fs = ((np.arange(ns) + 1) / ns)[:, None]
+        return np.concatenate([ctrl_pregrasp + fa * (ctrl_grasp - ctrl_pregrasp),
+                               ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
+
+
+def _quat_angle(q, q0):
+    """Rotation angle (rad) between unit quaternions q and q0 (wxyz)."""
+    dot = jnp.abs(jnp.sum(q * q0, axis=-1)) / (jnp.linalg.norm(q, axis=-1) * jnp.linalg.norm(q0, axis=-1))
+    return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
+
+
+def make_dynamic_kernel(ds: DynamicScene):
+    """Jitted, vmapped MJX dynamic test.
+
+    ``kernel(hand_pos (C,3), hand_quat (C,4), qpos_pregrasp (C,J), ctrl_pregrasp (C,U),
+    ctrl_grasp (C,U), ctrl_squeeze (C,U)) -> (displacement (C,6), rotation (C,6), settle (C,))``:
+    the largest centre-of-mass travel (m) and rotation (rad) of the object during the hold of
+    each direction, measured from its pose after the squeeze, and how far closing and
+    squeezing moved it (m).
+    """
+    m = mjx.put_model(ds.model)
+    d0 = mjx.make_data(m)
+    ob, oadr = ds.object_body, ds.object_qpos_adr
+    adr = jnp.asarray(ds.hand_qpos_adr)
+    qpos0 = jnp.asarray(ds.model.qpos0, jnp.float32)
+    na, ns, nh = ds.settings.steps(ds.model.opt.timestep)
+    forces = jnp.asarray(ds.load * DIRECTIONS, jnp.float32)
+    fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
+    fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
+
+    def one(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze):
+        d = d0.replace(qpos=qpos0.at[adr].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
+                       mocap_quat=hand_quat[None])
+        d = mjx.forward(m, d)
+        start = d.xipos[ob]
+        schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
+                                    ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
+
+        def drive(d, u):
+            return mjx.step(m, d.replace(ctrl=u)), None
+
+        d, _ = jax.lax.scan(drive, d, schedule)
+        com0, quat0 = d.xipos[ob], d.qpos[oadr + 3:oadr + 7]
+
+        def hold(f):
+            def step(carry, _):
+                d, dmax, rmax = carry
+                d = mjx.step(m, d)
+                disp = jnp.linalg.norm(d.xipos[ob] - com0)
+                rot = _quat_angle(d.qpos[oadr + 3:oadr + 7], quat0)
+                bad = ~(jnp.isfinite(disp) & jnp.isfinite(rot))
+                return (d, jnp.where(bad, jnp.inf, jnp.maximum(dmax, disp)),
+                        jnp.where(bad, jnp.inf, jnp.maximum(rmax, rot))), None
+
+            loaded = d.replace(xfrc_applied=d.xfrc_applied.at[ob, :3].set(f))
+            (_, dmax, rmax), _ = jax.lax.scan(step, (loaded, jnp.zeros(()), jnp.zeros(())), None, length=nh)
+            return dmax, rmax
+
+        dmax, rmax = jax.vmap(hold)(forces)
+        return dmax, rmax, jnp.linalg.norm(com0 - start)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _verdict(settings: DynamicSettings, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(C,) stable: within both limits in every direction (disp, rot (C, 6))."""
+    return np.all((disp < settings.max_displacement) & (rot < np.deg2rad(settings.max_rotation_deg)), axis=-1)
+
+
+def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+                        ctrl_squeeze):
+    """The same test in plain MuJoCo, every direction reset and replayed (host, float64).
+
+    Returns (displacement (C,6), rotation (C,6), settle (C,)) like :func:`make_dynamic_kernel`;
+    a direction whose object has clearly left (10 x the displacement limit) stops early.
+    """
+    m = ds.model
+    s = ds.settings
+    _, _, nh = s.steps(m.opt.timestep)
+    C = len(hand_pos)
+    disp = np.zeros((C, len(DIRECTIONS)))
+    rot = np.zeros((C, len(DIRECTIONS)))
+    settle = np.zeros(C)
+    d = mujoco.MjData(m)
+    ob, oadr = ds.object_body, ds.object_qpos_adr
+    for c in range(C):
+        schedule = ds.control_schedule(ctrl_pregrasp[c], ctrl_grasp[c], ctrl_squeeze[c])
+        for k, direction in enumerate(DIRECTIONS):
+            mujoco.mj_resetData(m, d)
+            d.qpos[ds.hand_qpos_adr] = qpos_pregrasp[c]
+            d.ctrl[:] = ctrl_pregrasp[c]
+            d.mocap_pos[0] = hand_pos[c]
+            d.mocap_quat[0] = hand_quat[c]
+            mujoco.mj_forward(m, d)
+            start = d.xipos[ob].copy()
+            for u in schedule:
+                d.ctrl[:] = u
+                mujoco.mj_step(m, d)
+            com0 = d.xipos[ob].copy()
+            quat0 = d.qpos[oadr + 3:oadr + 7].copy()
+            settle[c] = np.linalg.norm(com0 - start)
+            d.xfrc_applied[ob, :3] = ds.load * direction
+            dmax = rmax = 0.0
+            for _ in range(nh):
+                mujoco.mj_step(m, d)
+                q = d.qpos[oadr + 3:oadr + 7]
+                dot = abs(float(q @ quat0)) / (np.linalg.norm(q) * np.linalg.norm(quat0))
+                dmax = max(dmax, float(np.linalg.norm(d.xipos[ob] - com0)))
+                rmax = max(rmax, 2.0 * float(np.arccos(np.clip(dot, 0.0, 1.0))))
+                if not np.isfinite(dmax) or dmax > 10 * s.max_displacement:
+                    dmax = dmax if np.isfinite(dmax) else np.inf
+                    break  # clearly lost: nothing later brings it back under the limit
+            disp[c, k], rot[c, k] = dmax, rmax
+    return disp, rot, settle
+
+
+_STATE_KEYS = ("hand_pos", "hand_quat", "qpos_pregrasp", "ctrl_pregrasp", "ctrl_grasp", "ctrl_squeeze")
+
+
+def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int = 256):
+    """(displacement (n,6), rotation (n,6), settle (n,)) of the protocol states (named (n, ...))."""
+    args = [np.asarray(states[k], np.float64) for k in _STATE_KEYS]
+    n = len(args[0])
+    if not use_mjx:
+        return dynamic_test_mujoco(ds, *args)
+    kernel = make_dynamic_kernel(ds) if kernel is None else kernel
+    size = min(chunk, n)  # one compiled shape: the last chunk is padded with its first grasp
+    outs = []
+    for s in range(0, n, size):
+        k = min(size, n - s)
+        part = [np.concatenate([a[s:s + k], np.repeat(a[s:s + 1], size - k, axis=0)]) for a in args]
+        o = kernel(*[jnp.asarray(a, jnp.float32) for a in part])
+        outs.append([np.asarray(x, np.float64)[:k] for x in o])
+    return tuple(np.concatenate(x) for x in zip(*outs))
+
+
+def dynamic_test(batch, rz, ds: DynamicScene, *, kernel=None, use_mjx: bool = True, chunk: int = 256):
+    """Run the dynamic test on realised grasps (``batch.realised``, from realisation).
+
+    Adds to ``batch.realised``: the protocol states (``qpos_pregrasp``, ``ctrl_pregrasp``,
+    ``ctrl_grasp``, ``ctrl_squeeze``), ``displacement`` and ``rotation`` (C,) (the worst
+    direction; NaN where not simulated), ``dynamic_stable`` (C,), the reason code
+    ``Reason.DROPPED`` where a realised grasp drops the object, and the replayable ``scene``.
+    Only grasps whose realisation passed every verdict (realised reason ``ACCEPTED``) are
+    simulated.  ``use_mjx=False`` runs plain MuJoCo.
+    """
+    r = dict(batch.realised)
+    C = len(r["reason"])
+    run = r["reason"] == Reason.ACCEPTED
+    states = ds.targets(np.where(run[:, None], r["hand_qpos"], 0.0))
+    states.update(hand_pos=r["hand_pos"], hand_quat=r["hand_quat"])
+    disp = np.full(C, np.nan)
+    rot = np.full(C, np.nan)
+    settle = np.full(C, np.nan)
+    idx = np.flatnonzero(run)
+    if idx.size:
+        d_, r_, settle[idx] = _run(ds, {k: np.asarray(states[k])[idx] for k in _STATE_KEYS}, use_mjx, kernel, chunk)
+        disp[idx], rot[idx] = d_.max(axis=1), r_.max(axis=1)
+    stable = np.zeros(C, bool)
+    if idx.size:
+        stable[idx] = _verdict(ds.settings, d_, r_)
+    reason = r["reason"].copy()
+    reason[run & ~stable] = Reason.DROPPED
+    r.update({k: np.asarray(states[k], np.float64) for k in _STATE_KEYS[2:]})
+    r.update(displacement=disp, rotation=rot, settle_shift=settle, dynamic_stable=stable,
+             reason=reason.astype(np.int8), scene=scene_files(rz, ds))
+    return dataclasses.replace(batch, realised=r)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneFiles:
+    """A replayable MuJoCo scene: the MJCF text and its asset files (name -> bytes)."""
+
+    xml: str
+    assets: dict
+    dynamic: DynamicSettings
+    mu: float
+    scale: object  # the object's file-to-metre scale (a float or per-axis factors)
+    flexion_joints: tuple  # names of the hand joints that close a finger
+
+
+def scene_files(rz, ds: DynamicScene) -> SceneFiles:
+    """The scene of ``ds`` as MJCF text (mesh ``object.obj`` beside it, if the object has one)."""
+    from fsjax.scene import SceneSettings, scene_spec
+
+    obj = rz.obj
+    assets = {}
+    mesh_file = ""
+    if obj.mesh_vertices is not None:
+        buf = io.StringIO()
+        buf.write("# fsjax object mesh (object frame, metres)\n")
+        np.savetxt(buf, obj.mesh_vertices, fmt="v %.7f %.7f %.7f")
+        np.savetxt(buf, obj.mesh_faces + 1, fmt="f %d %d %d")
+        assets["object.obj"] = buf.getvalue().encode()
+        mesh_file = "object.obj"
+    spec = scene_spec(rz.hand, obj, ds.scene_settings or SceneSettings(), mesh_file=mesh_file)
+    if mesh_file:
+        spec.assets = {mesh_file: assets[mesh_file]}
+    names = tuple(n for n, f in zip(rz.hand.joint_names, ds.flexion_joint) if f)
+    return SceneFiles(xml=spec.to_xml(), assets=assets, dynamic=ds.settings, mu=float(obj.mu),
+                      scale=getattr(obj, "scale", 1.0), flexion_joints=names)
+
+
+def replay(folder, *, use_mjx: bool = False):
+    """Replay saved grasps (``GraspBatch.save``) in the saved ``scene.xml``: the dynamic test.
+
+    Only ``scene.xml`` and ``grasps.npz`` are read (no fsjax model objects), so this is what
+    anyone with MuJoCo can do.  Returns (displacement (C,), rotation (C,), stable (C,)) for the
+    grasps that were simulated (``displacement`` saved finite), NaN / False elsewhere.
+    """
+    folder = Path(folder)
+    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    with np.load(folder / "grasps.npz") as f:
+        g = {k: f[k] for k in f.files}
+    fields = {f.name for f in dataclasses.fields(DynamicSettings)}
+    settings = DynamicSettings(**{k[len("dynamic_"):]: g[k].item() for k in g
+                                  if k.startswith("dynamic_") and k[len("dynamic_"):] in fields})
+    names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    flex = [names.index(str(n)) for n in g["flexion_joints"]]
+    ds = DynamicScene.from_model(model, names, flex, settings)
+    C = len(g["hand_pos"])
+    run = np.isfinite(g["displacement"]) if "displacement" in g else np.ones(C, bool)
+    disp = np.full(C, np.nan)
+    rot = np.full(C, np.nan)
+    stable = np.zeros(C, bool)
+    idx = np.flatnonzero(run)
+    if idx.size:
+        d_, r_, _ = _run(ds, {k: g[k][idx] for k in _STATE_KEYS}, use_mjx)
+        disp[idx], rot[idx] = d_.max(axis=1), r_.max(axis=1)
+        stable[idx] = _verdict(settings, d_, r_)
+    return disp, rot, stable
