@@ -34,7 +34,9 @@ from fsjax.reachability import load_or_build_manifold
 from fsjax.reachability import query_exact
 from fsjax.reachability import query_fast
 from fsjax.reachability import query_grasps
+from fsjax.quality import FORCE_CLOSURE_MARGIN
 from fsjax.quality import QualitySettings
+from fsjax.quality import force_closed
 from fsjax.quality import l1_quality
 from fsjax.quality import l1_quality_exact
 from fsjax.quality import l1_quality_unchecked
@@ -81,7 +83,9 @@ __all__ = [
     "query_exact",
     "query_fast",
     "query_grasps",
+    "FORCE_CLOSURE_MARGIN",
     "QualitySettings",
+    "force_closed",
     "l1_quality",
     "l1_quality_exact",
     "l1_quality_unchecked",

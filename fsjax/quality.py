@@ -57,6 +57,9 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
 The exact reference (:func:`l1_quality_exact`, :func:`hull_quality_exact`) uses qhull on the
 6-D points for the inside case, a float64 min-norm-point solve for the outside case, and
 treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.
+
+The verdict.  ``Q > 0`` in floating point is not force closure (Q = 0 grasps score 1e-17 in
+float64 and 1e-8 in float32); :func:`force_closed` asks Q > ``FORCE_CLOSURE_MARGIN``.
 """
 
 from __future__ import annotations
@@ -88,6 +91,8 @@ __all__ = [
     "quality_finish",
     "BARRIERS",
     "value_settings",
+    "FORCE_CLOSURE_MARGIN",
+    "force_closed",
 ]
 
 
@@ -96,6 +101,10 @@ __all__ = [
 # grasps outside force closure all match the exact distance (16 and 24; 12 and 16 leave errors).
 MIN_NORM_STEPS_WARM = 16
 MIN_NORM_STEPS_COLD = 24
+
+# Q above which a grasp counts as force closed: it resists every wrench of norm 1e-3 per unit
+# total normal force, far above the float32 kernel's error and far below a good grasp's Q.
+FORCE_CLOSURE_MARGIN = 1e-3
 
 BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
 METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
@@ -1434,6 +1443,25 @@ def l1_quality(
         radius=f32(radius), num_edges=num_edges, settings=settings,
     )
     return q[:B].reshape(batch)
+
+
+def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
+    """The force-closure verdict Q > ``margin`` of qualities ``q`` (...): a bool array (...).
+
+    Q is in units of the unit-normal-force wrench, torques divided by the torque scale ρ, so
+    Q > m means the grasp resists every wrench of norm m per unit of total normal force:
+    forces of m and torques of m ρ.  The default m = 1e-3 (``FORCE_CLOSURE_MARGIN``) is
+    far above rounding, where grasps with the origin on the hull's boundary (Q = 0) land
+    (1e-17 in float64, about 1e-7 in the float32 kernel, whose error is about 1e-7 at the 99th
+    percentile, ``experiments/quality_accuracy.py``, and held to 2e-5 by the tests), so the
+    batched and the exact verdicts differ only for grasps within that error of the margin;
+    and far below the Q of a useful grasp (0.05 to 0.3): below it a grasp withstands
+    disturbances of under 0.1 % of its grip.  NaN is not force closed.  Takes numpy or JAX
+    arrays (inside jit too).
+    """
+    if isinstance(q, jax.Array):
+        return q > margin
+    return np.asarray(q) > margin
 
 
 # --------------------------------------------------------------------------------------------

@@ -112,6 +112,38 @@ def test_exact_outside_is_min_norm_point():
 
 
 # ---------------------------------------------------------------------------------------
+# The force-closure verdict
+# ---------------------------------------------------------------------------------------
+
+
+def test_force_closed_margin():
+    rng = np.random.default_rng(34)
+    p, n = sphere_grasps(rng, 128)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    qa = Q.l1_quality(p, n, **args)
+    clear = qe > 0.01
+    assert clear.sum() > 20
+    np.testing.assert_array_equal(Q.force_closed(qe)[clear], True)
+    np.testing.assert_array_equal(np.asarray(Q.force_closed(qa))[clear], True)
+    np.testing.assert_array_equal(Q.force_closed(qe), qe > Q.FORCE_CLOSURE_MARGIN)
+    jitted = np.asarray(jax.jit(Q.force_closed)(qa))
+    np.testing.assert_array_equal(jitted, np.asarray(qa) > Q.FORCE_CLOSURE_MARGIN)
+    # force closed by a hair: a third finger beside the first on the same face twists the
+    # box about the pinch axis both ways, but only with a lever of 1e-4
+    p = np.array([[-1.0, 0.2, 0.0], [1.0, 0.2, 0.0], [-1.0, 0.2 + 1e-4, 0.0]])
+    n = np.array([[1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
+    q_hair = float(Q.l1_quality_exact(p, n, **args))
+    assert 0.0 < q_hair < Q.FORCE_CLOSURE_MARGIN / 10
+    assert not Q.force_closed(q_hair) and Q.force_closed(q_hair, margin=0.0)
+    assert not Q.force_closed(float(Q.l1_quality(p, n, **args)))
+    np.testing.assert_array_equal(Q.force_closed(np.array([np.nan, -1.0, 0.0, 1.0])),
+                                  [False, False, False, True])
+    nan = Q.force_closed(jnp.float32(jnp.nan))
+    assert nan.dtype == jnp.bool_ and not nan
+
+
+# ---------------------------------------------------------------------------------------
 # Wrenches
 # ---------------------------------------------------------------------------------------
 
