@@ -106,6 +106,10 @@ MIN_NORM_STEPS_COLD = 24
 # total normal force, far above the float32 kernel's error and far below a good grasp's Q.
 FORCE_CLOSURE_MARGIN = 1e-3
 
+# The exact reference's float64 rounding of a min-norm gap, relative to the wrench scale
+# max |w_ij| (about 1e3 eps, so that it is never mistaken for a margin).
+_EXACT_ZERO = 1e-12
+
 BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
 METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
 
@@ -1469,43 +1473,60 @@ def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
 # --------------------------------------------------------------------------------------------
 
 
-def _min_norm_point_np(W: np.ndarray, iters: int = 200) -> np.ndarray:
-    """Exact min-norm point of conv(W) (N, d), Wolfe's algorithm (1976) in float64."""
-    tol = 1e-12 * max(1.0, float(np.max(np.sum(W * W, axis=1))))
+def _corral_min_norm(W: np.ndarray, S: list, lam: np.ndarray) -> tuple[list, np.ndarray]:
+    """Wolfe's minor cycles: the min-norm point of conv(W[S]) from weights ``lam`` (sum 1).
+
+    Returns the corral that holds it and its weights (all > 0).
+    """
+    while True:
+        P = W[S]
+        # least squares on differences, not the Gram KKT system: that squares thin corrals' condition
+        z = np.linalg.lstsq((P[1:] - P[0]).T, -P[0], rcond=None)[0]
+        alpha = np.concatenate([[1.0 - z.sum()], z])
+        if np.all(alpha > 1e-14):
+            return S, alpha
+        neg = alpha <= 1e-14
+        with np.errstate(divide="ignore", invalid="ignore"):
+            th = np.where(neg, lam / (lam - alpha), np.inf)
+        theta = min(1.0, float(np.min(th)))
+        lam = theta * alpha + (1 - theta) * lam
+        keep = lam > 1e-14
+        keep[int(np.argmin(np.where(neg, th, np.inf)))] = False
+        S = [s for s, k in zip(S, keep) if k]
+        lam = lam[keep]
+        lam = lam / lam.sum()
+
+
+def _min_norm_point_np(W: np.ndarray, iters: int = 500) -> np.ndarray:
+    """Exact min-norm point x* of conv(W) (N, d), Wolfe's algorithm (1976) in float64.
+
+    A major cycle admits the first point outside the corral, in increasing order of
+    <w_j, x>, whose corral solve decreases |x|: in exact arithmetic Wolfe's own choice (the
+    least <w_j, x>), and x is optimal when no point does.  Under rounding the least
+    <w_j, x> can be a false descent (near-flat hulls: the gain |x| t, for a hull t thin, is
+    below the rounding of x, eps max|w|), where a later point still makes progress.  It stops
+    early where the Wolfe gap |x|^2 - min_j <w_j, x> is at most ``_EXACT_ZERO`` s |x| (s the
+    wrench scale: |x| is then the distance to that accuracy) or |x| itself is that small.
+    """
+    eta = _EXACT_ZERO * max(1.0, float(np.max(np.abs(W))))
     S = [int(np.argmin(np.sum(W * W, axis=1)))]
     lam = np.array([1.0])
     x = W[S[0]].copy()
     for _ in range(iters):
-        j = int(np.argmin(W @ x))
-        if x @ x - W[j] @ x <= tol or j in S:
+        norm = float(np.linalg.norm(x))
+        v = W @ x
+        # the gap relative to |x|: an absolute one on |x|^2 passes any |x| below its square root
+        if norm <= eta or x @ x - np.min(v) <= eta * norm:
             break
-        S.append(j)
-        lam = np.append(lam, 0.0)
-        while True:  # minor cycles: affine min-norm point of the corral, clipped back
-            P = W[S]
-            # min |P^T a|^2 s.t. sum a = 1: KKT system, least squares for robustness.
-            m = len(S)
-            K = np.zeros((m + 1, m + 1))
-            K[:m, :m] = P @ P.T
-            K[:m, m] = 1.0
-            K[m, :m] = 1.0
-            rhs = np.zeros(m + 1)
-            rhs[m] = 1.0
-            alpha = np.linalg.lstsq(K, rhs, rcond=None)[0][:m]
-            if np.all(alpha > 1e-14):
-                lam = alpha
+        v[S] = np.inf
+        for j in np.argsort(v)[: W.shape[0] - len(S)]:
+            S_j, lam_j = _corral_min_norm(W, S + [int(j)], np.append(lam, 0.0))
+            x_j = lam_j @ W[S_j]
+            if np.linalg.norm(x_j) < norm * (1.0 - 1e-12):
                 break
-            neg = alpha <= 1e-14
-            with np.errstate(divide="ignore", invalid="ignore"):
-                th = np.where(neg, lam / (lam - alpha), np.inf)
-            theta = min(1.0, float(np.min(th)))
-            lam = theta * alpha + (1 - theta) * lam
-            keep = lam > 1e-14
-            keep[int(np.argmin(np.where(neg, th, np.inf)))] = False
-            S = [s for s, k in zip(S, keep) if k]
-            lam = lam[keep]
-            lam = lam / lam.sum()
-        x = lam @ W[S]
+        else:
+            break
+        S, lam, x = S_j, lam_j, x_j
     return x
 
 

@@ -21,6 +21,7 @@ ATOL_EXACT = 1e-9  # float64 reference vs closed forms / brute force
 ATOL = 2e-5  # float32 kernel vs the reference (measured worst ~1e-6)
 RTOL = 1e-3  # relative, where Q > 0.01 (the issue asks 2%)
 VERDICT_MARGIN = 1e-4  # verdicts must agree where |Q| exceeds this
+SIGN_ATOL = 1e-10  # the exact reference vs an independent min-norm solve, near the boundary
 
 
 def sphere_grasps(rng, batch, num_contacts=3):
@@ -60,6 +61,67 @@ def brute_force_quality(W):
 def cross_polytope(dim=6):
     return np.concatenate([np.eye(6)[:dim], -np.eye(6)[:dim]])
 
+
+def nnls_distance(W):
+    """dist(0, conv W) by NNLS on the homogenised points (w_i, 1): independent of Wolfe.
+
+    min_{λ >= 0} |Σ λ_i (w_i, 1) - (0, 1)| projects (0, 1) onto the cone of the (w_i, 1); on
+    the ray t (x, 1), x in conv W, the least residual is |x|^2 / (1 + |x|^2), increasing in
+    |x|, so the projection's ray meets the plane of the 1s at the min-norm point.
+    """
+    from scipy.optimize import nnls
+
+    A = np.vstack([W.T, np.ones(W.shape[0])])
+    lam = nnls(A, np.eye(W.shape[1] + 1)[-1], maxiter=100 * W.shape[0])[0]
+    return float(np.linalg.norm(lam @ W / lam.sum()))
+
+
+def unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def cone_polygon(n, num_edges=8, half_step=False):
+    """The E-gon's vertex (or, with half_step, edge-normal) directions at normal n (E, 3)."""
+    t1, t2 = Q._tangent_frame_np(n)
+    a = 2 * np.pi * (np.arange(num_edges) + (0.5 if half_step else 0.0)) / num_edges
+    return np.cos(a)[:, None] * t1 + np.sin(a)[:, None] * t2
+
+
+def mu_touching_plane(n, g, num_edges=8):
+    """The μ at which the E-gon cone at n first reaches the plane <g, f> = 0 (<g, n> > 0)."""
+    return float(n @ g / np.max(-cone_polygon(n, num_edges) @ g))
+
+
+def mu_holding_direction(n, d, num_edges=8):
+    """The least μ at which the E-gon cone at n holds the direction d (<d, n> > 0)."""
+    v = d / (d @ n) - n  # d's tangential part at unit normal part
+    return float(np.max(cone_polygon(n, num_edges, half_step=True) @ v) / math.cos(math.pi / num_edges))
+
+
+def pinch_and_press_grasp(rng, delta, kappa=None):
+    """Three contacts with Q = 0 (kappa None) or just below (1 > kappa > 0), in general position.
+
+    Contacts 0 and 1 are opposed across an axis of length 2; contact 2 lies delta beside
+    contact 0 with its normal tilted away from the plane through the axis and itself, so its
+    cone (at 0.8 of the μ that reaches that plane) resists torque about the axis in one
+    sense only: the pair squeezes (the origin is in the hull) but the torque about its axis
+    is one-signed, Q = 0 exactly, the hull ``delta`` thin in that torque.  With kappa the
+    normal at contact 1 is tilted 0.2 off the axis and μ is (1 - kappa) times the least that
+    lets the pair squeeze: the origin is then outside, at a distance of order kappa / 10.
+    """
+    a = unit(rng.standard_normal(3))
+    s = unit(np.cross(a, rng.standard_normal(3)))
+    g = np.cross(a, s)  # the normal of the plane through the axis and contact 2
+    o = 0.3 * rng.standard_normal(3)
+    n2 = unit(a + 0.4 * g)
+    mu = 0.8 * mu_touching_plane(n2, g)
+    n1 = -a
+    if kappa is not None:
+        n1 = unit(-a + 0.2 * unit(np.cross(a, rng.standard_normal(3))))
+        mu_pair = mu_holding_direction(n1, -a)
+        assert mu_pair < mu
+        mu = (1 - kappa) * mu_pair
+    return np.stack([o, o + 2 * a, o + delta * s]), np.stack([a, n1, n2]), mu
 
 # ---------------------------------------------------------------------------------------
 # The exact reference
@@ -109,6 +171,18 @@ def test_exact_outside_is_min_norm_point():
         # KKT: x in the hull's supporting hyperplane in direction -x
         assert np.min(W @ x) >= x @ x - 1e-9
         assert Q.hull_quality_exact(W) == pytest.approx(-np.linalg.norm(x), abs=ATOL_EXACT)
+
+
+def test_min_norm_point_matches_nnls_on_near_flat_hulls():
+    """Wolfe's point equals the NNLS distance where the hull is delta thin (1e-6 .. 0.05)."""
+    rng = np.random.default_rng(30)
+    for kappa in (None, 1e-5, 1e-3):
+        for delta in (1e-6, 1e-5, 1e-3, 0.05):
+            for _ in range(3):
+                p, n, mu = pinch_and_press_grasp(rng, delta, kappa)
+                W = Q.cone_wrenches_np(p, n, 0.3 * rng.standard_normal(3), mu, rng.uniform(0.5, 2.0))
+                x = Q._min_norm_point_np(W)
+                assert np.linalg.norm(x) == pytest.approx(nnls_distance(W), abs=SIGN_ATOL)
 
 
 # ---------------------------------------------------------------------------------------
