@@ -56,7 +56,11 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
 
 The exact reference (:func:`l1_quality_exact`, :func:`hull_quality_exact`) uses qhull on the
 6-D points for the inside case, a float64 min-norm-point solve for the outside case, and
-treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.
+treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.  Where qhull's least
+offset is tiny the min-norm point decides, so that a grasp with the origin on the hull's
+boundary gets Q <= 0, not a rounding-level positive.  Such grasps are common: two contacts
+that can squeeze (the origin is in their hull) and a third whose cone lies on one side of the
+plane through the contacts resist no torque about the pair's axis in one sense: Q = 0 exactly.
 
 The verdict.  ``Q > 0`` in floating point is not force closure (Q = 0 grasps score 1e-17 in
 float64 and 1e-8 in float32); :func:`force_closed` asks Q > ``FORCE_CLOSURE_MARGIN``.
@@ -106,9 +110,12 @@ MIN_NORM_STEPS_COLD = 24
 # total normal force, far above the float32 kernel's error and far below a good grasp's Q.
 FORCE_CLOSURE_MARGIN = 1e-3
 
-# The exact reference's float64 rounding of a min-norm gap, relative to the wrench scale
-# max |w_ij| (about 1e3 eps, so that it is never mistaken for a margin).
+# The exact reference's tolerances, relative to the wrench scale max |w_ij|: float64 rounding of a
+# facet offset or a min-norm gap (about 1e3 eps, so that it is never mistaken for a margin), and
+# the least offset below which qhull's verdict is checked by the min-norm point (far above the
+# rounding of qhull's offsets, far below any Q a verdict turns on; the check is one Wolfe solve).
 _EXACT_ZERO = 1e-12
+_EXACT_CHECK = 1e-8
 
 BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
 METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
@@ -1533,10 +1540,14 @@ def _min_norm_point_np(W: np.ndarray, iters: int = 500) -> np.ndarray:
 def hull_quality_exact(W: np.ndarray) -> float:
     """Exact Q = min_{|u|=1} max_i <u, w_i> of one point set W (N, 6), float64.
 
-    Full-dimensional hull with the origin inside: the least facet offset from qhull's
-    equations.  Origin outside (or on the boundary): -|x*| with x* the min-norm point
-    (Wolfe's algorithm).  Lower-dimensional hull (affine rank < 6, e.g. μ = 0 or coplanar
-    contacts): it has no interior, so Q = -dist(0, W) <= 0, the min-norm branch.
+    Full-dimensional hull with the origin clearly inside: the least facet offset from qhull's
+    equations.  Where that is below ``_EXACT_CHECK`` times the wrench scale s (the origin on
+    or near the boundary, e.g. a near-flat hull), the min-norm point x* (Wolfe's algorithm)
+    decides: a separating hyperplane, min_i <w_i, x*> > ``_EXACT_ZERO`` s |x*|, proves the
+    origin outside and Q = -|x*|; else a least offset above ``_EXACT_ZERO`` s is a genuine,
+    tiny interior margin, and below it the origin is on the boundary to rounding:
+    Q = -|x*| <= 0, never a rounding-level positive.  Lower-dimensional hull (affine rank < 6,
+    e.g. μ = 0 or coplanar contacts): it has no interior, so Q = -dist(0, W) <= 0.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -1544,6 +1555,7 @@ def hull_quality_exact(W: np.ndarray) -> float:
     scale = max(1.0, float(np.max(np.abs(W))))
     sv = np.linalg.svd(W - W.mean(axis=0), compute_uv=False)
     full = sv.size >= 6 and sv[5] > 1e-9 * scale * math.sqrt(W.shape[0])
+    q_in = -np.inf
     if full:
         try:
             hull = ConvexHull(W)
@@ -1551,10 +1563,15 @@ def hull_quality_exact(W: np.ndarray) -> float:
             hull = ConvexHull(W, qhull_options="QJ")
         # equations: n . x + c <= 0 inside, |n| = 1; the origin's distance to facet is -c.
         q_in = float(np.min(-hull.equations[:, -1]))
-        if q_in > 0:
+        if q_in > _EXACT_CHECK * scale:
             return q_in
     x = _min_norm_point_np(W)
-    return -float(np.linalg.norm(x))
+    dist = float(np.linalg.norm(x))
+    if dist > _EXACT_ZERO * scale and float(np.min(W @ x)) > _EXACT_ZERO * scale * dist:
+        return -dist
+    if q_in > _EXACT_ZERO * scale:
+        return q_in
+    return -dist
 
 
 def l1_quality_exact(positions, normals, *, center, mu, radius, num_edges: int = 8) -> np.ndarray:

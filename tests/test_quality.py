@@ -123,6 +123,20 @@ def pinch_and_press_grasp(rng, delta, kappa=None):
         mu = (1 - kappa) * mu_pair
     return np.stack([o, o + 2 * a, o + delta * s]), np.stack([a, n1, n2]), mu
 
+
+def box_pinch_and_press(rng):
+    """A box [-1, 1] x [-0.5, 0.5] x [-0.25, 0.25] pinched across x, pressed on top beside a finger.
+
+    The top finger is off the pinch axis by more than μ times its height above it, so the box
+    can still roll about the axis one way: Q = 0.  Randomly rotated and moved.
+    """
+    p = np.array([[-1.0, 0.2, 0.0], [1.0, 0.2, 0.0], [-0.8, -0.2, 0.25]])
+    n = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, -1.0]])
+    R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    t = rng.standard_normal(3)
+    return p @ R.T + t, n @ R.T, t  # the box's centre moves to t
+
+
 # ---------------------------------------------------------------------------------------
 # The exact reference
 # ---------------------------------------------------------------------------------------
@@ -183,6 +197,70 @@ def test_min_norm_point_matches_nnls_on_near_flat_hulls():
                 W = Q.cone_wrenches_np(p, n, 0.3 * rng.standard_normal(3), mu, rng.uniform(0.5, 2.0))
                 x = Q._min_norm_point_np(W)
                 assert np.linalg.norm(x) == pytest.approx(nnls_distance(W), abs=SIGN_ATOL)
+
+
+def assert_sign_agrees(qe, W):
+    """The exact Q against the NNLS distance d: -d where the origin is outside, else >= 0."""
+    d = nnls_distance(W)
+    if d > SIGN_ATOL:
+        assert qe == pytest.approx(-d, abs=SIGN_ATOL)
+    else:
+        assert qe >= -SIGN_ATOL
+    return d
+
+
+def test_exact_is_zero_not_positive_on_the_boundary():
+    """Q = 0 grasps (a squeezing pair, a third finger on one side): the reference gives no Q > 0.
+
+    qhull's least facet offset there is a rounding-level positive (1e-18 .. 1e-16), the
+    issue's accepted grasps of zero quality; the float32 kernel's Q lies below the margin.
+    """
+    rng = np.random.default_rng(31)
+    cases = [pinch_and_press_grasp(rng, delta) for delta in (1e-6, 1e-5, 1e-3, 0.05) for _ in range(4)]
+    boxes = [box_pinch_and_press(rng) for _ in range(8)]
+    cases += [(p, n, 0.5) for p, n, _ in boxes]
+    centers = [0.3 * rng.standard_normal(3) for _ in range(16)] + [t for _, _, t in boxes]
+    for (p, n, mu), c in zip(cases, centers):
+        args = dict(center=c, mu=mu, radius=1.3)
+        qe = float(Q.l1_quality_exact(p, n, **args))
+        d = assert_sign_agrees(qe, Q.cone_wrenches_np(p, n, c, mu, 1.3))
+        assert d <= SIGN_ATOL  # the construction: the origin is in the hull
+        assert -SIGN_ATOL <= qe <= 0.0
+        qa = float(Q.l1_quality(p, n, **args))
+        assert abs(qa - qe) <= ATOL
+        assert not Q.force_closed(qe) and not Q.force_closed(qa)
+
+
+def test_exact_just_outside_is_minus_the_distance():
+    """The origin 1e-7 .. 1e-3 outside (the pair cannot quite squeeze): Q = -dist, not rounded to 0."""
+    rng = np.random.default_rng(32)
+    for kappa in (1e-5, 1e-4, 1e-3):
+        for delta in (1e-6, 1e-5, 1e-3, 0.05):
+            p, n, mu = pinch_and_press_grasp(rng, delta, kappa)
+            args = dict(center=0.3 * rng.standard_normal(3), mu=mu, radius=rng.uniform(0.5, 2.0))
+            qe = float(Q.l1_quality_exact(p, n, **args))
+            d = assert_sign_agrees(qe, Q.cone_wrenches_np(p, n, **args))
+            assert 1e-7 < d < 1e-3  # the construction: just outside
+            qa = float(Q.l1_quality(p, n, **args))
+            assert abs(qa - qe) <= ATOL
+            assert not Q.force_closed(qe) and not Q.force_closed(qa)
+
+
+def test_exact_sign_agrees_with_nnls_on_bunny_grasps(bunny_units):
+    """Random bunny triples: some have Q = 0 exactly (the boundary grasps arise by themselves)."""
+    pos, nrm, c, rho = bunny_units
+    rng = np.random.default_rng(33)
+    units = rng.choice(len(pos), size=(200, 3))
+    p, n = pos[units], nrm[units]
+    args = dict(center=c, mu=0.8, radius=rho)
+    qe = Q.l1_quality_exact(p, n, **args)
+    W = Q.cone_wrenches_np(p, n, c, 0.8, rho)
+    d = np.array([assert_sign_agrees(q, w) for q, w in zip(qe, W)])
+    boundary = (d <= SIGN_ATOL) & (qe <= 0)
+    assert boundary.sum() >= 2 and (qe > 0).sum() >= 10
+    assert np.all((qe <= 0) | (qe > 1e-9))  # no rounding-level positives
+    qa = np.asarray(Q.l1_quality(p, n, **args))
+    assert not np.any(Q.force_closed(qa[boundary]))
 
 
 # ---------------------------------------------------------------------------------------
