@@ -56,7 +56,14 @@ among them; its error is one-sided (Q_est >= Q up to float32 rounding of h).
 
 The exact reference (:func:`l1_quality_exact`, :func:`hull_quality_exact`) uses qhull on the
 6-D points for the inside case, a float64 min-norm-point solve for the outside case, and
-treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.
+treats lower-dimensional hulls (empty interior, Q <= 0) explicitly.  Where qhull's least
+offset is tiny the min-norm point decides, so that a grasp with the origin on the hull's
+boundary gets Q <= 0, not a rounding-level positive.  Such grasps are common: two contacts
+that can squeeze (the origin is in their hull) and a third whose cone lies on one side of the
+plane through the contacts resist no torque about the pair's axis in one sense: Q = 0 exactly.
+
+The verdict.  ``Q > 0`` in floating point is not force closure (Q = 0 grasps score 1e-17 in
+float64 and 1e-8 in float32); :func:`force_closed` asks Q > ``FORCE_CLOSURE_MARGIN``.
 """
 
 from __future__ import annotations
@@ -98,6 +105,17 @@ __all__ = [
 # grasps outside force closure all match the exact distance (16 and 24; 12 and 16 leave errors).
 MIN_NORM_STEPS_WARM = 16
 MIN_NORM_STEPS_COLD = 24
+
+# Q above which a grasp counts as force closed: it resists every wrench of norm 1e-3 per unit
+# total normal force, far above the float32 kernel's error and far below a good grasp's Q.
+FORCE_CLOSURE_MARGIN = 1e-3
+
+# The exact reference's tolerances, relative to the wrench scale max |w_ij|: float64 rounding of a
+# facet offset or a min-norm gap (about 1e3 eps, so that it is never mistaken for a margin), and
+# the least offset below which qhull's verdict is checked by the min-norm point (far above the
+# rounding of qhull's offsets, far below any Q a verdict turns on; the check is one Wolfe solve).
+_EXACT_ZERO = 1e-12
+_EXACT_CHECK = 1e-8
 
 BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
 
@@ -1448,58 +1466,98 @@ def l1_quality(
     return q[:B].reshape(batch)
 
 
+def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
+    """The force-closure verdict Q > ``margin`` of qualities ``q`` (...): a bool array (...).
+
+    Q is in units of the unit-normal-force wrench, torques divided by the torque scale ρ, so
+    Q > m means the grasp resists every wrench of norm m per unit of total normal force:
+    forces of m and torques of m ρ.  The default m = 1e-3 (``FORCE_CLOSURE_MARGIN``) is
+    far above rounding, where grasps with the origin on the hull's boundary (Q = 0) land
+    (1e-17 in float64, about 1e-7 in the float32 kernel, whose error is about 1e-7 at the 99th
+    percentile, ``experiments/quality_accuracy.py``, and held to 2e-5 by the tests), so the
+    batched and the exact verdicts differ only for grasps within that error of the margin;
+    and far below the Q of a useful grasp (0.05 to 0.3): below it a grasp withstands
+    disturbances of under 0.1 % of its grip.  NaN is not force closed.  Takes numpy or JAX
+    arrays (inside jit too).
+    """
+    if isinstance(q, jax.Array):
+        return q > margin
+    return np.asarray(q) > margin
+
+
 # --------------------------------------------------------------------------------------------
 # Exact reference (numpy / scipy, float64)
 # --------------------------------------------------------------------------------------------
 
 
-def _min_norm_point_np(W: np.ndarray, iters: int = 200) -> np.ndarray:
-    """Exact min-norm point of conv(W) (N, d), Wolfe's algorithm (1976) in float64."""
-    tol = 1e-12 * max(1.0, float(np.max(np.sum(W * W, axis=1))))
+def _corral_min_norm(W: np.ndarray, S: list, lam: np.ndarray) -> tuple[list, np.ndarray]:
+    """Wolfe's minor cycles: the min-norm point of conv(W[S]) from weights ``lam`` (sum 1).
+
+    Returns the corral that holds it and its weights (all > 0).
+    """
+    while True:
+        P = W[S]
+        # least squares on differences, not the Gram KKT system: that squares thin corrals' condition
+        z = np.linalg.lstsq((P[1:] - P[0]).T, -P[0], rcond=None)[0]
+        alpha = np.concatenate([[1.0 - z.sum()], z])
+        if np.all(alpha > 1e-14):
+            return S, alpha
+        neg = alpha <= 1e-14
+        with np.errstate(divide="ignore", invalid="ignore"):
+            th = np.where(neg, lam / (lam - alpha), np.inf)
+        theta = min(1.0, float(np.min(th)))
+        lam = theta * alpha + (1 - theta) * lam
+        keep = lam > 1e-14
+        keep[int(np.argmin(np.where(neg, th, np.inf)))] = False
+        S = [s for s, k in zip(S, keep) if k]
+        lam = lam[keep]
+        lam = lam / lam.sum()
+
+
+def _min_norm_point_np(W: np.ndarray, iters: int = 500) -> np.ndarray:
+    """Exact min-norm point x* of conv(W) (N, d), Wolfe's algorithm (1976) in float64.
+
+    A major cycle admits the first point outside the corral, in increasing order of
+    <w_j, x>, whose corral solve decreases |x|: in exact arithmetic Wolfe's own choice (the
+    least <w_j, x>), and x is optimal when no point does.  Under rounding the least
+    <w_j, x> can be a false descent (near-flat hulls: the gain |x| t, for a hull t thin, is
+    below the rounding of x, eps max|w|), where a later point still makes progress.  It stops
+    early where the Wolfe gap |x|^2 - min_j <w_j, x> is at most ``_EXACT_ZERO`` s |x| (s the
+    wrench scale: |x| is then the distance to that accuracy) or |x| itself is that small.
+    """
+    eta = _EXACT_ZERO * max(1.0, float(np.max(np.abs(W))))
     S = [int(np.argmin(np.sum(W * W, axis=1)))]
     lam = np.array([1.0])
     x = W[S[0]].copy()
     for _ in range(iters):
-        j = int(np.argmin(W @ x))
-        if x @ x - W[j] @ x <= tol or j in S:
+        norm = float(np.linalg.norm(x))
+        v = W @ x
+        # the gap relative to |x|: an absolute one on |x|^2 passes any |x| below its square root
+        if norm <= eta or x @ x - np.min(v) <= eta * norm:
             break
-        S.append(j)
-        lam = np.append(lam, 0.0)
-        while True:  # minor cycles: affine min-norm point of the corral, clipped back
-            P = W[S]
-            # min |P^T a|^2 s.t. sum a = 1: KKT system, least squares for robustness.
-            m = len(S)
-            K = np.zeros((m + 1, m + 1))
-            K[:m, :m] = P @ P.T
-            K[:m, m] = 1.0
-            K[m, :m] = 1.0
-            rhs = np.zeros(m + 1)
-            rhs[m] = 1.0
-            alpha = np.linalg.lstsq(K, rhs, rcond=None)[0][:m]
-            if np.all(alpha > 1e-14):
-                lam = alpha
+        v[S] = np.inf
+        for j in np.argsort(v)[: W.shape[0] - len(S)]:
+            S_j, lam_j = _corral_min_norm(W, S + [int(j)], np.append(lam, 0.0))
+            x_j = lam_j @ W[S_j]
+            if np.linalg.norm(x_j) < norm * (1.0 - 1e-12):
                 break
-            neg = alpha <= 1e-14
-            with np.errstate(divide="ignore", invalid="ignore"):
-                th = np.where(neg, lam / (lam - alpha), np.inf)
-            theta = min(1.0, float(np.min(th)))
-            lam = theta * alpha + (1 - theta) * lam
-            keep = lam > 1e-14
-            keep[int(np.argmin(np.where(neg, th, np.inf)))] = False
-            S = [s for s, k in zip(S, keep) if k]
-            lam = lam[keep]
-            lam = lam / lam.sum()
-        x = lam @ W[S]
+        else:
+            break
+        S, lam, x = S_j, lam_j, x_j
     return x
 
 
 def hull_quality_exact(W: np.ndarray) -> float:
     """Exact Q = min_{|u|=1} max_i <u, w_i> of one point set W (N, 6), float64.
 
-    Full-dimensional hull with the origin inside: the least facet offset from qhull's
-    equations.  Origin outside (or on the boundary): -|x*| with x* the min-norm point
-    (Wolfe's algorithm).  Lower-dimensional hull (affine rank < 6, e.g. μ = 0 or coplanar
-    contacts): it has no interior, so Q = -dist(0, W) <= 0, the min-norm branch.
+    Full-dimensional hull with the origin clearly inside: the least facet offset from qhull's
+    equations.  Where that is below ``_EXACT_CHECK`` times the wrench scale s (the origin on
+    or near the boundary, e.g. a near-flat hull), the min-norm point x* (Wolfe's algorithm)
+    decides: a separating hyperplane, min_i <w_i, x*> > ``_EXACT_ZERO`` s |x*|, proves the
+    origin outside and Q = -|x*|; else a least offset above ``_EXACT_ZERO`` s is a genuine,
+    tiny interior margin, and below it the origin is on the boundary to rounding:
+    Q = -|x*| <= 0, never a rounding-level positive.  Lower-dimensional hull (affine rank < 6,
+    e.g. μ = 0 or coplanar contacts): it has no interior, so Q = -dist(0, W) <= 0.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -1507,6 +1565,7 @@ def hull_quality_exact(W: np.ndarray) -> float:
     scale = max(1.0, float(np.max(np.abs(W))))
     sv = np.linalg.svd(W - W.mean(axis=0), compute_uv=False)
     full = sv.size >= 6 and sv[5] > 1e-9 * scale * math.sqrt(W.shape[0])
+    q_in = -np.inf
     if full:
         try:
             hull = ConvexHull(W)
@@ -1514,10 +1573,15 @@ def hull_quality_exact(W: np.ndarray) -> float:
             hull = ConvexHull(W, qhull_options="QJ")
         # equations: n . x + c <= 0 inside, |n| = 1; the origin's distance to facet is -c.
         q_in = float(np.min(-hull.equations[:, -1]))
-        if q_in > 0:
+        if q_in > _EXACT_CHECK * scale:
             return q_in
     x = _min_norm_point_np(W)
-    return -float(np.linalg.norm(x))
+    dist = float(np.linalg.norm(x))
+    if dist > _EXACT_ZERO * scale and float(np.min(W @ x)) > _EXACT_ZERO * scale * dist:
+        return -dist
+    if q_in > _EXACT_ZERO * scale:
+        return q_in
+    return -dist
 
 
 def l1_quality_exact(positions, normals, *, center, mu, radius, num_edges: int = 8) -> np.ndarray:

@@ -21,6 +21,7 @@ ATOL_EXACT = 1e-9  # float64 reference vs closed forms / brute force
 ATOL = 2e-5  # float32 kernel vs the reference (measured worst ~1e-6)
 RTOL = 1e-3  # relative, where Q > 0.01 (the issue asks 2%)
 VERDICT_MARGIN = 1e-4  # verdicts must agree where |Q| exceeds this
+SIGN_ATOL = 1e-10  # the exact reference vs an independent min-norm solve, near the boundary
 
 
 def sphere_grasps(rng, batch, num_contacts=3):
@@ -59,6 +60,81 @@ def brute_force_quality(W):
 
 def cross_polytope(dim=6):
     return np.concatenate([np.eye(6)[:dim], -np.eye(6)[:dim]])
+
+
+def nnls_distance(W):
+    """dist(0, conv W) by NNLS on the homogenised points (w_i, 1): independent of Wolfe.
+
+    min_{λ >= 0} |Σ λ_i (w_i, 1) - (0, 1)| projects (0, 1) onto the cone of the (w_i, 1); on
+    the ray t (x, 1), x in conv W, the least residual is |x|^2 / (1 + |x|^2), increasing in
+    |x|, so the projection's ray meets the plane of the 1s at the min-norm point.
+    """
+    from scipy.optimize import nnls
+
+    A = np.vstack([W.T, np.ones(W.shape[0])])
+    lam = nnls(A, np.eye(W.shape[1] + 1)[-1], maxiter=100 * W.shape[0])[0]
+    return float(np.linalg.norm(lam @ W / lam.sum()))
+
+
+def unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def cone_polygon(n, num_edges=8, half_step=False):
+    """The E-gon's vertex (or, with half_step, edge-normal) directions at normal n (E, 3)."""
+    t1, t2 = Q._tangent_frame_np(n)
+    a = 2 * np.pi * (np.arange(num_edges) + (0.5 if half_step else 0.0)) / num_edges
+    return np.cos(a)[:, None] * t1 + np.sin(a)[:, None] * t2
+
+
+def mu_touching_plane(n, g, num_edges=8):
+    """The μ at which the E-gon cone at n first reaches the plane <g, f> = 0 (<g, n> > 0)."""
+    return float(n @ g / np.max(-cone_polygon(n, num_edges) @ g))
+
+
+def mu_holding_direction(n, d, num_edges=8):
+    """The least μ at which the E-gon cone at n holds the direction d (<d, n> > 0)."""
+    v = d / (d @ n) - n  # d's tangential part at unit normal part
+    return float(np.max(cone_polygon(n, num_edges, half_step=True) @ v) / math.cos(math.pi / num_edges))
+
+
+def pinch_and_press_grasp(rng, delta, kappa=None):
+    """Three contacts with Q = 0 (kappa None) or just below (1 > kappa > 0), in general position.
+
+    Contacts 0 and 1 are opposed across an axis of length 2; contact 2 lies delta beside
+    contact 0 with its normal tilted away from the plane through the axis and itself, so its
+    cone (at 0.8 of the μ that reaches that plane) resists torque about the axis in one
+    sense only: the pair squeezes (the origin is in the hull) but the torque about its axis
+    is one-signed, Q = 0 exactly, the hull ``delta`` thin in that torque.  With kappa the
+    normal at contact 1 is tilted 0.2 off the axis and μ is (1 - kappa) times the least that
+    lets the pair squeeze: the origin is then outside, at a distance of order kappa / 10.
+    """
+    a = unit(rng.standard_normal(3))
+    s = unit(np.cross(a, rng.standard_normal(3)))
+    g = np.cross(a, s)  # the normal of the plane through the axis and contact 2
+    o = 0.3 * rng.standard_normal(3)
+    n2 = unit(a + 0.4 * g)
+    mu = 0.8 * mu_touching_plane(n2, g)
+    n1 = -a
+    if kappa is not None:
+        n1 = unit(-a + 0.2 * unit(np.cross(a, rng.standard_normal(3))))
+        mu_pair = mu_holding_direction(n1, -a)
+        assert mu_pair < mu
+        mu = (1 - kappa) * mu_pair
+    return np.stack([o, o + 2 * a, o + delta * s]), np.stack([a, n1, n2]), mu
+
+
+def box_pinch_and_press(rng):
+    """A box [-1, 1] x [-0.5, 0.5] x [-0.25, 0.25] pinched across x, pressed on top beside a finger.
+
+    The top finger is off the pinch axis by more than μ times its height above it, so the box
+    can still roll about the axis one way: Q = 0.  Randomly rotated and moved.
+    """
+    p = np.array([[-1.0, 0.2, 0.0], [1.0, 0.2, 0.0], [-0.8, -0.2, 0.25]])
+    n = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, -1.0]])
+    R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    t = rng.standard_normal(3)
+    return p @ R.T + t, n @ R.T, t  # the box's centre moves to t
 
 
 # ---------------------------------------------------------------------------------------
@@ -109,6 +185,114 @@ def test_exact_outside_is_min_norm_point():
         # KKT: x in the hull's supporting hyperplane in direction -x
         assert np.min(W @ x) >= x @ x - 1e-9
         assert Q.hull_quality_exact(W) == pytest.approx(-np.linalg.norm(x), abs=ATOL_EXACT)
+
+
+def test_min_norm_point_matches_nnls_on_near_flat_hulls():
+    """Wolfe's point equals the NNLS distance where the hull is delta thin (1e-6 .. 0.05)."""
+    rng = np.random.default_rng(30)
+    for kappa in (None, 1e-5, 1e-3):
+        for delta in (1e-6, 1e-5, 1e-3, 0.05):
+            for _ in range(3):
+                p, n, mu = pinch_and_press_grasp(rng, delta, kappa)
+                W = Q.cone_wrenches_np(p, n, 0.3 * rng.standard_normal(3), mu, rng.uniform(0.5, 2.0))
+                x = Q._min_norm_point_np(W)
+                assert np.linalg.norm(x) == pytest.approx(nnls_distance(W), abs=SIGN_ATOL)
+
+
+def assert_sign_agrees(qe, W):
+    """The exact Q against the NNLS distance d: -d where the origin is outside, else >= 0."""
+    d = nnls_distance(W)
+    if d > SIGN_ATOL:
+        assert qe == pytest.approx(-d, abs=SIGN_ATOL)
+    else:
+        assert qe >= -SIGN_ATOL
+    return d
+
+
+def test_exact_is_zero_not_positive_on_the_boundary():
+    """Q = 0 grasps (a squeezing pair, a third finger on one side): the reference gives no Q > 0.
+
+    qhull's least facet offset there is a rounding-level positive (1e-18 .. 1e-16), the
+    issue's accepted grasps of zero quality; the float32 kernel's Q lies below the margin.
+    """
+    rng = np.random.default_rng(31)
+    cases = [pinch_and_press_grasp(rng, delta) for delta in (1e-6, 1e-5, 1e-3, 0.05) for _ in range(4)]
+    boxes = [box_pinch_and_press(rng) for _ in range(8)]
+    cases += [(p, n, 0.5) for p, n, _ in boxes]
+    centers = [0.3 * rng.standard_normal(3) for _ in range(16)] + [t for _, _, t in boxes]
+    for (p, n, mu), c in zip(cases, centers):
+        args = dict(center=c, mu=mu, radius=1.3)
+        qe = float(Q.l1_quality_exact(p, n, **args))
+        d = assert_sign_agrees(qe, Q.cone_wrenches_np(p, n, c, mu, 1.3))
+        assert d <= SIGN_ATOL  # the construction: the origin is in the hull
+        assert -SIGN_ATOL <= qe <= 0.0
+        qa = float(Q.l1_quality(p, n, **args))
+        assert abs(qa - qe) <= ATOL
+        assert not Q.force_closed(qe) and not Q.force_closed(qa)
+
+
+def test_exact_just_outside_is_minus_the_distance():
+    """The origin 1e-7 .. 1e-3 outside (the pair cannot quite squeeze): Q = -dist, not rounded to 0."""
+    rng = np.random.default_rng(32)
+    for kappa in (1e-5, 1e-4, 1e-3):
+        for delta in (1e-6, 1e-5, 1e-3, 0.05):
+            p, n, mu = pinch_and_press_grasp(rng, delta, kappa)
+            args = dict(center=0.3 * rng.standard_normal(3), mu=mu, radius=rng.uniform(0.5, 2.0))
+            qe = float(Q.l1_quality_exact(p, n, **args))
+            d = assert_sign_agrees(qe, Q.cone_wrenches_np(p, n, **args))
+            assert 1e-7 < d < 1e-3  # the construction: just outside
+            qa = float(Q.l1_quality(p, n, **args))
+            assert abs(qa - qe) <= ATOL
+            assert not Q.force_closed(qe) and not Q.force_closed(qa)
+
+
+def test_exact_sign_agrees_with_nnls_on_bunny_grasps(bunny_units):
+    """Random bunny triples: some have Q = 0 exactly (the boundary grasps arise by themselves)."""
+    pos, nrm, c, rho = bunny_units
+    rng = np.random.default_rng(33)
+    units = rng.choice(len(pos), size=(200, 3))
+    p, n = pos[units], nrm[units]
+    args = dict(center=c, mu=0.8, radius=rho)
+    qe = Q.l1_quality_exact(p, n, **args)
+    W = Q.cone_wrenches_np(p, n, c, 0.8, rho)
+    d = np.array([assert_sign_agrees(q, w) for q, w in zip(qe, W)])
+    boundary = (d <= SIGN_ATOL) & (qe <= 0)
+    assert boundary.sum() >= 2 and (qe > 0).sum() >= 10
+    assert np.all((qe <= 0) | (qe > 1e-9))  # no rounding-level positives
+    qa = np.asarray(Q.l1_quality(p, n, **args))
+    assert not np.any(Q.force_closed(qa[boundary]))
+
+
+# ---------------------------------------------------------------------------------------
+# The force-closure verdict
+# ---------------------------------------------------------------------------------------
+
+
+def test_force_closed_margin():
+    rng = np.random.default_rng(34)
+    p, n = sphere_grasps(rng, 128)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    qa = Q.l1_quality(p, n, **args)
+    clear = qe > 0.01
+    assert clear.sum() > 20
+    np.testing.assert_array_equal(Q.force_closed(qe)[clear], True)
+    np.testing.assert_array_equal(np.asarray(Q.force_closed(qa))[clear], True)
+    np.testing.assert_array_equal(Q.force_closed(qe), qe > Q.FORCE_CLOSURE_MARGIN)
+    jitted = np.asarray(jax.jit(Q.force_closed)(qa))
+    np.testing.assert_array_equal(jitted, np.asarray(qa) > Q.FORCE_CLOSURE_MARGIN)
+    # force closed by a hair: a third finger beside the first on the same face twists the
+    # box about the pinch axis both ways, but only with a lever of 1e-4
+    p = np.array([[-1.0, 0.2, 0.0], [1.0, 0.2, 0.0], [-1.0, 0.2 + 1e-4, 0.0]])
+    n = np.array([[1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
+    q_hair = float(Q.l1_quality_exact(p, n, **args))
+    assert 0.0 < q_hair < Q.FORCE_CLOSURE_MARGIN / 10
+    assert not Q.force_closed(q_hair) and Q.force_closed(q_hair, margin=0.0)
+    assert not Q.force_closed(float(Q.l1_quality(p, n, **args)))
+    np.testing.assert_array_equal(Q.force_closed(np.array([np.nan, -1.0, 0.0, 1.0])),
+                                  [False, False, False, True])
+    nan = Q.force_closed(jnp.float32(jnp.nan))
+    assert nan.dtype == jnp.bool_ and not nan
 
 
 # ---------------------------------------------------------------------------------------
