@@ -40,8 +40,6 @@ from fsjax.quality import force_closed
 from fsjax.quality import l1_quality
 from fsjax.quality import l1_quality_exact
 from fsjax.quality import l1_quality_unchecked
-from fsjax.quality import FORCE_CLOSURE_MARGIN
-from fsjax.quality import force_closed
 from fsjax.scene import ObjectModel
 from fsjax.scene import ObjectSettings
 from fsjax.scene import SceneSettings
@@ -94,8 +92,6 @@ __all__ = [
     "l1_quality",
     "l1_quality_exact",
     "l1_quality_unchecked",
-    "FORCE_CLOSURE_MARGIN",
-    "force_closed",
     "ObjectModel",
     "ObjectSettings",
     "SceneSettings",

@@ -22,6 +22,7 @@ Shapes: C grasps, J hand joints, U actuators.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 from pathlib import Path
 
@@ -57,7 +58,8 @@ class DynamicSettings:
     open_angle: float = 0.2  # rad, the pre-grasp opens every flexion joint by this much
     approach_time: float = 0.4  # s, targets move from the pre-grasp to the realised joints
     squeeze_time: float = 0.4  # s, then on to the squeeze targets
-    squeeze: float = 0.3  # rad added to the target of every flexion joint (grip force)
+    squeeze: float = 0.1  # rad past the realised joints: ~12 mm of fingertip travel into the object
+
     hold_time: float = 2.0  # s under the load, per direction
     max_displacement: float = 0.02  # m of centre-of-mass travel allowed (DexGraspBench: 0.05)
     max_rotation_deg: float = 15.0  # deg of object rotation allowed
@@ -87,10 +89,12 @@ class DynamicScene:
     @staticmethod
     def build(rz, scene_settings=None, settings: DynamicSettings = DynamicSettings()) -> "DynamicScene":
         """The scene of a :class:`fsjax.realisation.Realiser` (its hand and object)."""
-        from fsjax.scene import SceneSettings, scene_model
+        from fsjax.scene import SceneSettings, scene_spec
 
         scene_settings = SceneSettings() if scene_settings is None else scene_settings
-        model = scene_model(rz.hand, rz.obj, scene_settings)
+        # Compiled from its MJCF text, as the saved scene is read back: the text rounds numbers,
+        # and contact simulations amplify a difference in the seventh digit.
+        model = mujoco.MjModel.from_xml_string(scene_spec(rz.hand, rz.obj, scene_settings).to_xml())
         flex_joints = np.concatenate([rz.prox_joint, rz.dist_joint])
         ds = DynamicScene.from_model(model, rz.hand.joint_names, flex_joints, settings)
         return dataclasses.replace(ds, scene_settings=scene_settings)
@@ -147,22 +151,15 @@ def _quat_angle(q, q0):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
-def make_dynamic_kernel(ds: DynamicScene):
-    """Jitted, vmapped MJX dynamic test.
-
-    ``kernel(hand_pos (C,3), hand_quat (C,4), qpos_pregrasp (C,J), ctrl_pregrasp (C,U),
-    ctrl_grasp (C,U), ctrl_squeeze (C,U)) -> (displacement (C,6), rotation (C,6), settle (C,))``:
-    the largest centre-of-mass travel (m) and rotation (rad) of the object during the hold of
-    each direction, measured from its pose after the squeeze, and how far closing and
-    squeezing moved it (m).
-    """
-    m = mjx.put_model(ds.model)
+@functools.partial(jax.jit, static_argnames=("steps", "object_body", "object_adr", "hand_adr"))
+def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
+                   steps: tuple, object_body: int, object_adr: int, hand_adr: tuple):
+    """The MJX test of a batch of grasps in scene ``m`` (an ``mjx.Model``, an argument so that
+    every scene of the same structure shares the compile); see :func:`make_dynamic_kernel`."""
+    na, ns, nh = steps
+    ob, oadr = object_body, object_adr
+    adr = jnp.asarray(hand_adr)
     d0 = mjx.make_data(m)
-    ob, oadr = ds.object_body, ds.object_qpos_adr
-    adr = jnp.asarray(ds.hand_qpos_adr)
-    qpos0 = jnp.asarray(ds.model.qpos0, jnp.float32)
-    na, ns, nh = ds.settings.steps(ds.model.opt.timestep)
-    forces = jnp.asarray(ds.load * DIRECTIONS, jnp.float32)
     fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
     fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
 
@@ -197,7 +194,25 @@ def make_dynamic_kernel(ds: DynamicScene):
         dmax, rmax = jax.vmap(hold)(forces)
         return dmax, rmax, jnp.linalg.norm(com0 - start)
 
-    return jax.jit(jax.vmap(one))
+    return jax.vmap(one)(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze)
+
+
+def make_dynamic_kernel(ds: DynamicScene):
+    """The MJX dynamic test of a scene as a function of a batch of grasps.
+
+    ``kernel(hand_pos (C,3), hand_quat (C,4), qpos_pregrasp (C,J), ctrl_pregrasp (C,U),
+    ctrl_grasp (C,U), ctrl_squeeze (C,U)) -> (displacement (C,6), rotation (C,6), settle (C,))``:
+    the largest centre-of-mass travel (m) and rotation (rad) of the object during the hold of
+    each direction, measured from its pose after the squeeze, and how far closing and
+    squeezing moved it (m).  The six directions fork from one closing: the simulation is
+    deterministic, so this equals resetting and closing again for each.
+    """
+    m = mjx.put_model(ds.model)
+    qpos0 = jnp.asarray(ds.model.qpos0, jnp.float32)
+    forces = jnp.asarray(ds.load * DIRECTIONS, jnp.float32)
+    static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
+                  object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr))
+    return lambda *args: _dynamic_batch(m, qpos0, forces, *args, **static)
 
 
 def _verdict(settings: DynamicSettings, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:

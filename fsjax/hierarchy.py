@@ -206,11 +206,17 @@ class FingertipHierarchy:
         return np.sort(np.concatenate(
             [[node], self.siblings(level, node), self.cousins(level, node)])).astype(np.int64)
 
-    def packed(self) -> PackedHierarchy:
-        """Packs levels ``0..l-1`` into a :class:`PackedHierarchy` (see docs/INTERFACES.md)."""
+    def packed(self, width: int | None = None) -> PackedHierarchy:
+        """Packs levels ``0..l-1`` into a :class:`PackedHierarchy` (see docs/INTERFACES.md).
+
+        ``width``: pad every level to at least this many nodes (Z), so that problems of
+        different sizes share one compiled search kernel; default the level-0 size.
+        """
         l = self.num_levels
         sizes = self.level_sizes
-        width = sizes[0]
+        if width is not None and (not isinstance(width, (int, np.integer)) or width < 1):
+            raise ValueError(f"width must be a positive integer, got {width!r}")
+        width = max(sizes[0], int(width or 0))
         positions = np.zeros((l, width, 3), np.float32)
         normals = np.zeros((l, width, 3), np.float32)
         valid = np.zeros((l, width), bool)
@@ -238,7 +244,8 @@ class FingertipHierarchy:
                 last = np.searchsorted(grand, grand, side="right")
                 nbr_start[i, :z] = first
                 nbr_count[i, :z] = last - first
-        unit_index = np.asarray(self.unit_index, np.int32)
+        unit_index = np.full(width, -1, np.int32)
+        unit_index[:sizes[0]] = self.unit_index
         return PackedHierarchy(
             positions=positions, normals=normals, size=np.asarray(sizes[:l], np.int32),
             valid=valid, parent=parent, child_start=child_start, child_count=child_count,

@@ -118,16 +118,6 @@ _EXACT_ZERO = 1e-12
 _EXACT_CHECK = 1e-8
 
 BARRIERS = ("edge_factors", "gon_factors", "values")  # QualitySettings.enumeration_barriers
-
-# Force closure is Q > this: the grasp resists every wrench of this norm per unit of total normal
-# force (forces of 1e-3, torques of 1e-3 times the torque scale), far above float32 rounding.
-FORCE_CLOSURE_MARGIN = 1e-3
-
-
-def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN) -> np.ndarray:
-    """Force-closure verdict of qualities ``q`` (...): Q > ``margin``; NaN is not force closed."""
-    q = np.asarray(q, np.float64)
-    return np.nan_to_num(q, nan=-np.inf) > margin
 METHODS = ("auto", "enumerate", "enumerate_bound", "enumerate6", "walk", "sample")
 
 

@@ -79,10 +79,14 @@ class ReachabilitySettings:
 
     A configuration q, uniform within the hand's grasp range (``Hand.grasp_lower`` /
     ``grasp_upper``; for the Barrett hand the limits of the authors' planner), is kept iff
-      * its pads can hold an object between them: the K pad contacts (fingertip sites with
-        their push normals) are force closed at the problem's friction coefficient μ (exact
-        Q_μ above ``quality.FORCE_CLOSURE_MARGIN``, torques about the fingertips' centroid
-        over their largest distance from it);
+      * its pads can hold an object between them with friction in reserve: the K pad
+        contacts (fingertip sites with their push normals) are force closed at
+        ``friction_reserve`` times the problem's friction coefficient μ (Q above
+        ``quality.FORCE_CLOSURE_MARGIN``, torques about the fingertips' centroid over their
+        largest distance from it).  A realised grasp's contact normals are its pads' (a pad
+        face touches where the surface is tangent to it), so this is the friction a grasp
+        realised from the sample needs; DexGraspBench judges force closure at half the
+        simulated μ for the same reason;
       * the palm is clear of the grasp: the fingertips, their centroid and the midpoints of
         every pair of them are at least ``palm_clearance`` from every geom not on a finger;
       * it is not degenerate: every pair of fingertips is at least ``min_distance`` apart;
@@ -98,6 +102,7 @@ class ReachabilitySettings:
     normal_code: str = "difference"  # the code's normal half (NORMAL_CODES)
     min_distance: float = 0.01  # metres between any two fingertips
     palm_clearance: float = 0.01  # metres from the grasp to the palm and knuckles
+    friction_reserve: float = 0.5  # the pads' force closure is judged at this fraction of μ
     seed: int = 0
     batch: int = 65_536  # candidates per rejection round (host memory only)
 
@@ -304,13 +309,21 @@ def _palm_clearance_fn(hand: Hand):
 
 
 def _pads_force_closed(pos: np.ndarray, nrm: np.ndarray, mu: float) -> np.ndarray:
-    """(n,) bool: the pad contacts (n, K, 3) are force closed at μ (batched Q, exact for K = 3).
+    """(n,) bool: the pad contacts (n, K, 3) can hold an object at friction μ.
 
-    Each grasp is moved to its fingertips' centroid and scaled by their largest distance from
-    it, so that one call serves all (the torque scale of each is its own size).
+    K >= 3: force closed (batched Q, exact for K = 3), each grasp moved to its fingertips'
+    centroid and scaled by their largest distance from it, so that one call serves all (the
+    torque scale of each is its own size).  K = 2, where point contacts never resist the torque
+    about the line through them: antipodal, each push direction within the friction cone about
+    the line to the other fingertip.
     """
     from fsjax import quality
 
+    if pos.shape[1] == 2:
+        e = pos[:, 1] - pos[:, 0]
+        e = e / np.maximum(np.linalg.norm(e, axis=-1, keepdims=True), 1e-12)
+        cos = np.minimum(np.sum(nrm[:, 0] * e, axis=-1), -np.sum(nrm[:, 1] * e, axis=-1))
+        return cos > 1.0 / np.sqrt(1.0 + mu * mu)
     centroid = pos.mean(axis=1, keepdims=True)
     size = np.linalg.norm(pos - centroid, axis=-1).max(axis=1)[:, None, None]
     q = np.asarray(quality.l1_quality((pos - centroid) / np.maximum(size, 1e-9), nrm, center=np.zeros(3),
@@ -374,7 +387,7 @@ def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySet
             idx = idx[np.asarray(clearance(jnp.asarray(q[idx], jnp.float32))) >= settings.palm_clearance]
             passed[1] += idx.size
             if idx.size:
-                idx = idx[_pads_force_closed(pos[idx], nrm[idx], mu)]
+                idx = idx[_pads_force_closed(pos[idx], nrm[idx], settings.friction_reserve * mu)]
             passed[2] += idx.size
             idx = idx[~_self_collision(hand, q[idx] @ hand.coupling.T + hand.coupling_offset)]
             passed[3] += idx.size

@@ -829,16 +829,39 @@ def _padded_calls(fn, args, chunk: int):
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
 
 
+_SHARED_KERNELS: dict = {}
+
+
+def _shared_kernels(rz: Realiser):
+    """Jitted collision check and realisation taking the object's spheres as arguments, one
+    pair per hand, settings and sphere count: every object of that size reuses the compile."""
+    key = (id(rz.hand), rz.settings, int(rz.radii.shape[0]))
+    if key not in _SHARED_KERNELS:
+        template = rz  # only its hand, settings and static tables are read inside
+
+        def bound(centres, radii):
+            return dataclasses.replace(template, centres=centres, radii=radii)
+
+        check = jax.jit(lambda c, r, t, tips, q: make_collision_check(bound(c, r))(t, tips, q))
+        realise = jax.jit(jax.vmap(lambda c, r, a, b, q: realise_one(bound(c, r), Problem(a, b, q)),
+                                   in_axes=(None, None, 0, 0, 0)))
+        _SHARED_KERNELS[key] = (check, realise)
+    return _SHARED_KERNELS[key]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Kernels:
-    """The compiled pieces realisation runs (built once per Realiser, reused across rounds)."""
+    """The compiled pieces realisation runs, bound to one object's spheres."""
 
-    check: object  # jitted make_collision_check
-    realise: object  # jitted make_realise_kernel
+    check: object  # (targets, tips, q) -> free, the collision check of make_collision_check
+    realise: object  # (targets, tips, q0) -> Outcome, realise_one vmapped
 
     @staticmethod
     def build(rz: Realiser) -> "Kernels":
-        return Kernels(check=jax.jit(make_collision_check(rz)), realise=make_realise_kernel(rz))
+        check, realise = _shared_kernels(rz)
+        c, r = rz.centres, rz.radii
+        return Kernels(check=lambda t, tips, q: check(c, r, t, tips, q),
+                       realise=lambda a, b, q: realise(c, r, a, b, q))
 
 
 def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -52,10 +52,10 @@ class ObjectSettings:
     cloud (half of them) and then greedily where the union's surface is farthest from the cloud.
     """
 
-    num_spheres: int = 192  # S, spheres in the union
+    num_spheres: int = 384  # S, spheres in the union
     max_radius: float = 0.05  # m, cap of a sphere's radius (a partial cloud has no far side)
     min_radius: float = 0.002  # m, floor (noise and thin shells)
-    exclude: float = 0.004  # m, cloud points this close to a sphere's tangent point are ignored
+    exclude: float = 0.001  # m, cloud points this close to a sphere's tangent point are ignored
     shrink_iters: int = 24  # iterations of the shrinking-ball radius update
     neighbours: int = 24  # cloud points tested per shrinking-ball iteration
     max_points: int = 20000  # a larger cloud is subsampled (deterministically) before fitting

@@ -114,8 +114,8 @@ def default_memo_tuples() -> int:
     return MEMO_TUPLES_CPU if jax.default_backend() == "cpu" else MEMO_TUPLES_ACCELERATOR
 
 
-PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units
-CODE_POSITION_WEIGHT = 5.0  # the authors' weight of code distances, per metre
+PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis scaled to [0, 1])
+DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
 
 
 @jax.tree_util.register_dataclass
@@ -128,16 +128,18 @@ class Params:
     residual_threshold: jax.Array  # final check (b): largest accepted exact residual
 
     @staticmethod
-    def default(zeta: float = 3e-3, alpha: float = PAPER_ALPHA * CODE_POSITION_WEIGHT,
+    def default(zeta: float = 3e-3, alpha: float = DEFAULT_ALPHA,
                 residual_threshold: float = 0.03) -> "Params":
-        """The defaults: ζ from the sweep (experiments/search_experiments.py), the paper's α.
+        """The defaults: ζ from the sweep (experiments/search_experiments.py), α = 5.
 
-        The paper's α = 0.4 weights R measured in the authors' code, whose fingertip
-        distances carry a weight of 5 per metre (``code_position_weight: 5.0`` in
-        kth-ros-pkg/hfts_grasp_planner, models/barrett/hand_config.yaml).  Our code keeps
-        distances in metres (:mod:`fsjax.reachability`), so the same trade-off is
-        α = 0.4 x 5 = 2.0 here.  The residual threshold, which the paper does not give, is
-        30 mm of code distance.
+        The paper's α = 0.4 weights R measured in the authors' code, whose every axis the
+        planner scales to [0, 1] by the range of the manifold's codes (kth-ros-pkg/
+        hfts_grasp_planner, ``ReachabilityKDTree``).  Our code keeps metres; the precision-grasp
+        manifold's axes span 0.1 to 0.24 m, so the paper's trade-off is α of about 2 to 4 per
+        metre here.  Measured on the bunny at r1 (experiments/results/grasps_that_hold.md), α = 5
+        makes 4x as many hypotheses reachable as α = 2 at a small cost in Q, and larger values
+        gain little more while the chains collapse onto fewer grasps.  The residual threshold,
+        which the paper does not give, is 30 mm of code distance.
         """
         f = jnp.float32
         return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold))
@@ -543,7 +545,7 @@ class Problem:
 
 def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
             mu: float = DEFAULT_MU, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
-            memo_tuples: Optional[int] = None, progress: bool = False) -> Problem:
+            memo_tuples: Optional[int] = None, pad_units: Optional[int] = None, progress: bool = False) -> Problem:
     """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
 
     Args:
@@ -559,6 +561,9 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         this many (SearchData.memo; 0: none).  Exact, and a chain on those levels then pays a
         lookup per evaluation.  None: :func:`default_memo_tuples` (2^16 on a CPU: the top
         level, 20^3 tuples for the Barrett hand; 2^20 on an accelerator: also the next).
+      pad_units: pad the packed hierarchy to at least this many nodes per level, so that
+        problems of different sizes share one compiled search kernel (their memo tables must
+        have the same shapes too, e.g. only the top level's).
 
     The manifold is cached on disk (keyed by hand and settings); the rest is rebuilt, which
     takes about a second for the bunny, and the memo tables (the bunny's top level: about 9 s
@@ -581,7 +586,7 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         mu=float(mu), verbose=progress)
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
-    data = _search_data(tree.packed(), cloud, mu, manifold, num_edges)
+    data = _search_data(tree.packed(pad_units), cloud, mu, manifold, num_edges)
     data = build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
 

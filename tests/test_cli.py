@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from fsjax.cli import main
+from fsjax.grasps import Reason
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings):
@@ -13,23 +15,41 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings)
                "--rounds", "2", "--manifold-samples", str(small_manifold_settings.num_samples),
                "--out", str(out)])
     printed = capsys.readouterr().out
-    assert "accepted by final check" in printed and "rounds per accepted grasp" in printed
+    for stage in ("hypotheses (all rounds)", "reachable (R <= threshold)", "realised, pads only",
+                  "accepted chains", "dynamically stable", "rounds per accepted grasp"):
+        assert stage in printed
+    assert rc == 0
     assert (out / "fingertip_space_bunny.png").stat().st_size > 10_000
+    assert (out / "best_grasps.png").stat().st_size > 10_000
     with np.load(out / "grasps" / "grasps.npz") as z:
         accepted = z["accepted"]
         assert accepted.shape == (16,) and z["positions"].shape == (16, 3, 3)
         assert np.all((z["rounds"] >= 1) & (z["rounds"] <= 2))
-        # every rejected chain says why; accepted ones carry an exact positive Q
+        assert accepted.any()
+        # every rejected chain says why; accepted ones are realised with force-closed contacts
         assert np.all(z["reason"][~accepted] > 0)
-        assert np.all(z["quality"][accepted] > 0)
-    # the exit status says whether anything was found, and so does the printout
-    assert rc == (0 if accepted.any() else 1)
-    if accepted.any():
-        assert "realised, pads only" in printed
-    else:
-        assert "none found" in printed
+        assert np.all(z["quality"][accepted] > 1e-3) and np.all(z["quality_realised"][accepted] > 1e-3)
+        assert np.all(z["realised_reason"][accepted] != Reason.NOT_FORCE_CLOSED)
+        # the funnel is stored with the batch, each stage no larger than the one before
+        f = [int(z[f"funnel_{k}"]) for k in ("hypotheses", "force_closed", "reachable", "collision_free",
+                                               "realised", "realised_force_closed", "accepted")]
+        assert all(a >= b for a, b in zip(f, f[1:])) and f[-1] == accepted.sum()
+        assert int(z["funnel_dynamic"]) == int(z["dynamic_stable"].sum())
+        assert float(z["friction"]) == 0.5
 
 
 def test_synthesize_bad_input_is_a_clear_error(capsys):
     assert main(["synthesize", "--object", "bunny", "--chains", "0", "--no-realise"]) == 2
     assert "num_chains must be >= 1" in capsys.readouterr().err
+
+
+def test_an_object_without_units_ends_with_a_saved_verdict(tmp_path, capsys):
+    """A pebble smaller than the pad: no fingertip unit, so no grasp; the batch still saves."""
+    path = tmp_path / "pebble.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.006).export(path)
+    rc = main(["synthesize", "--object", str(path), "--chains", "4", "--out", str(tmp_path / "out")])
+    printed = capsys.readouterr().out
+    assert rc == 1 and "none found" in printed and "no fingertip unit" in printed
+    with np.load(tmp_path / "out" / "grasps" / "grasps.npz") as z:
+        assert np.all(z["reason"] == Reason.NO_UNITS) and not z["accepted"].any()
+        assert int(z["funnel_chains"]) == 4 and int(z["funnel_accepted"]) == 0

@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 import fsjax.reachability as reach
+from fsjax import quality
 from fsjax.hand import barrett, synthetic_hand
 from fsjax.reachability import (FieldSettings, ReachabilitySettings, build_distance_field,
                                 build_manifold, encode, encode_np, load_or_build_manifold,
@@ -18,6 +19,7 @@ from fsjax.reachability import (FieldSettings, ReachabilitySettings, build_dista
 
 ENC_TOL = 1e-6  # float32 encode vs float64 reference, metres
 RES_TOL = 2e-6  # float32 exact residual vs cKDTree float64 distance, metres
+MU = 0.5  # the friction coefficient the test manifolds are sampled at
 
 HANDS = {"barrett": barrett, "synthetic_2": lambda: synthetic_hand(2),
          "synthetic_4": lambda: synthetic_hand(4)}
@@ -30,7 +32,7 @@ def manifolds():
     for name, make in HANDS.items():
         settings = ReachabilitySettings(num_samples=6000 if name == "barrett" else 3000,
                                         batch=8192)
-        out[name] = build_manifold(make(), settings, FieldSettings(bins=6))
+        out[name] = build_manifold(make(), settings, FieldSettings(bins=6), mu=MU)
     return out
 
 
@@ -62,6 +64,13 @@ def test_encode_matches_reference_and_is_rigid_invariant(k):
     rot = Rotation.random(random_state=k).as_matrix()
     moved = encode_np(p @ rot.T + np.array([0.3, -1.0, 2.0]), n @ rot.T)
     np.testing.assert_allclose(moved, ref, atol=1e-12)
+    # the opposition code: (n_0 - n_1) . e_01, e_01 the unit vector from p_0 to p_1
+    opp = encode_np(p, n, normal_code="opposition")
+    e = (p[:, 1] - p[:, 0]) / np.linalg.norm(p[:, 1] - p[:, 0], axis=-1, keepdims=True)
+    np.testing.assert_allclose(opp[:, half], reach.NORMAL_WEIGHT * np.sum((n[:, 0] - n[:, 1]) * e, -1), atol=1e-12)
+    got = jax.jit(lambda a, b: encode(a, b, normal_code="opposition"))(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32))
+    np.testing.assert_allclose(np.asarray(got), opp, atol=ENC_TOL)
+    np.testing.assert_allclose(encode_np(p @ rot.T + 1.0, n @ rot.T, normal_code="opposition"), opp, atol=1e-12)
 
 
 def test_encode_bad_input():
@@ -81,17 +90,29 @@ def test_samples_are_feasible(name, manifolds):
     s = man.settings
     q = np.asarray(man.joints, np.float64)
     assert man.size == s.num_samples and q.shape == (s.num_samples, hand.num_actuated)
-    assert np.all(q >= hand.lower) and np.all(q <= hand.upper)
+    assert np.all(q >= hand.grasp_lower) and np.all(q <= hand.grasp_upper)
     pos, nrm = np.asarray(man.positions, np.float64), np.asarray(man.normals, np.float64)
     # poses are the fingertip poses of the joints, codes their encoding
     fk_p, fk_n = jax.vmap(hand.fingertip_poses)(jnp.asarray(q[:200], jnp.float32))
     np.testing.assert_allclose(pos[:200], fk_p, atol=1e-5)
     np.testing.assert_allclose(nrm[:200], fk_n, atol=1e-5)
     np.testing.assert_allclose(np.asarray(man.codes), encode_np(pos, nrm, s.normal_weight), atol=1e-5)
-    # pads face the centroid, fingertips apart
-    to_c = pos.mean(1, keepdims=True) - pos
-    cos = np.sum(to_c * nrm, -1) / np.linalg.norm(to_c, axis=-1)
-    assert cos.min() >= s.min_facing_cos - 1e-5
+    # the pads hold an object with friction in reserve (exact reference for K = 3)
+    mu = s.friction_reserve * man.mu
+    if hand.num_fingers == 3:
+        c = pos[:60].mean(1, keepdims=True)
+        size = np.linalg.norm(pos[:60] - c, axis=-1).max(1)[:, None, None]
+        qual = quality.l1_quality_exact((pos[:60] - c) / size, nrm[:60], center=np.zeros(3), mu=mu, radius=1.0)
+        assert np.all(qual > quality.FORCE_CLOSURE_MARGIN - 1e-5)
+    if hand.num_fingers == 2:
+        e = (pos[:, 1] - pos[:, 0]) / np.linalg.norm(pos[:, 1] - pos[:, 0], axis=-1, keepdims=True)
+        assert np.sum(nrm[:, 0] * e, -1).min() >= 1 / np.sqrt(1 + mu * mu) - 1e-5
+    # the palm clear of the grasp
+    xpos, xmat, site = jax.vmap(lambda qq: hand.link_frames(hand.qpos(qq)))(jnp.asarray(q[:100], jnp.float32))
+    palm = np.flatnonzero(hand.geometry.finger < 0)
+    if palm.size:
+        dist = jax.vmap(lambda a, b, c: hand.geometry.distances(a, b, reach._grasp_points(c), palm))(xpos, xmat, site)
+        assert float(np.min(dist)) >= s.palm_clearance - 1e-5
     i, j = np.triu_indices(hand.num_fingers, 1)
     assert np.linalg.norm(pos[:, i] - pos[:, j], axis=-1).min() >= s.min_distance - 1e-6
     # no self-collision (recheck with MuJoCo)
@@ -107,11 +128,17 @@ def test_samples_are_feasible(name, manifolds):
 def test_sampler_rejects_and_is_deterministic():
     hand = barrett()
     s = ReachabilitySettings(num_samples=500, batch=2048, seed=3)
-    a, b = sample_manifold(hand, s), sample_manifold(hand, s)
+    a, b = sample_manifold(hand, s, mu=MU), sample_manifold(hand, s, mu=MU)
     np.testing.assert_array_equal(a["joints"], b["joints"])
     assert 0.05 < a["acceptance"] < 0.8  # some configurations are infeasible
-    c = sample_manifold(hand, dataclasses.replace(s, seed=4))
+    # each rule keeps a subset of the one before it; force closure rejects the most
+    surv = a["survival"]
+    assert np.all(np.diff(surv) <= 0) and surv[-1] == pytest.approx(a["acceptance"])
+    assert surv[2] < 0.8 * surv[1]
+    c = sample_manifold(hand, dataclasses.replace(s, seed=4), mu=MU)
     assert not np.allclose(a["joints"], c["joints"])
+    # less friction, fewer configurations can hold
+    assert sample_manifold(hand, s, mu=0.2)["acceptance"] < a["acceptance"]
     # the self-collision filter is live: a fully closed hand collides
     assert reach._self_collision(hand, (hand.coupling @ hand.upper)[None])[0]
 
@@ -378,7 +405,7 @@ def test_cache_roundtrip(tmp_path, monkeypatch):
     hand = synthetic_hand(2)
     s = ReachabilitySettings(num_samples=400, batch=1024)
     fs = FieldSettings(bins=8)
-    a = load_or_build_manifold(hand, s, fs)
+    a = load_or_build_manifold(hand, s, fs, mu=MU)
     files = sorted(p.name for p in (tmp_path / "reachability").iterdir())
     assert len(files) == 2 and all(f.endswith(".npz") for f in files)
 
@@ -387,13 +414,15 @@ def test_cache_roundtrip(tmp_path, monkeypatch):
 
     monkeypatch.setattr(reach, "sample_manifold", no_build)
     monkeypatch.setattr(reach, "build_distance_field", no_build)
-    b = load_or_build_manifold(hand, s, fs)
+    b = load_or_build_manifold(hand, s, fs, mu=MU)
     for f in ("codes", "joints", "positions", "normals"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
     np.testing.assert_array_equal(np.asarray(a.field.values), np.asarray(b.field.values))
     assert a.key == b.key
     with pytest.raises(AssertionError, match="rebuilt"):  # other settings: another key
-        load_or_build_manifold(hand, dataclasses.replace(s, seed=1), fs)
+        load_or_build_manifold(hand, dataclasses.replace(s, seed=1), fs, mu=MU)
+    with pytest.raises(AssertionError, match="rebuilt"):  # another friction: another key
+        load_or_build_manifold(hand, s, fs, mu=2 * MU)
 
 
 # -- bad input ----------------------------------------------------------------------------------------
@@ -408,7 +437,9 @@ def test_bad_input(manifolds):
     with pytest.raises(ValueError, match="wrong number of fingers"):
         query_grasps(man, np.zeros((2, 4, 3)), np.ones((2, 4, 3)))
     with pytest.raises(ValueError, match="empty manifold"):
-        sample_manifold(barrett(), ReachabilitySettings(num_samples=0))
+        sample_manifold(barrett(), ReachabilitySettings(num_samples=0), mu=MU)
+    with pytest.raises(ValueError, match="mu > 0"):
+        sample_manifold(barrett(), ReachabilitySettings(num_samples=10), mu=0.0)
     with pytest.raises(ValueError, match="empty manifold"):
         query_exact(dataclasses.replace(man, codes=man.codes[:0]), np.zeros((2, 6), np.float32))
     with pytest.raises(ValueError, match="empty manifold"):

@@ -13,19 +13,22 @@ import numpy as np
 import pytest
 import trimesh
 
+from fsjax import dynamic as D
 from fsjax import realisation as R
-from fsjax.grasps import GraspBatch
+from fsjax import reachability
+from fsjax.grasps import GraspBatch, Reason
 from fsjax.hand import barrett
 from fsjax.scene import ObjectSettings, SceneSettings, object_model
 
 ATOL = 2e-5  # float32 kernels vs float64 references
+MU = 0.5  # friction coefficient of the test objects
 
 
 def _ball(radius=0.035, centre=(0.0, 0.0, 0.15), n=1500, spheres=24):
     rng = np.random.default_rng(0)
     u = rng.normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return object_model(np.asarray(centre) + radius * u, u, name="ball",
+    return object_model(np.asarray(centre) + radius * u, u, name="ball", mu=MU,
                         settings=ObjectSettings(num_spheres=spheres, max_radius=0.05), use_cache=False)
 
 
@@ -33,7 +36,7 @@ def _block(zc=0.15, half_y=0.03, spheres=48):
     box = trimesh.creation.box(extents=[0.08, 2 * half_y, 0.08])
     box.apply_translation([0, 0, zc])
     pts, fi = trimesh.sample.sample_surface_even(box, 2000, seed=0)
-    return object_model(pts, box.face_normals[fi], name="block", mesh=box,
+    return object_model(pts, box.face_normals[fi], name="block", mesh=box, mu=MU,
                         settings=ObjectSettings(num_spheres=spheres, max_radius=0.05, exclude=0.002),
                         use_cache=False)
 
@@ -154,68 +157,120 @@ def consistent(ball_rz):
 
 
 def _self_consistent(rz):
-    """Planned contacts = where the closing hand touches; tips and joints of that hand."""
+    """Planned contacts = where the closing hand touches; tips, pad normals and joints of that hand."""
     c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.5, 0.5, 0.5]))
     ct = R._contacts(rz, c, rz.centres)
     q = np.asarray(c.qpos)
     qa = np.array([0.0, q[rz.prox_joint[0]], q[rz.prox_joint[1]], q[rz.prox_joint[2]]])
-    return np.asarray(ct.positions, float), np.asarray(c.site, float), qa
+    tips, pads = rz.hand.fingertip_poses_qpos(jnp.asarray(q, jnp.float32))
+    return (np.asarray(ct.positions, float), np.asarray(ct.normals, float), np.asarray(tips, float),
+            np.asarray(pads, float), qa)
 
 
-def _batch(pos, sample, joints):
+def _manifold(hand, tips, pads, joints):
+    """A manifold of the given samples (M, K, 3), (M, A), for realisation's candidates."""
+    s = reachability.ReachabilitySettings(num_samples=len(tips))
+    data = dict(joints=joints, positions=tips, normals=pads, codes=reachability.encode_np(tips, pads))
+    return reachability._to_device(data, None, hand, s, None, f"test{len(tips)}", MU)
+
+
+def _batch(pos, nrm, sample, joints):
     C = len(pos)
-    return GraspBatch(units=np.zeros((C, 3), np.int32), positions=pos, normals=np.zeros_like(pos),
+    return GraspBatch(units=np.zeros((C, 3), np.int32), positions=pos, normals=nrm,
                       quality=np.zeros(C), residual=np.zeros(C), theta=np.zeros(C), sample=sample,
                       joints=joints, accepted=np.ones(C, bool), rounds=np.ones(C, np.int32),
-                      reason=np.zeros(C, np.int8), object_name="ball")
+                      reason=np.zeros(C, np.int8), object_name="ball", mu=MU)
 
 
 @pytest.fixture(scope="module")
 def ball_realised(ball_rz, consistent):
-    targets, tips, qa = consistent
-    pos = np.stack([targets] * 4)
+    targets, normals, tips, pads, qa = consistent
+    # samples: the closing hand itself, and the same hand opened a little (farther in code)
+    rng = np.random.default_rng(4)
+    qs = [qa] + [np.clip(qa + np.r_[0.0, rng.uniform(-0.2, 0.0, 3)], 0, None) for _ in range(5)]
+    fk = [ball_rz.hand.fingertip_poses(jnp.asarray(q, jnp.float32)) for q in qs]
+    man = _manifold(ball_rz.hand, np.stack([np.asarray(f[0], float) for f in fk]),
+                    np.stack([np.asarray(f[1], float) for f in fk]), np.stack(qs))
+    pos = np.stack([targets] * 3)
+    nrm = np.stack([normals] * 3)
     pos[1] += 0.05  # off the object
     pos[2, 0, 0] = np.nan  # not a number
-    joints = np.stack([qa] * 4)
-    b = _batch(pos, np.array([0, 0, 0, 7]), joints)  # grasp 3: no such manifold sample
-    return R.realise(b, ball_rz, tips[None], chunk=4), targets, tips
+    return R.realise(ball_rz, man, pos, nrm, chunk=4), man, targets
+
+
+def test_candidates_are_the_nearest_samples_per_finger_assignment(ball_rz, ball_realised, consistent):
+    _, man, _ = ball_realised
+    targets, normals, *_ = consistent
+    hand = ball_rz.hand
+    sample, perm, resid = R.candidates(man, hand.symmetries, targets[None], normals[None], 3)
+    assert sample.shape == perm.shape == resid.shape == (1, 3 * len(hand.symmetries))
+    codes = np.asarray(man.codes, np.float64)
+    for j, p in enumerate(hand.symmetries):
+        q = reachability.encode_np(targets[None][:, list(p)], normals[None][:, list(p)])[0]
+        d = np.linalg.norm(codes - q, axis=1)
+        np.testing.assert_array_equal(sample[0, 3 * j:3 * j + 3], np.argsort(d, kind="stable")[:3])
+        np.testing.assert_allclose(resid[0, 3 * j:3 * j + 3], np.sort(d)[:3], atol=1e-5)
+        assert np.all(perm[0, 3 * j:3 * j + 3] == j)
 
 
 def test_realise_reproduces_a_reachable_grasp_and_flags_bad_rows(ball_realised):
-    b, targets, _ = ball_realised
-    r = b.realised
-    assert list(r["reason"][1:]) == [R.OFF_OBJECT, R.OFF_OBJECT, R.ALIGN_FAILED]
-    # grasp 0 is realised with pad contacts only; the paper's verdict is then decided by Q
-    assert r["reason"][0] in (R.OK, R.NOT_FC)
-    assert r["collision_free"][0] and r["on_pad"][0].all()
+    r, _, targets = ball_realised
+    assert list(r["reason"][1:]) == [Reason.OFF_OBJECT, Reason.OFF_OBJECT]
+    # grasp 0 is realised with pad contacts only; the verdict is then decided by Q
+    assert r["reason"][0] in (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED)
+    assert r["any_free"][0] and r["any_clean"][0] and r["on_pad"][0].all()
     assert r["rho"][0] <= r["rho_init"][0] + 1e-6
     assert r["rho"][0] < 0.03  # m, the pad centre vs. contact offset of this hand/ball
     np.testing.assert_allclose(np.linalg.norm(r["contact_normals"][0], axis=1), 1.0, atol=1e-4)
     assert np.isfinite(r["quality"][0]) and np.isnan(r["quality"][1:]).all()
-    assert r["force_closed"][0] == (r["quality"][0] > 0)
+    assert r["ok"][0] == (r["quality"][0] > 1e-3)
     np.testing.assert_allclose(np.linalg.norm(r["hand_quat"], axis=1), 1.0, atol=1e-6)
+    # the chosen finger assignment permutes the contacts consistently
+    assert sorted(r["perm"][0]) == [0, 1, 2]
 
 
-def test_realise_rejects_inconsistent_shapes(ball_rz, consistent):
-    targets, tips, qa = consistent
-    b = _batch(np.stack([targets]), np.array([0]), np.stack([qa[:3]]))
-    with pytest.raises(ValueError, match="joints"):
-        R.realise(b, ball_rz, tips[None])
-    with pytest.raises(ValueError, match="manifold_positions"):
-        R.realise(_batch(np.stack([targets]), np.array([0]), np.stack([qa])), ball_rz, tips)
+def test_realised_quality_is_the_exact_reference(ball_rz, ball_realised):
+    r, _, _ = ball_realised
+    exact = R._quality.l1_quality_exact(r["contacts"][:1], r["contact_normals"][:1] /
+                                        np.linalg.norm(r["contact_normals"][:1], axis=-1, keepdims=True),
+                                        center=ball_rz.obj.com, mu=ball_rz.obj.mu, radius=ball_rz.obj.radius)
+    np.testing.assert_allclose(r["quality"][0], exact[0], atol=2e-5)
+
+
+def test_realise_rejects_inconsistent_shapes(ball_rz, ball_realised, consistent):
+    _, man, _ = ball_realised
+    targets, normals, *_ = consistent
+    with pytest.raises(ValueError, match="positions and normals"):
+        R.realise(ball_rz, man, targets[None, :2], normals[None, :2])
+    with pytest.raises(ValueError, match="positions and normals"):
+        R.realise(ball_rz, man, targets[None], normals[None, :, :2])
 
 
 def test_collision_check_sees_non_pad_contact(ball_rz, consistent):
-    targets, tips, qa = consistent
+    targets, _, tips, _, qa = consistent
     check = jax.jit(R.make_collision_check(ball_rz))
     free = check(jnp.asarray(targets[None], jnp.float32), jnp.asarray(tips[None], jnp.float32),
                  jnp.asarray(qa[None], jnp.float32))
-    # the same grasp with the fingers curled far in: links cut into the ball
+    # the same grasp with the fingers curled far in: the proximal links cut into the ball
     qa_in = qa.copy()
     qa_in[1:] = 2.2
     hit = check(jnp.asarray(targets[None], jnp.float32), jnp.asarray(tips[None], jnp.float32),
                 jnp.asarray(qa_in[None], jnp.float32))
     assert bool(free[0]) and not bool(hit[0])
+
+
+def test_shared_kernels_serve_every_object_of_one_size(hand, ball_rz):
+    other = R.Realiser.build(hand, _ball(radius=0.03, centre=(0.0, 0.01, 0.16)), ball_rz.settings)
+    assert R._shared_kernels(other) is R._shared_kernels(ball_rz)
+    # and bind each object's own spheres
+    a, b = R.Kernels.build(ball_rz), R.Kernels.build(other)
+    t = jnp.zeros((1, 3, 3), jnp.float32) + jnp.asarray([0.0, 0.0, 0.15], jnp.float32)
+    tips = jnp.asarray(np.eye(3)[None] * 0.03, jnp.float32)
+    q = jnp.zeros((1, 4), jnp.float32)
+    oa, ob = a.realise(t, tips, q), b.realise(t, tips, q)
+    assert np.asarray(oa.reason).shape == (1,)
+    # the planned contact's distance to the surface differs: each call saw its own spheres
+    assert not np.allclose(np.asarray(oa.surface_dist), np.asarray(ob.surface_dist))
 
 
 # -- dynamic test: MJX vs plain MuJoCo, and replay of saved grasps ---------------------------
@@ -225,39 +280,62 @@ def test_collision_check_sees_non_pad_contact(ball_rz, consistent):
 def dynamic_case(hand):
     obj = _block(zc=0.13, spheres=24)  # closing from open lands the pads on its top edges
     rz = R.Realiser.build(hand, obj, R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3))
-    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.0, 0.0, 0.0, 0.0]))
+    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.8, 0.0, 0.0, 0.0]))
     held = np.asarray(c.qpos, float)
-    settings = R.DynamicSettings(settle_time=0.04, phase_time=0.06, force_factor=1.0)
-    ds = R.DynamicScene.build(rz, SceneSettings(timestep=0.004), settings)
+    settings = D.DynamicSettings(approach_time=0.2, squeeze_time=0.2, hold_time=0.2)
+    ds = D.DynamicScene.build(rz, SceneSettings(), settings)
     C = 2
     realised = dict(hand_pos=np.zeros((C, 3)), hand_quat=np.tile([1.0, 0, 0, 0], (C, 1)),
-                    hand_qpos=np.stack([held, np.zeros(8)]), reason=np.array([R.OK, R.OK], np.int8))
-    b = dataclasses.replace(_batch(np.zeros((C, 3, 3)), np.zeros(C, int), np.zeros((C, 4))), realised=realised)
+                    hand_qpos=np.stack([held, np.zeros(8)]),
+                    reason=np.array([Reason.ACCEPTED, Reason.ACCEPTED], np.int8))
+    b = dataclasses.replace(_batch(np.zeros((C, 3, 3)), np.zeros((C, 3, 3)), np.zeros(C, int), np.zeros((C, 4))),
+                            realised=realised)
     return rz, ds, b
 
 
 def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     rz, ds, b = dynamic_case
-    mj = R.dynamic_test(b, rz, ds, use_mjx=False).realised
-    mx = R.dynamic_test(b, rz, ds, use_mjx=True, chunk=2).realised
+    mj = D.dynamic_test(b, rz, ds, use_mjx=False).realised
+    mx = D.dynamic_test(b, rz, ds, use_mjx=True, chunk=2).realised
     # grasp 0 holds the block; grasp 1 is an open hand: the object leaves under the first force
     assert mj["dynamic_stable"][0] and mj["displacement"][0] < ds.settings.max_displacement
     assert not mj["dynamic_stable"][1] and mj["displacement"][1] > ds.settings.max_displacement
+    assert mj["reason"][1] == Reason.DROPPED and mj["reason"][0] == Reason.ACCEPTED
     np.testing.assert_array_equal(mj["dynamic_stable"], mx["dynamic_stable"])
+    # MJX forks the six loads from one closing, MuJoCo closes again for each: the same states
     np.testing.assert_allclose(mx["displacement"][0], mj["displacement"][0], atol=3e-3)
+    np.testing.assert_allclose(mx["settle_shift"][0], mj["settle_shift"][0], atol=3e-3)
     saved = dataclasses.replace(b, realised=mj)
     saved.save(tmp_path)
     assert (tmp_path / "scene.xml").exists() and (tmp_path / "object.obj").exists()
     with np.load(tmp_path / "grasps.npz") as f:
-        for key in ("hand_pos", "hand_quat", "hand_qpos", "ctrl", "positions", "dynamic_stable", "friction"):
+        for key in ("hand_pos", "hand_quat", "hand_qpos", "qpos_pregrasp", "ctrl_pregrasp", "ctrl_grasp",
+                    "ctrl_squeeze", "positions", "dynamic_stable", "friction", "flexion_joints"):
             assert key in f.files
-    disp, rot, stable = R.replay(tmp_path)
+        assert float(f["friction"]) == MU
+    disp, rot, stable = D.replay(tmp_path)
     np.testing.assert_array_equal(stable, mj["dynamic_stable"])
     np.testing.assert_allclose(disp, mj["displacement"], atol=1e-6)
+    # the saved scene has the protocol's options
+    m = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.impratio == SceneSettings().impratio
+
+
+def test_dynamic_kernel_is_shared_by_scenes_of_one_structure(dynamic_case, hand):
+    rz, ds, _ = dynamic_case
+    other = R.Realiser.build(hand, _block(zc=0.14, spheres=24), rz.settings)
+    ds2 = D.DynamicScene.build(other, SceneSettings(), ds.settings)
+    before = D._dynamic_batch._cache_size()
+    # the shapes of the test above (two grasps), whose compile this reuses
+    args = [np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 8)), np.zeros((2, 7)), np.zeros((2, 7)),
+            np.zeros((2, 7))]
+    for scene in (ds, ds2):
+        D.make_dynamic_kernel(scene)(*[jnp.asarray(a, jnp.float32) for a in args])
+    assert D._dynamic_batch._cache_size() - before <= 1
 
 
 def test_implicit_gradient_matches_central_differences(ball_rz, consistent):
-    targets, tips, qa = consistent
+    targets, _, tips, _, qa = consistent
     rng = np.random.default_rng(5)
     prob = R.Problem(jnp.asarray(targets + rng.normal(scale=0.003, size=(3, 3)), jnp.float32),
                      jnp.asarray(tips, jnp.float32), jnp.asarray(qa, jnp.float32))

@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from fsjax.hand import barrett
-from fsjax.scene import ObjectSettings, fit_spheres, object_model, scene_model, union_sdf
+from fsjax.scene import ObjectSettings, SceneSettings, fit_spheres, object_model, scene_model, union_sdf
 
 TOL = 1e-9
 
@@ -80,9 +80,10 @@ def test_fit_spheres_rejects_bad_input(bad):
 def test_scene_compiles_with_free_object_and_filtered_collisions():
     pts, nrm = _sphere_cloud(800)
     obj = object_model(pts, nrm, name="ball", settings=ObjectSettings(num_spheres=8, max_radius=0.05),
-                       use_cache=False)
+                       mu=0.7, use_cache=False)
     hand = barrett()
-    m = scene_model(hand, obj)
+    settings = SceneSettings()
+    m = scene_model(hand, obj, settings)
     ob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
     assert m.nmocap == 1 and m.body_mocapid[1] == 0  # the hand's root body is the mocap body
     assert m.nq == hand.num_joints + 7
@@ -95,4 +96,18 @@ def test_scene_compiles_with_free_object_and_filtered_collisions():
     g_h, g_o = np.nonzero(hand_geoms)[0][0], np.nonzero(~hand_geoms)[0][0]
     assert (ct[g_h] & ca[g_o]) or (ct[g_o] & ca[g_h])
     assert not (ct[g_h] & ca[g_h]) and not (ct[g_o] & ca[g_o])
-    assert np.all(m.geom_friction[~hand_geoms, 0] == obj.mu) and np.all(m.geom_priority[~hand_geoms] == 1)
+    # the protocol's options, the problem's mu on every geom, stiff hand geoms, mixed contacts
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.impratio == settings.impratio
+    assert m.opt.timestep == settings.timestep
+    np.testing.assert_allclose(m.geom_friction[:, 0], 0.7)
+    np.testing.assert_allclose(m.geom_friction[:, 1], settings.torsional_friction)
+    assert np.all(m.geom_condim == settings.condim) and np.all(m.geom_priority == 0)
+    np.testing.assert_allclose(m.geom_solref[hand_geoms], np.tile(settings.hand_solref, (hand_geoms.sum(), 1)))
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    g = int(np.nonzero(~hand_geoms)[0][0])
+    d.qpos[-7:-4] = np.array([0.0, 0.0, 0.021]) - m.geom_pos[g]  # a sphere into the palm's wrist box
+    mujoco.mj_forward(m, d)
+    assert d.ncon > 0
+    # the contact mixes the stiff hand geom and the object's default softness
+    np.testing.assert_allclose(d.contact.solref[0], [(settings.hand_solref[0] + 0.02) / 2, 1.0])

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import search_reference as ref
-from fsjax import reachability, search
+from fsjax import quality, reachability, search
+from fsjax.grasps import Reason
 
 # One static setting for the whole file: every distinct setting is another (slow) compile.
 SETTINGS = search.SearchSettings(max_iter=12, max_children=16, trace=True)
@@ -234,9 +235,17 @@ def test_synthesize_final_check_and_restarts(problem, params):
     assert np.all((batch.rounds >= 1) & (batch.rounds <= 3))
     acc = batch.accepted
     assert acc.any(), "no grasp found on the bunny at r2 in 3 rounds"
-    # accepted grasps satisfy the final check with exact quantities
-    assert np.all(batch.quality[acc] > 0)
+    # accepted grasps satisfy the final check: force closed with the margin (the exact
+    # reference agrees with the search's Q), residual under the threshold
+    assert np.all(batch.quality[acc] > quality.FORCE_CLOSURE_MARGIN)
+    exact = quality.l1_quality_exact(batch.positions[acc], batch.normals[acc], center=problem.cloud.centroid,
+                                     mu=problem.mu, radius=problem.cloud.radius)
+    np.testing.assert_allclose(batch.quality[acc], exact, atol=2e-5)
     assert np.all(batch.residual[acc] <= float(params.residual_threshold))
+    # the funnel counts every round's hypotheses, each stage a subset of the one before
+    f = batch.stats["funnel"]
+    assert f["hypotheses"] == int(batch.rounds.sum()) >= f["force_closed"] >= f["reachable"] >= f["accepted"]
+    assert f["accepted"] == int(acc.sum()) and batch.mu == problem.mu
     # rejected chains used all rounds and carry a reason
     assert np.all(batch.rounds[~acc] == 3) and np.all(batch.reason[~acc] > 0)
     # contacts are the level-0 units, normals inward unit vectors
@@ -248,6 +257,38 @@ def test_synthesize_final_check_and_restarts(problem, params):
     codes = reachability.encode(jnp.asarray(batch.positions, jnp.float32), jnp.asarray(batch.normals, jnp.float32))
     d = np.linalg.norm(np.asarray(codes) - np.asarray(problem.manifold.codes)[batch.sample], axis=-1)
     np.testing.assert_allclose(d, batch.residual, atol=1e-5)
+
+
+def test_synthesize_realises_in_the_final_check(problem, params):
+    """With a realisation callback an accepted grasp is a realised one; its finger assignment
+    reorders the contacts, and the funnel counts each stage (a stand-in for realisation)."""
+    seen = []
+
+    def realise(positions, normals):
+        n = len(positions)
+        seen.append(positions.copy())
+        ok = np.arange(n) % 2 == 0
+        return dict(ok=ok, reason=np.where(ok, Reason.ACCEPTED, Reason.NON_PAD).astype(np.int8),
+                    perm=np.tile([1, 0, 2], (n, 1)), sample=np.full(n, 7, np.int32), joints=np.zeros((n, 4)),
+                    residual=np.full(n, 0.001), any_free=np.ones(n, bool), any_clean=ok.copy(),
+                    quality=np.where(ok, 0.1, np.nan))
+
+    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, params, SETTINGS, max_rounds=3,
+                              realise=realise)
+    acc = batch.accepted
+    assert acc.any() and not acc.all()
+    r = batch.realised
+    assert np.all(r["force_closed"][acc]) and np.all(r["quality"][acc] == 0.1)
+    assert np.all(batch.sample[acc] == 7) and np.all(batch.residual[acc] == 0.001)
+    assert np.all(batch.reason[~acc] != Reason.ACCEPTED)
+    # the realised assignment swapped fingers 0 and 1: positions and units follow it
+    pos0 = np.asarray(problem.data.positions[0], np.float64)
+    np.testing.assert_allclose(batch.positions, pos0[batch.units], atol=1e-6)
+    planned = np.concatenate(seen)
+    assert any(np.allclose(batch.positions[i], p[[1, 0, 2]]) for i in np.flatnonzero(acc) for p in planned)
+    f = batch.stats["funnel"]
+    assert f["realised_force_closed"] == f["accepted"] == int(acc.sum())
+    assert f["realised"] == f["realised_force_closed"] and f["collision_free"] == f["reachable"]
 
 
 def test_bad_input(problem, params):
@@ -264,4 +305,5 @@ def test_no_grasp_found_is_explicit(problem):
     strict = search.Params.default(residual_threshold=-1.0)
     batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, strict, SETTINGS, max_rounds=2)
     assert not batch.accepted.any()
-    assert np.all(batch.reason == search.UNREACHABLE)
+    assert np.all(np.isin(batch.reason, (Reason.UNREACHABLE, Reason.UNSTABLE)))
+    assert np.any(batch.reason == Reason.UNREACHABLE)
