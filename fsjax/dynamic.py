@@ -277,7 +277,9 @@ def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int 
     if not use_mjx:
         return dynamic_test_mujoco(ds, *args)
     kernel = make_dynamic_kernel(ds) if kernel is None else kernel
-    size = min(chunk, n)  # one compiled shape: the last chunk is padded with its first grasp
+    # One compiled shape: the last chunk is padded with its first grasp (on a CPU, a small
+    # batch is not padded up to the chunk, whose cost there grows with its size).
+    size = min(chunk, n) if jax.default_backend() == "cpu" else chunk
     outs = []
     for s in range(0, n, size):
         k = min(size, n - s)
@@ -354,12 +356,21 @@ def scene_files(rz, ds: DynamicScene) -> SceneFiles:
                       scale=getattr(obj, "scale", 1.0), flexion_joints=names)
 
 
-def replay(folder, *, use_mjx: bool = False):
+def _replay_part(args):
+    """One process's share of :func:`replay`: plain MuJoCo on the saved scene."""
+    xml_path, names, flex, settings, states = args
+    model = mujoco.MjModel.from_xml_path(xml_path)
+    ds = DynamicScene.from_model(model, names, flex, settings)
+    return _run(ds, states, False)
+
+
+def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
     """Replay saved grasps (``GraspBatch.save``) in the saved ``scene.xml``: the dynamic test.
 
     Only ``scene.xml`` and ``grasps.npz`` are read (no fsjax model objects), so this is what
-    anyone with MuJoCo can do.  Returns (displacement (C,), rotation (C,), stable (C,)) for the
-    grasps that were simulated (``displacement`` saved finite), NaN / False elsewhere.
+    anyone with MuJoCo can do.  ``rows``: the grasps to replay (default: every one that was
+    simulated, ``displacement`` saved finite); ``processes``: plain-MuJoCo worker processes.
+    Returns (displacement (C,), rotation (C,), stable (C,)), NaN / False where not replayed.
     """
     folder = Path(folder)
     model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
@@ -370,15 +381,30 @@ def replay(folder, *, use_mjx: bool = False):
                                   if k.startswith("dynamic_") and k[len("dynamic_"):] in fields})
     names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     flex = [names.index(str(n)) for n in g["flexion_joints"]]
-    ds = DynamicScene.from_model(model, names, flex, settings)
     C = len(g["hand_pos"])
     run = np.isfinite(g["displacement"]) if "displacement" in g else np.ones(C, bool)
+    idx = np.flatnonzero(run) if rows is None else np.intersect1d(np.asarray(rows, int), np.flatnonzero(run))
     disp = np.full(C, np.nan)
     rot = np.full(C, np.nan)
     stable = np.zeros(C, bool)
-    idx = np.flatnonzero(run)
     if idx.size:
-        d_, r_, _ = _run(ds, {k: g[k][idx] for k in _STATE_KEYS}, use_mjx)
+        states = {k: g[k][idx] for k in _STATE_KEYS}
+        if use_mjx:
+            ds = DynamicScene.from_model(model, names, flex, settings)
+            d_, r_, _ = _run(ds, states, True)
+        else:
+            parts = np.array_split(np.arange(idx.size), max(1, min(int(processes), idx.size)))
+            jobs = [(str(folder / "scene.xml"), names, flex, settings, {k: v[p] for k, v in states.items()})
+                    for p in parts]
+            if len(jobs) == 1:
+                outs = [_replay_part(jobs[0])]
+            else:
+                import multiprocessing
+
+                with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
+                    outs = pool.map(_replay_part, jobs)
+            d_ = np.concatenate([o[0] for o in outs])
+            r_ = np.concatenate([o[1] for o in outs])
         disp[idx], rot[idx] = d_.max(axis=1), r_.max(axis=1)
         stable[idx] = _verdict(settings, d_, r_)
     return disp, rot, stable

@@ -816,10 +816,15 @@ def candidates(manifold, symmetries, positions: np.ndarray, normals: np.ndarray,
 
 
 def _padded_calls(fn, args, chunk: int):
-    """fn on (n, ...) arrays in chunks, each padded to a power of two (at least 64, at most
-    ``chunk``) so that calls of any size share a few compiled shapes; outputs (n, ...)."""
+    """fn on (n, ...) arrays in chunks of one compiled size, the last padded; outputs (n, ...).
+
+    On an accelerator every chunk is ``chunk`` long (one compile for every round of a
+    synthesis); on a CPU, where a call's cost grows with its size, a small batch is padded only
+    to the next power of two (at least 64)."""
     n = len(args[0])
-    size = min(int(chunk), max(64, 1 << max(n - 1, 0).bit_length()))
+    size = int(chunk)
+    if jax.default_backend() == "cpu":
+        size = min(size, max(64, 1 << max(n - 1, 0).bit_length()))
     outs = []
     for s in range(0, n, size):
         k = min(size, n - s)

@@ -677,9 +677,14 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, quality: Op
     packed_pos = np.asarray(problem.data.positions[0], np.float64)
     packed_nrm = np.asarray(problem.data.normals[0], np.float64)
     positions, normals = packed_pos[units], packed_nrm[units]
+    # Padded to a power of two, so that the rounds' shrinking batches share a few compiles.
+    n = len(units)
+    pad = np.zeros(max(64, 1 << max(n - 1, 0).bit_length()) - n, np.int64)
     residual, joints, sample = _reach.query_grasps(
-        problem.manifold, jnp.asarray(positions, jnp.float32), jnp.asarray(normals, jnp.float32))
-    residual, joints, sample = np.array(residual, np.float64), np.array(joints, np.float64), np.array(sample)
+        problem.manifold, jnp.asarray(np.concatenate([positions, positions[pad]]), jnp.float32),
+        jnp.asarray(np.concatenate([normals, normals[pad]]), jnp.float32))
+    residual, joints, sample = (np.array(residual[:n], np.float64), np.array(joints[:n], np.float64),
+                                np.array(sample[:n]))
     reach_ok = residual <= float(params.residual_threshold)
     if quality is not None and problem.num_fingers == 3:
         quality = np.asarray(quality, np.float64)

@@ -1,0 +1,143 @@
+"""The paper's Fig. 6 on its six objects at r1 and r2: accepted, Stable %, Dynamic %, Rounds.
+
+    python experiments/fig6.py --out experiments/results                 # the full sizes (GPU)
+    python experiments/fig6.py --quick --out /tmp/fig6                   # small sizes (CPU)
+    python experiments/fig6.py --mu 1.0 --cases bunny:r1,cup:r2          # some rows, another μ
+
+For every (object, radius, μ) :func:`fsjax.evaluation.run_pipeline` runs C chains of Alg. 1
+with up to ``max_rounds`` restarts, realisation in the final check (so an accepted grasp is a
+realised, force-closed one) and the dynamic test of every accepted grasp in MJX; a sample of
+them is then replayed from the saved batch in plain MuJoCo and the verdicts compared.  Rows
+are appended to ``fig6.csv`` and ``fig6.json`` (device, commit, date, funnel, times) as they
+finish, so a run cut short keeps what it measured.  An object with no fingertip units, or one
+the hand cannot hold at all, gets a row that says so.  All problems are padded to one
+hierarchy width and tabulate only the top level, so one search compile serves every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import provenance  # experiments/provenance.py
+
+import fsjax
+from fsjax import dynamic, evaluation, search
+from fsjax.fingertip import NoUnitsError
+
+ROOT = Path(__file__).resolve().parents[1]
+CSV_COLUMNS = ("object", "radius", "units", "chains", "accepted", "stable_pct", "dynamic_pct", "rounds",
+               "time_per_round_s", "mu", "replay_agree_pct", "note")
+# Fig. 6 of the paper: (object, radius) -> (units, Stable %, Rounds, Time/Round s).
+PAPER = {("bunny", "r1"): (3276, 98, 1.73, 13.08), ("bunny", "r2"): (293, 100, 1.64, 6.03),
+         ("plane", "r1"): (579, 75, 3.16, 8.35), ("plane", "r2"): (96, 89, 3.98, 5.97),
+         ("waschmittel", "r1"): (4236, 95, 1.51, 17.25), ("waschmittel", "r2"): (644, 95, 1.22, 9.13),
+         ("cup", "r1"): (3068, 98, 1.42, 13.00), ("cup", "r2"): (730, 97, 1.51, 8.19),
+         ("spoon", "r1"): (91, 88, 1.83, 8.22), ("spoon", "r2"): (49, 91, 1.91, 3.31),
+         ("milk_box", "r1"): (3936, 100, 2.69, 13.68), ("milk_box", "r2"): (842, 100, 3.73, 9.98)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Fig6Settings:
+    """The experiment's sizes (the paper: 100 runs per row, here the chains of one batch)."""
+
+    chains: int = 1024
+    max_rounds: int = 10  # the issue's budget of restarts
+    max_iter: int = 100  # maxIter of Alg. 1
+    pad_units: int = 8192  # one hierarchy width for every object (one search compile)
+    memo_tuples: int = 20 ** 3  # the top level only, the same table shape for every object
+    replay: int = 64  # accepted grasps per row replayed in plain MuJoCo
+    processes: int = 8  # plain-MuJoCo replay workers
+    seed: int = 0
+
+
+QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
+
+
+def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
+    """One row: the pipeline, the paper's statistics, the funnel and the replay agreement."""
+    t0 = time.perf_counter()
+    row = dict(object=obj, radius=radius, mu=mu, chains=s.chains, note="")
+    try:
+        problem = search.prepare(obj, radius=radius, mu=mu, memo_tuples=s.memo_tuples, pad_units=s.pad_units)
+    except NoUnitsError as error:
+        return dict(row, units=0, accepted=0, note=str(error), wall_s=time.perf_counter() - t0)
+    units = len(problem.space)
+    settings = search.SearchSettings(max_iter=s.max_iter)
+    res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, settings=settings,
+                                  max_rounds=s.max_rounds, progress=True)
+    fig = evaluation.fig6_row(res)
+    b = res.batch
+    row.update(units=units, accepted=fig["accepted"], stable_pct=fig["stable_pct"], dynamic_pct=fig["dynamic_pct"],
+               rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"], funnel=fig["funnel"],
+               times=fig["times"], note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
+    acc = np.flatnonzero(b.accepted)
+    if acc.size and "dynamic_stable" in (b.realised or {}):
+        pick = acc[np.linspace(0, acc.size - 1, min(s.replay, acc.size)).astype(int)]
+        with tempfile.TemporaryDirectory() as folder:
+            b.save(folder)
+            _, _, stable = dynamic.replay(folder, rows=pick, processes=s.processes)
+        mjx_stable = np.asarray(b.realised["dynamic_stable"])[pick]
+        row.update(replay_agree_pct=100.0 * float(np.mean(stable[pick] == mjx_stable)), replayed=int(pick.size),
+                   replay_dynamic_pct=100.0 * float(np.mean(stable[pick])))
+        r = b.realised
+        row["median"] = dict(residual_mm=1e3 * float(np.median(b.residual[acc])),
+                             rho_mm=1e3 * float(np.nanmedian(r["rho"][acc])),
+                             quality_planned=float(np.nanmedian(b.quality[acc])),
+                             quality_realised=float(np.nanmedian(r["quality"][acc])),
+                             settle_mm=1e3 * float(np.nanmedian(r["settle_shift"][acc])),
+                             unique_grasps=int(len(np.unique(np.round(r["hand_pos"][acc], 5), axis=0))))
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    ap.add_argument("--quick", action="store_true", help="small sizes for the CPU")
+    ap.add_argument("--mu", type=float, nargs="+", default=[search.DEFAULT_MU, 1.0])
+    ap.add_argument("--cases", default=None, help="object:radius,... (default: all twelve)")
+    ap.add_argument("--chains", type=int, default=None)
+    args = ap.parse_args(argv)
+    fsjax.enable_compilation_cache()
+    s = QUICK if args.quick else Fig6Settings()
+    if args.chains:
+        s = dataclasses.replace(s, chains=args.chains)
+    cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
+             else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
+    device = jax.devices()[0]
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "fig6" + ("_quick" if args.quick else "")
+    json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
+    result = json.loads(json_path.read_text()) if json_path.exists() else dict(rows=[])
+    result.update(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
+                  device=str(getattr(device, "device_kind", device)), platform=device.platform,
+                  settings=dataclasses.asdict(s), paper={f"{o}:{r}": v for (o, r), v in PAPER.items()})
+    for mu in args.mu:
+        for obj, radius in cases:
+            row = run_row(obj, radius, float(mu), s)
+            row.update(device=result["device"], commit=result["commit"])
+            result["rows"] = [r for r in result["rows"] if (r["object"], r["radius"], r["mu"]) != (obj, radius, mu)]
+            result["rows"].append(row)
+            json_path.write_text(json.dumps(result, indent=1, default=float))
+            with open(csv_path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+                w.writeheader()
+                for r in result["rows"]:
+                    w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items() if k in CSV_COLUMNS})
+            print(json.dumps({k: v for k, v in row.items() if k not in ("times",)}, default=float), flush=True)
+    print(f"wrote {csv_path} and {json_path}")
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    main()
