@@ -102,13 +102,14 @@ def main(argv=None) -> dict:
 
     import fsjax
     from fsjax import reachability as reach
+    from fsjax.search import DEFAULT_MU
     from scipy.spatial import cKDTree
 
     fsjax.enable_compilation_cache()
     hand = fsjax.barrett()
     settings = dataclasses.replace(reach.ReachabilitySettings(), num_samples=samples)
     t = time.perf_counter()
-    man = reach.load_or_build_manifold(hand, settings, reach.FieldSettings(), verbose=True)
+    man = reach.load_or_build_manifold(hand, settings, reach.FieldSettings(), mu=DEFAULT_MU, verbose=True)
     t_build = time.perf_counter() - t
     print(f"manifold M = {man.size} (+ field {man.field.values.shape}) ready in {t_build:.1f} s")
 

@@ -30,7 +30,10 @@ import provenance  # noqa: E402  (experiments/provenance.py)
 from scipy.spatial import cKDTree
 
 from fsjax import quality as Q
+from fsjax import dynamic as D
 from fsjax import realisation as R
+from fsjax.grasps import REASONS, Reason
+from fsjax.search import DEFAULT_MU
 from fsjax.hand import barrett
 from fsjax.pointcloud import load_object
 from fsjax.scene import object_model
@@ -70,7 +73,7 @@ def main():
     BD = args.dyn_batch or (8 if args.quick else 4096)
     hand = barrett()
     cloud = load_object("bunny")
-    obj = object_model(cloud.points, cloud.normals, name="bunny")
+    obj = object_model(cloud.points, cloud.normals, name="bunny", mu=DEFAULT_MU)
     rz = R.Realiser.build(hand, obj)
     targets, tips, q = synthetic_grasps(hand, cloud, B)
     T, P, Q0 = (jnp.asarray(x, jnp.float32) for x in (targets, tips, q))
@@ -88,7 +91,7 @@ def main():
     pos = np.asarray(out.positions, float)
     nrm = np.asarray(out.normals, float)
     nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
-    args_q = dict(center=obj.com, mu=rz.settings.mu, radius=obj.radius)
+    args_q = dict(center=obj.com, mu=obj.mu, radius=obj.radius)
     t = time.perf_counter()
     Q.l1_quality_exact(pos, nrm, **args_q)
     rows["exact_q_s"] = time.perf_counter() - t
@@ -98,7 +101,7 @@ def main():
     rows["jax_q_per_s"] = B / dq
     rows["realise_with_exact_q_per_s"] = B / (dt + rows["exact_q_s"])
     rows["realise_with_jax_q_per_s"] = B / (dt + dq)
-    rows["reasons"] = {R.REASONS[int(k)]: int((reason == k).sum()) for k in np.unique(reason)}
+    rows["reasons"] = {REASONS[Reason(int(k))]: int((reason == k).sum()) for k in np.unique(reason)}
     rows["rho_init_mean_m"] = float(np.mean(np.asarray(out.rho_init)))
     rows["rho_mean_m"] = float(np.mean(np.asarray(out.rho)))
 
@@ -144,28 +147,31 @@ def main():
     dc, _ = timed(lambda: check(T, P, Q0), 5)
     rows["collision_check_per_s"] = B / dc
 
-    ds = R.DynamicScene.build(rz)
-    dyn = R.make_dynamic_kernel(ds)
+    ds = D.DynamicScene.build(rz)
+    dyn = D.make_dynamic_kernel(ds)
     sel = np.arange(BD) % B
     hp = np.asarray(out.trans, float)[sel]
     hq = R._mat_to_quat(np.asarray(out.rot, float))[sel]
     qp = np.asarray(out.qpos, float)[sel]
-    ctrl = ds.ctrl(qp, rz)
-    argsd = [jnp.asarray(x, jnp.float32) for x in (hp, hq, qp, ctrl)]
+    st = ds.targets(qp)
+    states = [hp, hq, st["qpos_pregrasp"], st["ctrl_pregrasp"], st["ctrl_grasp"], st["ctrl_squeeze"]]
+    argsd = [jnp.asarray(x, jnp.float32) for x in states]
     t = time.perf_counter()
     jax.block_until_ready(dyn(*argsd))
     rows["dynamic_compile_s"] = time.perf_counter() - t
     dd, dout = timed(lambda: dyn(*argsd), 1)
     rows["dynamic_s"] = dd
     rows["dynamic_per_s"] = BD / dd
-    steps = len(ds.schedule())
+    na, ns, nh = ds.settings.steps(ds.model.opt.timestep)
+    steps = na + ns + len(D.DIRECTIONS) * nh  # the six holds fork from one closing
     rows["dynamic_steps_per_grasp"] = steps
     rows["dynamic_mjx_steps_per_s"] = BD * steps / dd
     nm = min(BD, 4)
     t = time.perf_counter()
-    mj = R.dynamic_test_mujoco(ds, hp[:nm], hq[:nm], qp[:nm], ctrl[:nm])
+    mj = D.dynamic_test_mujoco(ds, *[x[:nm] for x in states])
     rows["dynamic_mujoco_per_s_1thread"] = nm / (time.perf_counter() - t)
-    rows["dynamic_mjx_vs_mujoco_agree"] = int((np.asarray(dout[2])[:nm] == mj[2]).sum())
+    same = D._verdict(ds.settings, np.asarray(dout[0])[:nm], np.asarray(dout[1])[:nm]) == D._verdict(ds.settings, mj[0], mj[1])
+    rows["dynamic_mjx_vs_mujoco_agree"] = int(same.sum())
     rows["dynamic_compared"] = nm
 
     dev = jax.devices()[0]

@@ -61,12 +61,13 @@ def main(argv=None) -> dict:
 
     import fsjax
     from fsjax.reachability import ReachabilitySettings, load_or_build_manifold, query_exact
+    from fsjax.search import DEFAULT_MU as MU
 
     hand = fsjax.barrett()
     base = ReachabilitySettings()
     settings = dataclasses.replace(base, num_samples=2**args.max_log2)
     t0 = time.perf_counter()
-    pool = load_or_build_manifold(hand, settings, field=None, verbose=True)
+    pool = load_or_build_manifold(hand, settings, field=None, mu=MU, verbose=True)
     t_build = time.perf_counter() - t0
     print(f"pool of {pool.size} samples ready in {t_build:.1f} s")
 
@@ -78,7 +79,7 @@ def main(argv=None) -> dict:
     sets["bunny_units"] = unit_grasps(rng, args.grasps, np.asarray(space.positions),
                                       np.asarray(space.normals))
     held = fsjax.reachability.sample_manifold(
-        hand, dataclasses.replace(base, num_samples=args.grasps, seed=12345, batch=8192))
+        hand, dataclasses.replace(base, num_samples=args.grasps, seed=12345, batch=8192), mu=MU)
     sets["held_out"] = (held["positions"], held["normals"])
     codes = {k: np.asarray(pool.encode(p, n), np.float32) for k, (p, n) in sets.items()}
 

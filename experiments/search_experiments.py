@@ -33,6 +33,7 @@ import provenance  # noqa: E402  (experiments/provenance.py)
 
 import fsjax
 from fsjax import search
+from fsjax.grasps import Reason
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,8 +56,8 @@ def zeta_sweep(problem, zetas, num_chains, settings, params):
     rows = []
     for i, z in enumerate(zetas):
         units = np.asarray(state.units[i])
-        chk = search.final_check(problem, units, params, quality_bound=np.asarray(state.quality[i]))
-        acc = chk["reason"] == search.ACCEPTED
+        chk = search.final_check(problem, units, params, np.asarray(state.quality[i]))
+        acc = chk["reason"] == Reason.ACCEPTED
         last = np.asarray(info.accepted[i])[:, -settings.max_iter:]
         rows.append(dict(zeta=float(z), accepted=float(acc.mean()), mean_theta=float(np.mean(state.theta[i])),
                          mean_quality_accepted=float(np.mean(chk["quality"][acc])) if acc.any() else None,
@@ -77,9 +78,9 @@ def baselines(problem, num_chains, settings, params):
     for name, fn in runs.items():
         state, t_search = _timed(fn, keys)
         t0 = time.perf_counter()
-        chk = search.final_check(problem, np.asarray(state.units), params, quality_bound=np.asarray(state.quality))
+        chk = search.final_check(problem, np.asarray(state.units), params, np.asarray(state.quality))
         t_check = time.perf_counter() - t0
-        n = int(np.sum(chk["reason"] == search.ACCEPTED))
+        n = int(np.sum(chk["reason"] == Reason.ACCEPTED))
         out[name] = dict(evaluations=num_chains * evals, accepted=n, search_s=t_search, check_s=t_check)
     # random sampling: the same number of θ evaluations, in blocks of chains
     rkeys = jax.random.split(jax.random.PRNGKey(3), num_chains * evals)
@@ -93,9 +94,9 @@ def baselines(problem, num_chains, settings, params):
         state = jax.block_until_ready(fn(rkeys[b * block:(b + 1) * block]))
         t_search += time.perf_counter() - t0
         t0 = time.perf_counter()
-        chk = search.final_check(problem, np.asarray(state.units), params, quality_bound=np.asarray(state.quality))
+        chk = search.final_check(problem, np.asarray(state.units), params, np.asarray(state.quality))
         t_check += time.perf_counter() - t0
-        n += int(np.sum(chk["reason"] == search.ACCEPTED))
+        n += int(np.sum(chk["reason"] == Reason.ACCEPTED))
     out["random"] = dict(evaluations=num_chains * evals, accepted=n, search_s=t_search, check_s=t_check)
     for name, r in out.items():
         r["accepted_per_evaluation"] = r["accepted"] / r["evaluations"]

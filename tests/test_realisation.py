@@ -389,3 +389,18 @@ def test_hand_boxes_match_mujoco_geom_frames(hand, ball_rz):
     edge = corners[:, 4] - corners[:, 0]
     ref = 2 * m.geom_size[:, :1] * (d.geom_xmat.reshape(-1, 3, 3)[:, :, 0] @ rot.T)
     np.testing.assert_allclose(edge, ref, atol=ATOL)
+
+
+def test_an_object_the_hand_cannot_hold_is_named_and_saved(hand, tmp_path):
+    big = _ball(radius=0.4, centre=(0.0, 0.0, 0.6), spheres=8)
+    small = _ball(radius=0.005, centre=(0.0, 0.0, 0.15), spheres=8)
+    settings = R.RealisationSettings(opt_steps=0)
+    assert "too large" in R.size_problem(R.Realiser.build(hand, big, settings))
+    assert "too small" in R.size_problem(R.Realiser.build(hand, small, settings))
+    assert R.size_problem(R.Realiser.build(hand, _ball(), settings)) == ""
+    # the batch a job saves then: every chain with the reason, the funnel, the message
+    b = GraspBatch.unrun(5, 3, 4, Reason.SIZE, object_name="boulder", mu=MU, message="object too large")
+    b.save(tmp_path)
+    with np.load(tmp_path / "grasps.npz") as z:
+        assert np.all(z["reason"] == Reason.SIZE) and not z["accepted"].any()
+        assert int(z["funnel_chains"]) == 5 and int(z["funnel_accepted"]) == 0 and float(z["friction"]) == MU
