@@ -151,12 +151,13 @@ def _quat_angle(q, q0):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "object_body", "object_adr", "hand_adr"))
+@functools.partial(jax.jit, static_argnames=("steps", "object_body", "object_adr", "hand_adr", "hand_body"))
 def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
-                   steps: tuple, object_body: int, object_adr: int, hand_adr: tuple):
+                   steps: tuple, object_body: int, object_adr: int, hand_adr: tuple, hand_body: int):
     """The MJX test of a batch of grasps in scene ``m`` (an ``mjx.Model``, an argument so that
     every scene of the same structure shares the compile); see :func:`make_dynamic_kernel`."""
     na, ns, nh = steps
+    m0 = m
     ob, oadr = object_body, object_adr
     adr = jnp.asarray(hand_adr)
     d0 = mjx.make_data(m)
@@ -164,6 +165,10 @@ def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ct
     fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
 
     def one(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze):
+        # MJX places a mocap body's children from its model pose, not its mocap pose (MuJoCo
+        # uses the mocap pose): the hand's base pose goes into the model too, so both agree.
+        m = m0.replace(body_pos=m0.body_pos.at[hand_body].set(hand_pos),
+                       body_quat=m0.body_quat.at[hand_body].set(hand_quat))
         d = d0.replace(qpos=qpos0.at[adr].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
                        mocap_quat=hand_quat[None])
         d = mjx.forward(m, d)
@@ -211,7 +216,8 @@ def make_dynamic_kernel(ds: DynamicScene):
     qpos0 = jnp.asarray(ds.model.qpos0, jnp.float32)
     forces = jnp.asarray(ds.load * DIRECTIONS, jnp.float32)
     static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
-                  object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr))
+                  object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
+                  hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
     return lambda *args: _dynamic_batch(m, qpos0, forces, *args, **static)
 
 

@@ -313,8 +313,10 @@ class SceneSettings:
     torsional_friction: float = 0.005  # m, torsional coefficient: a pad's contact patch radius
     hand_solref: tuple = (0.005, 1.0)  # time constant (s) and damping ratio of the hand's geoms
     hand_solimp: tuple = (0.5, 0.99, 1e-4)  # their impedance: dmin, dmax, width (m)
-    solver_iterations: int = 20  # Newton iterations (MJX cost grows with them)
-    ls_iterations: int = 8  # line search iterations
+    # MuJoCo's defaults: at 20 / 8 plain MuJoCo's Newton solve stops unconverged under load and
+    # ejects objects that MJX (and MuJoCo at 100 / 50) hold; both stop early at the tolerance.
+    solver_iterations: int = 100  # Newton iterations
+    ls_iterations: int = 50  # line search iterations
     max_geom_pairs: int = 48  # MJX: nearest sphere-box pairs collided per step (-1: all)
     max_contact_points: int = 24  # MJX: deepest contacts kept per step (-1: all)
     draw_mesh: bool = True  # add the object's mesh as a visual-only geom (if the model has one)

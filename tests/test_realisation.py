@@ -32,9 +32,11 @@ def _ball(radius=0.035, centre=(0.0, 0.0, 0.15), n=1500, spheres=24):
                         settings=ObjectSettings(num_spheres=spheres, max_radius=0.05), use_cache=False)
 
 
-def _block(zc=0.15, half_y=0.03, spheres=48):
+def _block(zc=0.15, half_y=0.03, spheres=48, transform=None):
     box = trimesh.creation.box(extents=[0.08, 2 * half_y, 0.08])
     box.apply_translation([0, 0, zc])
+    if transform is not None:
+        box.apply_transform(transform)
     pts, fi = trimesh.sample.sample_surface_even(box, 2000, seed=0)
     return object_model(pts, box.face_normals[fi], name="block", mesh=box, mu=MU,
                         settings=ObjectSettings(num_spheres=spheres, max_radius=0.05, exclude=0.002),
@@ -276,16 +278,26 @@ def test_shared_kernels_serve_every_object_of_one_size(hand, ball_rz):
 # -- dynamic test: MJX vs plain MuJoCo, and replay of saved grasps ---------------------------
 
 
+# The grasp in a frame where the hand's base is not at the origin: a rotation by 120 degrees
+# about (1, 1, 1) (x -> y -> z -> x) and a shift, the hand's base pose with the object moved alike.
+HAND_QUAT = np.array([0.5, 0.5, 0.5, 0.5])
+HAND_POS = np.array([0.05, -0.02, 0.03])
+_POSE = np.eye(4)
+_POSE[:3, :3] = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+_POSE[:3, 3] = HAND_POS
+
+
 @pytest.fixture(scope="module")
 def dynamic_case(hand):
-    obj = _block(zc=0.13, spheres=24)  # closing from open lands the pads on its top edges
-    rz = R.Realiser.build(hand, obj, R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3))
-    c = jax.jit(lambda q: R._close(rz, q, rz.centres))(jnp.asarray([0.8, 0.0, 0.0, 0.0]))
-    held = np.asarray(c.qpos, float)
+    settings = R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3)
+    local = R.Realiser.build(hand, _block(zc=0.13, spheres=24), settings)  # in the hand's frame
+    c = jax.jit(lambda q: R._close(local, q, local.centres))(jnp.asarray([0.8, 0.0, 0.0, 0.0]))
+    held = np.asarray(c.qpos, float)  # closing from open lands the pads on the block's top edges
+    rz = R.Realiser.build(hand, _block(zc=0.13, spheres=24, transform=_POSE), settings)
     settings = D.DynamicSettings(approach_time=0.2, squeeze_time=0.2, hold_time=0.2)
     ds = D.DynamicScene.build(rz, SceneSettings(), settings)
     C = 2
-    realised = dict(hand_pos=np.zeros((C, 3)), hand_quat=np.tile([1.0, 0, 0, 0], (C, 1)),
+    realised = dict(hand_pos=np.tile(HAND_POS, (C, 1)), hand_quat=np.tile(HAND_QUAT, (C, 1)),
                     hand_qpos=np.stack([held, np.zeros(8)]),
                     reason=np.array([Reason.ACCEPTED, Reason.ACCEPTED], np.int8))
     b = dataclasses.replace(_batch(np.zeros((C, 3, 3)), np.zeros((C, 3, 3)), np.zeros(C, int), np.zeros((C, 4))),
