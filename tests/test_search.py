@@ -29,6 +29,14 @@ def params():
     return search.Params.default(zeta=0.01)
 
 
+@pytest.fixture(scope="module")
+def loose():
+    """The final check with a loose residual threshold: the Barrett hand's precision grasps
+    leave residuals of 5 cm and more on the bunny's few r2 units, and these tests are about the
+    restart logic, not the hand."""
+    return search.Params.default(zeta=0.01, residual_threshold=0.2)
+
+
 @functools.lru_cache(maxsize=None)
 def _jitted(name, **static):
     return jax.jit(functools.partial(getattr(search, name), **static))
@@ -221,7 +229,8 @@ def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
 def test_sweep_is_a_vmap_over_params(problem):
     keys = jax.random.split(jax.random.PRNGKey(4), CHAINS)
     zetas = jnp.asarray([1e-3, 1e-2, 1e-1], jnp.float32)
-    swept = search.Params(zeta=zetas, alpha=jnp.full(3, 2.0), residual_threshold=jnp.full(3, 0.03))
+    d = search.Params.default()
+    swept = search.Params(zeta=zetas, alpha=jnp.full(3, d.alpha), residual_threshold=jnp.full(3, d.residual_threshold))
     out, _ = search.sweep(keys, problem.data, swept, SETTINGS, problem.num_fingers)
     for i, z in enumerate(np.asarray(zetas)):
         single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=float(z)), SETTINGS,
@@ -229,7 +238,8 @@ def test_sweep_is_a_vmap_over_params(problem):
         np.testing.assert_array_equal(np.asarray(out.units[i]), np.asarray(single.units))
 
 
-def test_synthesize_final_check_and_restarts(problem, params):
+def test_synthesize_final_check_and_restarts(problem, loose):
+    params = loose
     batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, params, SETTINGS, max_rounds=3)
     assert len(batch) == CHAINS and batch.positions.shape == (CHAINS, problem.num_fingers, 3)
     assert np.all((batch.rounds >= 1) & (batch.rounds <= 3))
@@ -259,7 +269,7 @@ def test_synthesize_final_check_and_restarts(problem, params):
     np.testing.assert_allclose(d, batch.residual, atol=1e-5)
 
 
-def test_synthesize_realises_in_the_final_check(problem, params):
+def test_synthesize_realises_in_the_final_check(problem, loose):
     """With a realisation callback an accepted grasp is a realised one; its finger assignment
     reorders the contacts, and the funnel counts each stage (a stand-in for realisation)."""
     seen = []
@@ -273,7 +283,7 @@ def test_synthesize_realises_in_the_final_check(problem, params):
                     residual=np.full(n, 0.001), any_free=np.ones(n, bool), any_clean=ok.copy(),
                     quality=np.where(ok, 0.1, np.nan))
 
-    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, params, SETTINGS, max_rounds=3,
+    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, loose, SETTINGS, max_rounds=3,
                               realise=realise)
     acc = batch.accepted
     assert acc.any() and not acc.all()
