@@ -30,8 +30,12 @@ $(STAMP): pyproject.toml requirements-tested.txt
 demo: $(STAMP)
 	$(VENV)/bin/fsjax demo --object bunny --out out/demo
 
+# Two worker processes, a test file each at a time (a file's fixtures and compiles stay in one
+# process): the suite is mostly single-threaded XLA compiles.  TEST_WORKERS=0 runs it in one.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	@set +e; $(VENV)/bin/python -m pytest $(PYTEST_ARGS); rc=$$?; \
+	@set +e; $(VENV)/bin/python -m pytest $$( [ "$(TEST_WORKERS)" = 0 ] || echo "-n $(TEST_WORKERS) --dist loadfile" ) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)

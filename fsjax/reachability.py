@@ -24,7 +24,9 @@ halves (distances 0.01..0.27 m, weighted chords 0..0.1 m).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import os
 import time
@@ -678,6 +680,22 @@ def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = Reachabi
     folder = cache_dir("reachability")
     key = _manifold_key(hand, settings, mu)
     path = folder / f"{hand.name}_{key}.npz"
+    with _build_lock(folder / f"{hand.name}_{key}.lock"):  # parallel processes build it once
+        return _load_or_build(hand, settings, field, mu, verbose, folder, key, path)
+
+
+@contextlib.contextmanager
+def _build_lock(path):
+    """An exclusive lock on ``path`` (POSIX ``flock``), held while a cache entry is built."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> ReachabilityManifold:
     if path.exists():
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}

@@ -10,6 +10,14 @@ import pytest
 os.environ.setdefault("FSJAX_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "test"))
 
 
+def pytest_configure(config):
+    # The persistent compilation cache: the two worker processes (and tests that jit the same
+    # computation under another wrapper) compile each executable once.
+    from fsjax._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+
+
 @pytest.fixture(scope="session")
 def small_manifold_settings():
     """A reachability manifold small enough to build in seconds (the default is far larger)."""

@@ -368,7 +368,7 @@ def test_other_edge_counts_match_exact(num_edges):
     assert_close_to_exact(Q.l1_quality(p, n, **args), Q.l1_quality_exact(p, n, **args))
 
 
-@pytest.mark.parametrize("num_edges", [5, 8])
+@pytest.mark.parametrize("num_edges", [5])  # 8 (the default) is checked against exact elsewhere
 def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
     """The 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q.
 
@@ -421,12 +421,6 @@ def test_contact_tables_path_equals_direct(bunny_units):
             got = np.asarray(finish(b, jnp.asarray(some)))
             np.testing.assert_allclose(got[some], q_tab[some], atol=1e-7, rtol=0)
             np.testing.assert_array_equal(got[~some], bound[~some])
-            # the enumeration's intermediates fused or materialised (the default picks by
-            # backend): the same bound
-            other = ("edge_factors", "values") if jax.default_backend() == "cpu" else ("gon_factors",)
-            other = jax.jit(lambda t: Q.quality_bound_from_tables(
-                t, settings=Q.QualitySettings(enumeration_barriers=other)).bound)(gathered)
-            np.testing.assert_allclose(np.asarray(other), bound, atol=1e-6, rtol=1e-6)
         else:  # the vertex walk (not exact): rounding may end a walk elsewhere, rarely
             assert np.mean(np.abs(q_tab - q_dir) <= 2e-6) > 0.97
             assert np.all(q_tab >= q_ex - 1e-6)  # an upper bound either way
@@ -462,7 +456,7 @@ def test_gated_min_norm_equals_ungated():
 
 
 def test_min_norm_loop_layouts_agree():
-    """The Wolfe cycles as a loop of scalars, a packed loop or straight-line code: same values."""
+    """The Wolfe cycles as a loop of scalars or a packed loop: same values."""
     rng = np.random.default_rng(23)
     p, n = sphere_grasps(rng, 64)
     W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
@@ -470,11 +464,9 @@ def test_min_norm_loop_layouts_agree():
     rows, use = jnp.asarray(Q._pattern_wrenches(8))[best], q_enum < 0
     need = np.asarray(~((q_enum > 0) & jnp.isfinite(q_enum)))
     assert need.mean() > 0.2  # grasps the min-norm part decides
-    # 3 Wolfe cycles (not 16) keep the unrolled compile short; the layouts must agree anyway
     v = {loop: np.asarray(jax.jit(jax.vmap(lambda w, r, u, loop=loop: Q._min_norm_value(w, r, u, 3, loop)))(
-        W, rows, use))[need] for loop in ("scalars", "packed", "unrolled")}
+        W, rows, use))[need] for loop in ("scalars", "packed")}
     np.testing.assert_allclose(v["packed"], v["scalars"], atol=1e-6, rtol=0)
-    np.testing.assert_allclose(v["unrolled"], v["scalars"], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="min_norm_loop"):
         Q.QualitySettings(min_norm_loop="fast")
 

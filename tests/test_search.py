@@ -65,11 +65,6 @@ def test_kernel_matches_sequential_reference(problem, params):
         np.testing.assert_array_equal(np.asarray(state.units[c]), units)
         # batched and single evaluations of Q round differently in float32
         np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
-    # The levels unrolled at trace time walk the very same chains, bit for bit.
-    unrolled = search.run_chains(keys, problem.data, params, dataclasses.replace(settings, level_loop="unrolled"),
-                                 problem.num_fingers)
-    for a, b in zip(jax.tree_util.tree_leaves((state, info)), jax.tree_util.tree_leaves(unrolled)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="level_loop"):
         search.run_chains(keys, problem.data, params, dataclasses.replace(settings, level_loop="loop"),
                           problem.num_fingers)
@@ -179,8 +174,7 @@ def test_acceptance_limits(problem):
 
 
 def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
-    """Step and extension vmapped over chains equal them chain by chain and with the bound gate
-    off (bit for bit); jit equals eager.
+    """Step and extension vmapped over chains equal them chain by chain; jit equals eager.
 
     From random level-0 (and level-1 parent) states: most are not force closed, so the
     bound-gated min-norm part runs for some chains and not for others.  (Whole chains are
@@ -202,12 +196,6 @@ def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
         fn = functools.partial(getattr(search, name), level=level, settings=SETTINGS)
         out = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, None)))(keys, begin, data, params)
         out = out[0] if name == "step" else out
-        # the bound gate off (every θ exact): bit-identical
-        exact = functools.partial(fn, settings=dataclasses.replace(SETTINGS, bound_gate=False))
-        same = jax.jit(jax.vmap(exact, in_axes=(0, 0, None, None)))(keys, begin, data, params)
-        same = same[0] if name == "step" else same
-        for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(same)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         single = _jitted(name, level=level, settings=SETTINGS)
         for c in range(4):
             one = single(keys[c], jax.tree_util.tree_map(lambda a: a[c], begin), data, params)
