@@ -62,8 +62,8 @@ class Settings:
     coacd_fine_objects: tuple[str, ...] = ("milk_box", "waschmittel")  # coacd takes < 30 s on them
     coacd_max_hull_vertices: int = 64  # decimation cap per piece
     test_points: int = 5000  # mesh samples of the point error
-    reference_points: int = 400_000  # dense mesh samples (model -> mesh distance, true normals)
-    model_points: int = 300_000  # samples of a model's exposed surface
+    reference_points: int = 200_000  # dense mesh samples (model -> mesh distance, true normals)
+    model_points: int = 100_000  # samples of a model's exposed surface
     contact_radius: str = "r1"  # units whose neighbourhood counts as contact-like
     pad_units: int = 150  # units per object of the pad test
     pad_tilts_deg: tuple[float, ...] = (0.0, 10.0, 20.0)
@@ -75,6 +75,11 @@ class Settings:
 # ----------------------------------------------------------------------------------------
 # Models: a nearest-surface query, exposed-surface samples, MuJoCo geoms
 # ----------------------------------------------------------------------------------------
+
+
+def _union_sdf(q, centres, radii, chunk=20000):
+    """:func:`fsjax.scene.union_sdf` in chunks (its dense fallback is (Q, S) wide)."""
+    return np.concatenate([union_sdf(q[lo:lo + chunk], centres, radii) for lo in range(0, len(q), chunk)])
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -120,14 +125,14 @@ class Spheres:
         return pts, nrm
 
     def distance(self, q):
-        return np.abs(union_sdf(q, self.centres, self.radii))
+        return np.abs(_union_sdf(q, self.centres, self.radii))
 
     def surface(self, count: int):
         """Samples of the union's boundary (those inside no other sphere), about area-uniform."""
         share = self.radii ** 2 / np.sum(self.radii ** 2)
         per = np.maximum(np.round(share * count / 0.6).astype(int), 20)  # ~40% lie inside others
         pts = np.concatenate([c + r * _fibonacci_sphere(n) for c, r, n in zip(self.centres, self.radii, per)])
-        return pts[union_sdf(pts, self.centres, self.radii) > -1e-9]
+        return pts[_union_sdf(pts, self.centres, self.radii) > -1e-9]
 
     def add_geoms(self, body, **geom):
         for i, (c, r) in enumerate(zip(self.centres, self.radii)):
