@@ -56,7 +56,10 @@ class Settings:
     """What is measured; the defaults are the recorded run."""
 
     objects: tuple[str, ...] = OBJECTS
-    spheres: tuple[tuple[int, float], ...] = ((192, 0.05), (384, 0.05), (768, 0.05), (384, 0.02))  # (S, max r)
+    # (S, max radius m, exclude m) of ObjectSettings; the library default is (192, 0.05, 0.004)
+    spheres: tuple[tuple[int, float, float], ...] = (
+        (192, 0.05, 0.004), (384, 0.05, 0.004), (768, 0.05, 0.004), (384, 0.02, 0.004),
+        (192, 0.05, 0.001), (384, 0.05, 0.001))
     coacd_thresholds: tuple[float, ...] = (0.1,)  # concavity threshold, every object
     coacd_fine: float = 0.05  # a second threshold, only on the objects named next (cost)
     coacd_fine_objects: tuple[str, ...] = ("milk_box", "waschmittel")  # coacd takes < 30 s on them
@@ -418,11 +421,12 @@ def measure_object(name: str, s: Settings, hand) -> list[dict]:
             "units_r1": int(len(space.positions)), "pad_units": int(len(pick))}
 
     models = []
-    for count, max_radius in s.spheres:
+    for count, max_radius, exclude in s.spheres:
         t = time.perf_counter()
-        c, r = fit_spheres(cloud.points, cloud.normals, ObjectSettings(num_spheres=count, max_radius=max_radius))
+        c, r = fit_spheres(cloud.points, cloud.normals,
+                           ObjectSettings(num_spheres=count, max_radius=max_radius, exclude=exclude))
         fit_s = time.perf_counter() - t
-        models.append((f"spheres S={count}, r<={max_radius * 1e3:.0f} mm", Spheres(c, r),
+        models.append((f"spheres S={count}, r<={max_radius * 1e3:.0f} mm, excl {exclude * 1e3:g} mm", Spheres(c, r),
                        {"geoms": count, "fit_s": fit_s, "radius_median_mm": float(np.median(r) * 1e3)}))
     thresholds = list(s.coacd_thresholds) + ([s.coacd_fine] if name in s.coacd_fine_objects else [])
     for th in thresholds:
@@ -479,7 +483,7 @@ def tables(rows, s: Settings) -> str:
     tilts = [f"{t:g}" for t in s.pad_tilts_deg]
     head = ("| model | geoms (verts) | normal ° med / p90 / p99 | contact-like ° med / p90 | "
             + " | ".join(f"pad {t}° med / p90" for t in tilts)
-            + " | mesh→model mm mean / p95 | model→mesh mm mean / p95 | fit s | mj_collision µs | mj_step µs |")
+            + " | pad n | mesh→model mm mean / p95 | model→mesh mm mean / p95 | fit s | mj_collision µs | mj_step µs |")
     sep = "|" + "---|" * (head.count("|") - 1)
     for name in dict.fromkeys(r["object"] for r in rows):
         rs = [r for r in rows if r["object"] == name]
@@ -495,7 +499,7 @@ def tables(rows, s: Settings) -> str:
             b = r.get("model_to_mesh_mm")
             lines.append(
                 f"| {r['model']} | {geoms} | {_fmt(n['median'])} / {_fmt(n['p90'])} / {_fmt(n['p99'])} | "
-                f"{_fmt(c['median'])} / {_fmt(c['p90'])} | {pads} | "
+                f"{_fmt(c['median'])} / {_fmt(c['p90'])} | {pads} | {min(v['count'] for v in r['pad_deg'].values())} | "
                 f"{_fmt(a['mean'], 2)} / {_fmt(a['p95'], 2)} | "
                 + (f"{_fmt(b['mean'], 2)} / {_fmt(b['p95'], 2)}" if b else "–")
                 + f" | {_fmt(r.get('fit_s'))} | {_fmt(r.get('mj_collision_us'), 0)} | {_fmt(r.get('mj_step_us'), 0)} |")
