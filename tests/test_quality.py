@@ -387,9 +387,10 @@ def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
         ref = q("enumerate6", None)
         inside = ref > 1e-4
         assert inside.sum() > 10
-        for method in ("enumerate", "enumerate_bound"):
-            np.testing.assert_allclose(q(method, None), ref, atol=2e-6, rtol=1e-4)
-            np.testing.assert_allclose(q(method, 0)[inside], ref[inside], rtol=1e-4)
+        # the default K = 3 path; the search's bound-and-finish split of it is checked in
+        # test_contact_tables_path_equals_direct
+        np.testing.assert_allclose(q("enumerate", None), ref, atol=2e-6, rtol=1e-4)
+        np.testing.assert_allclose(q("enumerate", 0)[inside], ref[inside], rtol=1e-4)
 
 
 def test_contact_tables_path_equals_direct(bunny_units):

@@ -406,7 +406,7 @@ def test_cache_roundtrip(tmp_path, monkeypatch):
     s = ReachabilitySettings(num_samples=400, batch=1024)
     fs = FieldSettings(bins=8)
     a = load_or_build_manifold(hand, s, fs, mu=MU)
-    files = sorted(p.name for p in (tmp_path / "reachability").iterdir())
+    files = sorted(p.name for p in (tmp_path / "reachability").iterdir() if p.suffix != ".lock")
     assert len(files) == 2 and all(f.endswith(".npz") for f in files)
 
     def no_build(*args, **kwargs):

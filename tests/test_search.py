@@ -45,8 +45,8 @@ def _jitted(name, **static):
 def _theta_oracle(problem, params):
     """θ of one grasp, computed (never read from the memo tables)."""
     computed = dataclasses.replace(SETTINGS, memo=False)
-    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0],
-                  static_argnums=0)
+    # the level traced, as in the kernel's scan over levels: one compile for every level
+    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0])
     return lambda level, units: float(obj(int(level), jnp.asarray(list(units), jnp.int32)))
 
 
