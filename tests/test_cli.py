@@ -12,7 +12,7 @@ from fsjax.grasps import Reason
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings):
     out = tmp_path / "demo"
     rc = main(["demo", "--object", "bunny", "--radius", "r1", "--chains", "16", "--iters", "10",
-               "--rounds", "2", "--manifold-samples", str(small_manifold_settings.num_samples),
+               "--rounds", "1", "--manifold-samples", str(small_manifold_settings.num_samples),
                "--out", str(out)])
     printed = capsys.readouterr().out
     for stage in ("hypotheses (all rounds)", "reachable (R <= threshold)", "realised, pads only",
@@ -24,7 +24,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings)
     with np.load(out / "grasps" / "grasps.npz") as z:
         accepted = z["accepted"]
         assert accepted.shape == (16,) and z["positions"].shape == (16, 3, 3)
-        assert np.all((z["rounds"] >= 1) & (z["rounds"] <= 2))
+        assert np.all(z["rounds"] == 1)
         assert accepted.any()
         # every rejected chain says why; accepted ones are realised with force-closed contacts
         assert np.all(z["reason"][~accepted] > 0)

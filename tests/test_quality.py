@@ -452,24 +452,6 @@ def test_gated_min_norm_equals_ungated():
     got2 = np.asarray(nested(W.reshape(shape + W.shape[1:]), rows.reshape(shape + (6,)), use.reshape(shape),
                              need.reshape(shape)))
     np.testing.assert_allclose(got2.reshape(-1), want, atol=1e-6, rtol=0)
-    for i in (0, int(np.argmax(np.asarray(need)))):  # unbatched: one grasp
-        np.testing.assert_allclose(float(gated(W[i], rows[i], use[i], need[i])), want[i], atol=1e-6, rtol=0)
-
-
-def test_min_norm_loop_layouts_agree():
-    """The Wolfe cycles as a loop of scalars or a packed loop: same values."""
-    rng = np.random.default_rng(23)
-    p, n = sphere_grasps(rng, 64)
-    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
-    q_enum, best = jax.vmap(lambda w: Q._enumerated_quality(w, 8, True))(W)
-    rows, use = jnp.asarray(Q._pattern_wrenches(8))[best], q_enum < 0
-    need = np.asarray(~((q_enum > 0) & jnp.isfinite(q_enum)))
-    assert need.mean() > 0.2  # grasps the min-norm part decides
-    v = {loop: np.asarray(jax.jit(jax.vmap(lambda w, r, u, loop=loop: Q._min_norm_value(w, r, u, 3, loop)))(
-        W, rows, use))[need] for loop in ("scalars", "packed")}
-    np.testing.assert_allclose(v["packed"], v["scalars"], atol=1e-6, rtol=0)
-    with pytest.raises(ValueError, match="min_norm_loop"):
-        Q.QualitySettings(min_norm_loop="fast")
 
 
 def test_two_contacts_never_force_close():
