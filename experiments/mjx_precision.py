@@ -1,0 +1,71 @@
+"""MJX's dynamic test against plain MuJoCo on a saved batch, at two float32 matmul precisions.
+
+    python experiments/mjx_precision.py out/demo/grasps --out experiments/results
+
+On a GPU, JAX's default float32 matmul precision may use reduced-precision (TF32) passes;
+MJX's Newton solve is matmuls and Cholesky factors.  This replays every simulated grasp of
+the batch in MJX at the default precision and at "highest", and in plain MuJoCo (float64,
+the saved scene), and compares verdicts, displacements and rotations.  Writes
+``mjx_precision.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import mujoco
+import numpy as np
+
+import provenance  # experiments/provenance.py
+
+from fsjax import dynamic as D
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("folder", type=Path)
+    ap.add_argument("--out", type=Path, default=Path("experiments/results"))
+    ap.add_argument("--processes", type=int, default=8)
+    args = ap.parse_args(argv)
+    folder = args.folder
+    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    with np.load(folder / "grasps.npz") as f:
+        g = {k: f[k] for k in f.files}
+    names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    flex = [names.index(str(n)) for n in g["flexion_joints"]]
+    ds = D.DynamicScene.from_model(model, names, flex, D.DynamicSettings())
+    rows = np.flatnonzero(np.isfinite(g["displacement"]))
+    states = {k: g[k][rows] for k in D._STATE_KEYS}
+    result = dict(experiment="mjx_precision", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
+                  device=str(jax.devices()[0].device_kind), grasps=int(rows.size), folder=str(folder))
+    t = time.perf_counter()
+    mj_disp, mj_rot, mj_stable = D.replay(folder, rows=rows, processes=args.processes)
+    result["mujoco_s"] = time.perf_counter() - t
+    verdicts = {"mujoco": mj_stable[rows]}
+    for precision in ("default", "highest"):
+        t = time.perf_counter()
+        with jax.default_matmul_precision(precision):
+            d_, r_, s_ = D._run(ds, states, True)
+        result[f"mjx_{precision}_s"] = time.perf_counter() - t
+        v = D._verdict(ds.settings, d_, r_)
+        verdicts[precision] = v
+        dd, rr = d_.max(axis=1), r_.max(axis=1)
+        result[precision] = dict(
+            stable_pct=100.0 * float(v.mean()), agree_pct=100.0 * float(np.mean(v == mj_stable[rows])),
+            disp_abs_diff_mm_median=1e3 * float(np.median(np.abs(dd - mj_disp[rows]))),
+            rot_abs_diff_deg_median=float(np.rad2deg(np.median(np.abs(rr - mj_rot[rows])))),
+            disagreeing=[dict(row=int(rows[i]), mjx_mm=1e3 * float(dd[i]), mujoco_mm=1e3 * float(mj_disp[rows][i]),
+                              mjx_deg=float(np.rad2deg(rr[i])), mujoco_deg=float(np.rad2deg(mj_rot[rows][i])))
+                         for i in np.flatnonzero(v != mj_stable[rows])])
+    result["mujoco_stable_pct"] = 100.0 * float(verdicts["mujoco"].mean())
+    provenance.write_json(args.out, "mjx_precision.json", result)
+    print(json.dumps({k: (v if k not in ("default", "highest") else {kk: vv for kk, vv in v.items() if kk != "disagreeing"})
+                      for k, v in result.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
