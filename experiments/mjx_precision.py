@@ -30,6 +30,8 @@ def main(argv=None):
     ap.add_argument("folder", type=Path)
     ap.add_argument("--out", type=Path, default=Path("experiments/results"))
     ap.add_argument("--processes", type=int, default=8)
+    ap.add_argument("--rows", type=int, default=None, help="only the first N simulated grasps")
+    ap.add_argument("--precisions", nargs="+", default=["default", "highest"])
     args = ap.parse_args(argv)
     folder = args.folder
     model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
@@ -38,7 +40,7 @@ def main(argv=None):
     names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     flex = [names.index(str(n)) for n in g["flexion_joints"]]
     ds = D.DynamicScene.from_model(model, names, flex, D.DynamicSettings())
-    rows = np.flatnonzero(np.isfinite(g["displacement"]))
+    rows = np.flatnonzero(np.isfinite(g["displacement"]))[:args.rows]
     states = {k: g[k][rows] for k in D._STATE_KEYS}
     result = dict(experiment="mjx_precision", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
                   device=str(jax.devices()[0].device_kind), grasps=int(rows.size), folder=str(folder))
@@ -46,7 +48,7 @@ def main(argv=None):
     mj_disp, mj_rot, mj_stable = D.replay(folder, rows=rows, processes=args.processes)
     result["mujoco_s"] = time.perf_counter() - t
     verdicts = {"mujoco": mj_stable[rows]}
-    for precision in ("default", "highest"):
+    for precision in args.precisions:
         t = time.perf_counter()
         with jax.default_matmul_precision(precision):
             d_, r_, s_ = D._run(ds, states, True)
@@ -62,8 +64,8 @@ def main(argv=None):
                               mjx_deg=float(np.rad2deg(rr[i])), mujoco_deg=float(np.rad2deg(mj_rot[rows][i])))
                          for i in np.flatnonzero(v != mj_stable[rows])])
     result["mujoco_stable_pct"] = 100.0 * float(verdicts["mujoco"].mean())
-    provenance.write_json(args.out, "mjx_precision.json", result)
-    print(json.dumps({k: (v if k not in ("default", "highest") else {kk: vv for kk, vv in v.items() if kk != "disagreeing"})
+    provenance.write_json(args.out, f"mjx_precision_{result['device'].replace(' ', '_').lower()}.json", result)
+    print(json.dumps({k: (v if k not in args.precisions else {kk: vv for kk, vv in v.items() if kk != "disagreeing"})
                       for k, v in result.items()}, indent=1))
 
 

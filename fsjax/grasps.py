@@ -112,12 +112,14 @@ class GraspBatch:
         C_g* with inward normals, ``quality`` = planned Q, ``residual`` = R, ...), and after
         :func:`fsjax.realisation.realise` / ``dynamic_test``: ``hand_pos (C,3)``,
         ``hand_quat (C,4)`` (wxyz; the hand base = the scene's mocap body, in the object
-        frame), ``hand_qpos (C,J)`` (hand joints in model order), ``ctrl (C,U)`` (position
-        targets of the dynamic test), ``contacts``/``contact_normals (C,K,3)`` (realised C_g+),
+        frame), ``hand_qpos (C,J)`` (hand joints in model order), ``qpos_pregrasp``,
+        ``ctrl_pregrasp``, ``ctrl_grasp``, ``ctrl_squeeze`` (the dynamic test's start and
+        position targets), ``contacts``/``contact_normals (C,K,3)`` (realised C_g+),
         ``quality_realised (C,)``, ``rho (C,)``, ``collision_free``, ``force_closed``,
-        ``dynamic_stable (C,)`` (the three verdicts), ``realised_reason (C,)`` (int8, see
-        ``fsjax.realisation.REASONS``), ``displacement``/``rotation (C,)``, and the scalars
-        ``object_name``, ``object_scale``, ``friction``.
+        ``dynamic_stable (C,)`` (the three verdicts), ``realised_reason (C,)`` (int8
+        :class:`Reason`), ``displacement``/``rotation``/``settle_shift (C,)``, the funnel
+        (``funnel_*``), and the scalars ``object_name``, ``object_scale``, ``friction``,
+        ``flexion_joints`` and the dynamic test's settings (``dynamic_*``).
         """
         out = Path(folder)
         out.mkdir(parents=True, exist_ok=True)
