@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import jax
-import mujoco
 import numpy as np
 
 import provenance  # experiments/provenance.py
@@ -34,12 +33,7 @@ def main(argv=None):
     ap.add_argument("--precisions", nargs="+", default=["default", "highest"])
     args = ap.parse_args(argv)
     folder = args.folder
-    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
-    with np.load(folder / "grasps.npz") as f:
-        g = {k: f[k] for k in f.files}
-    names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-    flex = [names.index(str(n)) for n in g["flexion_joints"]]
-    ds = D.DynamicScene.from_model(model, names, flex, D.DynamicSettings())
+    ds, g = D.load_saved(folder)
     rows = np.flatnonzero(np.isfinite(g["displacement"]))[:args.rows]
     states = {k: g[k][rows] for k in D._STATE_KEYS}
     result = dict(experiment="mjx_precision", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),

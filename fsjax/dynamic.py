@@ -32,6 +32,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from fsjax._batch import chunked_calls
+
 from fsjax.grasps import Reason
 
 __all__ = [
@@ -42,6 +44,7 @@ __all__ = [
     "dynamic_test",
     "dynamic_test_mujoco",
     "make_dynamic_kernel",
+    "load_saved",
     "replay",
     "scene_files",
 ]
@@ -286,13 +289,7 @@ def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int 
     # One compiled shape: the last chunk is padded with its first grasp (on a CPU, a small
     # batch is not padded up to the chunk, whose cost there grows with its size).
     size = min(chunk, n) if jax.default_backend() == "cpu" else chunk
-    outs = []
-    for s in range(0, n, size):
-        k = min(size, n - s)
-        part = [np.concatenate([a[s:s + k], np.repeat(a[s:s + 1], size - k, axis=0)]) for a in args]
-        o = kernel(*[jnp.asarray(a, jnp.float32) for a in part])
-        outs.append([np.asarray(x, np.float64)[:k] for x in o])
-    return tuple(np.concatenate(x) for x in zip(*outs))
+    return tuple(np.asarray(x, np.float64) for x in chunked_calls(kernel, args, size))
 
 
 def dynamic_test(batch, rz, ds: DynamicScene, *, kernel=None, use_mjx: bool = True, chunk: int = 256):
@@ -362,12 +359,25 @@ def scene_files(rz, ds: DynamicScene) -> SceneFiles:
                       scale=getattr(obj, "scale", 1.0), flexion_joints=names)
 
 
+def load_saved(folder) -> tuple[DynamicScene, dict]:
+    """A saved batch (``GraspBatch.save``): its ``scene.xml`` as a :class:`DynamicScene` with the
+    batch's dynamic-test settings, and the arrays of its ``grasps.npz``."""
+    folder = Path(folder)
+    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    with np.load(folder / "grasps.npz") as f:
+        g = {k: f[k] for k in f.files}
+    fields = {f.name for f in dataclasses.fields(DynamicSettings)}
+    settings = DynamicSettings(**{k[len("dynamic_"):]: g[k].item() for k in g
+                                  if k.startswith("dynamic_") and k[len("dynamic_"):] in fields})
+    names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    flex = [names.index(str(n)) for n in g["flexion_joints"]]
+    return DynamicScene.from_model(model, names, flex, settings), g
+
+
 def _replay_part(args):
     """One process's share of :func:`replay`: plain MuJoCo on the saved scene."""
-    xml_path, names, flex, settings, states = args
-    model = mujoco.MjModel.from_xml_path(xml_path)
-    ds = DynamicScene.from_model(model, names, flex, settings)
-    return _run(ds, states, False)
+    folder, states = args
+    return _run(load_saved(folder)[0], states, False)
 
 
 def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
@@ -378,15 +388,7 @@ def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
     simulated, ``displacement`` saved finite); ``processes``: plain-MuJoCo worker processes.
     Returns (displacement (C,), rotation (C,), stable (C,)), NaN / False where not replayed.
     """
-    folder = Path(folder)
-    model = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
-    with np.load(folder / "grasps.npz") as f:
-        g = {k: f[k] for k in f.files}
-    fields = {f.name for f in dataclasses.fields(DynamicSettings)}
-    settings = DynamicSettings(**{k[len("dynamic_"):]: g[k].item() for k in g
-                                  if k.startswith("dynamic_") and k[len("dynamic_"):] in fields})
-    names = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-    flex = [names.index(str(n)) for n in g["flexion_joints"]]
+    ds, g = load_saved(folder)
     C = len(g["hand_pos"])
     run = np.isfinite(g["displacement"]) if "displacement" in g else np.ones(C, bool)
     idx = np.flatnonzero(run) if rows is None else np.intersect1d(np.asarray(rows, int), np.flatnonzero(run))
@@ -396,14 +398,12 @@ def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
     if idx.size:
         states = {k: g[k][idx] for k in _STATE_KEYS}
         if use_mjx:
-            ds = DynamicScene.from_model(model, names, flex, settings)
             d_, r_, _ = _run(ds, states, True)
         else:
             parts = np.array_split(np.arange(idx.size), max(1, min(int(processes), idx.size)))
-            jobs = [(str(folder / "scene.xml"), names, flex, settings, {k: v[p] for k, v in states.items()})
-                    for p in parts]
+            jobs = [(str(folder), {k: v[p] for k, v in states.items()}) for p in parts]
             if len(jobs) == 1:
-                outs = [_replay_part(jobs[0])]
+                outs = [_run(ds, states, False)]
             else:
                 import multiprocessing
 
@@ -412,5 +412,5 @@ def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
             d_ = np.concatenate([o[0] for o in outs])
             r_ = np.concatenate([o[1] for o in outs])
         disp[idx], rot[idx] = d_.max(axis=1), r_.max(axis=1)
-        stable[idx] = _verdict(settings, d_, r_)
+        stable[idx] = _verdict(ds.settings, d_, r_)
     return disp, rot, stable

@@ -47,6 +47,7 @@ import optax
 from scipy.spatial import cKDTree
 
 from fsjax import quality as _quality
+from fsjax._batch import chunked_calls, padded_size
 from fsjax.grasps import Reason
 from fsjax.hand import GEOM_SDF
 from fsjax.scene import ObjectModel
@@ -821,17 +822,10 @@ def _padded_calls(fn, args, chunk: int):
     On an accelerator every chunk is ``chunk`` long (one compile for every round of a
     synthesis); on a CPU, where a call's cost grows with its size, a small batch is padded only
     to the next power of two (at least 64)."""
-    n = len(args[0])
     size = int(chunk)
     if jax.default_backend() == "cpu":
-        size = min(size, max(64, 1 << max(n - 1, 0).bit_length()))
-    outs = []
-    for s in range(0, n, size):
-        k = min(size, n - s)
-        part = [np.concatenate([a[s:s + k], np.repeat(a[s:s + 1], size - k, axis=0)]) for a in args]
-        o = fn(*[jnp.asarray(a, jnp.float32) for a in part])
-        outs.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:k], o))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+        size = min(size, padded_size(len(args[0])))
+    return chunked_calls(fn, args, size)
 
 
 _SHARED_KERNELS: dict = {}

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsjax import quality as _quality
+from fsjax._batch import chunked_calls, padded_size
 from fsjax import reachability as _reach
 from fsjax.grasps import GraspBatch, Reason
 
@@ -678,13 +679,9 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, quality: Op
     packed_nrm = np.asarray(problem.data.normals[0], np.float64)
     positions, normals = packed_pos[units], packed_nrm[units]
     # Padded to a power of two, so that the rounds' shrinking batches share a few compiles.
-    n = len(units)
-    pad = np.zeros(max(64, 1 << max(n - 1, 0).bit_length()) - n, np.int64)
-    residual, joints, sample = _reach.query_grasps(
-        problem.manifold, jnp.asarray(np.concatenate([positions, positions[pad]]), jnp.float32),
-        jnp.asarray(np.concatenate([normals, normals[pad]]), jnp.float32))
-    residual, joints, sample = (np.array(residual[:n], np.float64), np.array(joints[:n], np.float64),
-                                np.array(sample[:n]))
+    residual, joints, sample = chunked_calls(lambda p, n: _reach.query_grasps(problem.manifold, p, n),
+                                             [positions, normals], padded_size(len(units)))
+    residual, joints = residual.astype(np.float64), joints.astype(np.float64)
     reach_ok = residual <= float(params.residual_threshold)
     if quality is not None and problem.num_fingers == 3:
         quality = np.asarray(quality, np.float64)
