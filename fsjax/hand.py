@@ -30,6 +30,9 @@ __all__ = ["Hand", "barrett", "synthetic_hand", "BARRETT_MJCF"]
 
 BARRETT_MJCF = Path(__file__).resolve().parent / "assets" / "barrett.xml"
 
+# Passes of the grasp-centre fixed point of the rounded fingertips' contacts (_grasp_contacts):
+# enough that the contacts move < 0.1 mm on the last one for 99 % of Barrett samples.
+GRASP_CENTRE_ITERATIONS = 6
 # Slack on the joint limits when validating q: float32 rounding of a limit itself.
 LIMIT_TOL = 1e-6
 
@@ -212,6 +215,80 @@ def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array
     return jnp.stack(positions), jnp.stack(normals)
 
 
+@dataclasses.dataclass(frozen=True)
+class _TipProfile:
+    """Where each finger's rounded fingertip lies in its site frame (static numpy tables).
+
+    A capsule pad along the site's x axis, its flat-most line through the site: the face runs
+    from -half to +half along x, then the tip rounds over a circle of ``radius`` about
+    ``half`` x - ``radius`` z, its normal turning from z (the face) to x (the link direction).
+    Fingers with box pads have ``rounded`` False: their contact is the site.
+    """
+
+    rounded: np.ndarray  # (K,) bool
+    radius: np.ndarray  # (K,)
+    half: np.ndarray  # (K,) half-length of the flat face
+
+    @staticmethod
+    def from_model(model: mujoco.MjModel, kin: _Kinematics) -> "_TipProfile":
+        K = len(kin.site_body)
+        rounded, radius, half = np.zeros(K, bool), np.zeros(K), np.zeros(K)
+        for k in range(K):
+            g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"pad_{k}")
+            if g < 0 or model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
+                continue
+            if model.geom_bodyid[g] != kin.site_body[k]:
+                raise ValueError(f"pad_{k} must belong to the body of site fingertip_{k}")
+            grot = np.zeros(9)
+            mujoco.mju_quat2Mat(grot, model.geom_quat[g])
+            srot = kin.site_rot[k]
+            axis = srot.T @ grot.reshape(3, 3)[:, 2]
+            r, h = float(model.geom_size[g, 0]), float(model.geom_size[g, 1])
+            centre = srot.T @ (np.asarray(model.geom_pos[g]) - kin.site_pos[k])
+            if abs(abs(axis[0]) - 1.0) > 1e-6 or np.max(np.abs(centre - [0.0, 0.0, -r])) > 1e-6:
+                raise ValueError(f"capsule pad_{k} must lie along the x axis of site fingertip_{k}, "
+                                 "its surface through the site (site = face centre, z = face normal)")
+            rounded[k], radius[k], half[k] = True, r, h
+        return _TipProfile(rounded, radius, half)
+
+
+def _grasp_contacts(kin: _Kinematics, tips: _TipProfile, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Contact points (K, 3) and push normals (K, 3) of a fingertip grasp at joints qpos (J,).
+
+    An object held between the fingertips is taken to sit at the grasp centre, the centroid
+    of the contacts.  A rounded fingertip meets it at the point of its tip arc nearest that
+    centre (the normal there points at it); where that nearest point is past the face's end
+    towards the palm, and on fingers with flat pads, at the face centre (site).  The centroid
+    and the contacts are a fixed point, reached by ``GRASP_CENTRE_ITERATIONS`` passes from
+    the sites.
+    """
+    dtype = qpos.dtype
+    rots, poss = body_frames(kin, qpos)
+    sb = np.asarray(kin.site_body)
+    frame = rots[sb] @ jnp.asarray(kin.site_rot, dtype)  # (K, 3, 3)
+    site = poss[sb] + jnp.einsum("kij,kj->ki", rots[sb], jnp.asarray(kin.site_pos, dtype))
+    x, z = frame[:, :, 0], frame[:, :, 2]
+    if not tips.rounded.any():
+        return site, z
+    r = jnp.asarray(tips.radius, dtype)[:, None]
+    h = jnp.asarray(tips.half, dtype)[:, None]
+    arc_centre = site + h * x - r * z
+    rounded = jnp.asarray(tips.rounded)[:, None]
+
+    def contacts(centre):
+        d = centre - arc_centre
+        beta = jnp.arctan2(jnp.sum(d * x, axis=-1), jnp.sum(d * z, axis=-1))[:, None]
+        on_tip = rounded & (beta > 0.0)
+        beta = jnp.clip(beta, 0.0, 0.5 * np.pi)
+        normal = jnp.sin(beta) * x + jnp.cos(beta) * z
+        return jnp.where(on_tip, arc_centre + r * normal, site), jnp.where(on_tip, normal, z)
+
+    pos, nrm = site, z
+    for _ in range(GRASP_CENTRE_ITERATIONS):
+        pos, nrm = contacts(pos.mean(axis=0))
+    return pos, nrm
+
+
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
@@ -340,6 +417,28 @@ class Hand:
             qpos = qpos.astype(jnp.float32)
         return _site_poses(self._kin, qpos)
 
+    @cached_property
+    def tip_profile(self) -> _TipProfile:
+        """The rounded fingertips' geometry in the site frames (capsule pads)."""
+        return _TipProfile.from_model(self.model, self._kin)
+
+    def grasp_contacts_qpos(self, qpos) -> tuple[jax.Array, jax.Array]:
+        """Where the fingertips touch an object held between them: points (K,3), push normals
+        (K,3), for model joints qpos (J,) (see ``_grasp_contacts``; the sites on flat pads).
+
+        Pure and jittable; what the reachability manifold records for a configuration.
+        """
+        qpos = jnp.asarray(qpos)
+        if not jnp.issubdtype(qpos.dtype, jnp.floating):
+            qpos = qpos.astype(jnp.float32)
+        return _grasp_contacts(self._kin, self.tip_profile, qpos)
+
+    def grasp_contacts(self, q) -> tuple[jax.Array, jax.Array]:
+        """``grasp_contacts_qpos`` for actuated coordinates q (A,), nominal coupling."""
+        if _is_concrete(q):
+            self.check_q(q)
+        return self.grasp_contacts_qpos(self.qpos(q))
+
     def fingertip_poses(self, q) -> tuple[jax.Array, jax.Array]:
         """Fingertip positions (K,3) and push normals (K,3) in the hand frame for q (A,).
 
@@ -425,11 +524,14 @@ _HANDS: dict = {}
 # Barrett BH8-280 numbers (see the comment block of assets/barrett.xml for the sources).
 BARRETT_DISTAL_RATIO = 1.0 / 3.0  # distal / proximal flexion before breakaway
 BARRETT_FLEX_MAX = np.deg2rad(140.0)
-BARRETT_PAD = (0.052, 0.023)  # distal inner pad, length x width (jhu-lcsr primitive model)
-# The authors' planner samples its Barrett hand within these upper limits (kth-ros-pkg/
-# hfts_grasp_planner, models/barrett/hand_config.yaml: flexions of fingers 0, 1, 2, then the
-# spread): past about 1 rad of flexion the distal pad turns towards the palm.
-BARRETT_GRASP_UPPER = (1.5357, 0.99756358, 0.97930328, 0.98726626)  # spread, flex_0, flex_1, flex_2
+BARRETT_PAD = (0.052, 0.016)  # distal capsule pad, overall length x width (diameter)
+# Fingertip grasps: the spread within the authors' planner's limit (kth-ros-pkg/
+# hfts_grasp_planner, models/barrett/hand_config.yaml, 1.5357 rad).  Their flexion limit, about
+# 1 rad, is where a flat pad turns towards the palm; the rounded tip still pushes at the grasp
+# centre beyond it, and only there do the fingertips come closer than about 110 mm, so the
+# flexion runs on to BARRETT_GRASP_FLEX (experiments/results/rounded_tips.md).
+BARRETT_GRASP_FLEX = 1.6
+BARRETT_GRASP_UPPER = (1.5357, BARRETT_GRASP_FLEX, BARRETT_GRASP_FLEX, BARRETT_GRASP_FLEX)
 
 
 def barrett() -> Hand:

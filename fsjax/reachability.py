@@ -63,7 +63,7 @@ __all__ = [
 ]
 
 NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see module doc)
-MANIFOLD_VERSION = 2  # bump when the sampler or the file layout changes (cache key)
+MANIFOLD_VERSION = 3  # bump when the sampler or the file layout changes (cache key)
 DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest temporary array held (see _plan)
 SUB_BLOCK = 128  # brute-force exact query: samples per recheck group (see _nearest_kernel)
 PRUNE_MAX_DIM = 8  # exact query: the k-d branch and bound serves codes of at most this D ("auto")
@@ -82,7 +82,8 @@ class ReachabilitySettings:
     A configuration q, uniform within the hand's grasp range (``Hand.grasp_lower`` /
     ``grasp_upper``; for the Barrett hand the limits of the authors' planner), is kept iff
       * its pads can hold an object between them with friction in reserve: the K pad
-        contacts (fingertip sites with their push normals) are force closed at
+        contacts (``Hand.grasp_contacts``: the pad-face centres, or on rounded fingertips the
+        tip point nearest the grasp centre, with their push normals) are force closed at
         ``friction_reserve`` times the problem's friction coefficient μ (Q above
         ``quality.FORCE_CLOSURE_MARGIN``, torques about the fingertips' centroid over their
         largest distance from it).  A realised grasp's contact normals are its pads' (a pad
@@ -304,8 +305,9 @@ def _palm_clearance_fn(hand: Hand):
         return jax.jit(lambda q: jnp.full(q.shape[:1], jnp.inf, q.dtype))
 
     def one(q):
-        xpos, xmat, site = hand.link_frames(hand.qpos(q))
-        return jnp.min(geometry.distances(xpos, xmat, _grasp_points(site), palm))
+        xpos, xmat, _ = hand.link_frames(hand.qpos(q))
+        contacts, _ = hand.grasp_contacts(q)
+        return jnp.min(geometry.distances(xpos, xmat, _grasp_points(contacts), palm))
 
     return jax.jit(jax.vmap(one))
 
@@ -348,7 +350,7 @@ def _self_collision(hand: Hand, qpos: np.ndarray) -> np.ndarray:
 
 
 def _fk_batch(hand: Hand):
-    return jax.jit(jax.vmap(hand.fingertip_poses))
+    return jax.jit(jax.vmap(hand.grasp_contacts))
 
 
 def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(), *, mu: float,

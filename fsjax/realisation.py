@@ -217,7 +217,7 @@ class Realiser:
         # The largest fingertip spread, from random configurations (host, once).
         rng = np.random.default_rng(0)
         qs = hand.sample_q(rng, 256)
-        tips = np.asarray(jax.vmap(lambda q: hand.fingertip_poses(q)[0])(jnp.asarray(qs, jnp.float32)))
+        tips = np.asarray(jax.vmap(lambda q: hand.grasp_contacts(q)[0])(jnp.asarray(qs, jnp.float32)))
         span = float(np.max(np.linalg.norm(tips[:, :, None] - tips[:, None], axis=-1)))
 
         hand.kinematics  # raises unless the hand is a fixed-base tree of hinges
@@ -1074,7 +1074,7 @@ def prepare(problem, *, object_settings=None, settings: RealisationSettings = Re
 
 
 def hand_boxes(rz: Realiser, rot, trans, qpos) -> np.ndarray:
-    """Corners (G, 8, 3) of every hand box in the object frame, for drawing a realised grasp.
+    """Corners (G, 8, 3) of every hand geom's box in the object frame, for drawing a realised grasp.
 
     Args:
         rot: (3, 3) hand base orientation, trans: (3,) position (``realised["hand_rot"][i]``,
@@ -1083,6 +1083,15 @@ def hand_boxes(rz: Realiser, rot, trans, qpos) -> np.ndarray:
     xpos, xmat, _ = _kinematics(rz, jnp.asarray(qpos, jnp.float32))
     xpos, xmat = np.asarray(xpos, np.float64), np.asarray(xmat, np.float64)
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    local = signs[None] * rz.geom_size[:, None, :]  # (G, 8, 3) box corners (boxes only drawn exactly)
+    half = rz.geom_size.copy()
+    rs, hs = rz.geom_size[:, 0], rz.geom_size[:, 1]
+    # other primitives are drawn as their bounding boxes
+    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CAPSULE)] = np.stack([rs, rs, hs + rs], -1)[
+        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_SPHERE)] = np.stack([rs, rs, rs], -1)[
+        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_SPHERE)]
+    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CYLINDER)] = np.stack([rs, rs, hs], -1)[
+        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CYLINDER)]
+    local = signs[None] * half[:, None, :]  # (G, 8, 3) box corners
     world_h = xpos[:, None] + np.einsum("gij,gcj->gci", xmat, local)
     return world_h @ np.asarray(rot, np.float64).T + np.asarray(trans, np.float64)

@@ -123,20 +123,79 @@ def test_barrett_mjcf_structure():
     allowed = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
                int(mujoco.mjtGeom.mjGEOM_SPHERE)}
     assert {int(t) for t in m.geom_type} <= allowed
-    # pads: 52 x 23 mm flat boxes; each fingertip site on the centre of its pad's outer face,
-    # site z = pad face normal
-    assert hand.pad_size == pytest.approx((0.052, 0.023))
+    # pads: capsules 52 mm long, 16 mm thick, along the link; each fingertip site on the
+    # middle of the capsule's inner line, site x = capsule axis, site z = the face normal
+    assert hand.pad_size == pytest.approx((0.052, 0.016))
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(hand.qpos(np.array([0.7, 1.0, 0.4, 0.8])))
     mujoco.mj_kinematics(m, d)
     for k in range(3):
         g = m.geom(f"pad_{k}")
-        np.testing.assert_allclose(2 * g.size[:2], hand.pad_size, atol=1e-9)
+        assert g.type == mujoco.mjtGeom.mjGEOM_CAPSULE
+        np.testing.assert_allclose([2 * (g.size[0] + g.size[1]), 2 * g.size[0]], hand.pad_size, atol=1e-9)
         gmat = d.geom_xmat[g.id].reshape(3, 3)
         smat = d.site_xmat[m.site(f"fingertip_{k}").id].reshape(3, 3)
-        np.testing.assert_allclose(smat[:, 2], gmat[:, 2], atol=1e-9)
-        face = d.geom_xpos[g.id] + g.size[2] * gmat[:, 2]
+        np.testing.assert_allclose(smat[:, 0], gmat[:, 2], atol=1e-6)
+        face = d.geom_xpos[g.id] + g.size[0] * smat[:, 2]
         np.testing.assert_allclose(d.site_xpos[m.site(f"fingertip_{k}").id], face, atol=1e-6)
+
+
+def _capsule_distance(p, a, b, r):
+    """Signed distance of point p to the capsule of axis segment a-b, radius r (reference)."""
+    t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t * (b - a))) - r
+
+
+def test_barrett_grasp_contacts_on_the_rounded_tips():
+    """Reference: C MuJoCo's capsule frames and a brute-force search of each tip arc.
+
+    Each contact lies on its capsule's surface with the outward surface normal there; on the
+    tip it is the arc point nearest the centroid of the contacts (the fixed point), else the
+    face centre; flexed fingers reach spans that flat pads cannot.
+    """
+    hand = barrett()
+    m = hand.model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    qs = hand.sample_q(rng, 48, grasp_range=True)
+    with jax.enable_x64(True):
+        pos, nrm = (np.asarray(a) for a in jax.jit(jax.vmap(hand.grasp_contacts))(jnp.asarray(qs)))
+    beta = np.linspace(0.0, 0.5 * np.pi, 4001)
+    tips = 0
+    for i, q in enumerate(qs):
+        d.qpos[:] = np.asarray(hand.qpos(q))
+        mujoco.mj_kinematics(m, d)
+        centre = pos[i].mean(axis=0)
+        for k in range(3):
+            g = m.geom(f"pad_{k}")
+            r, h = g.size[0], g.size[1]
+            gm = d.geom_xmat[g.id].reshape(3, 3)
+            a, b = d.geom_xpos[g.id] - h * gm[:, 2], d.geom_xpos[g.id] + h * gm[:, 2]
+            assert abs(_capsule_distance(pos[i, k], a, b, r)) < 1e-6  # the MJCF quats to 8 digits
+            axis_pt = a + np.clip(np.dot(pos[i, k] - a, b - a) / np.dot(b - a, b - a), 0, 1) * (b - a)
+            out = pos[i, k] - axis_pt
+            np.testing.assert_allclose(nrm[i, k], out / np.linalg.norm(out), atol=1e-4)
+            sm = d.site_xmat[m.site(f"fingertip_{k}").id].reshape(3, 3)
+            site = d.site_xpos[m.site(f"fingertip_{k}").id]
+            arc = b[None] + r * (np.sin(beta)[:, None] * sm[:, 0] + np.cos(beta)[:, None] * sm[:, 2])
+            j = np.argmin(np.linalg.norm(arc - centre, axis=1))
+            if 0 < j < len(beta) - 1:  # the nearest tip point is inside the arc: the contact
+                np.testing.assert_allclose(pos[i, k], arc[j], atol=2e-4)
+                tips += 1
+            elif j == 0:
+                np.testing.assert_allclose(pos[i, k], site, atol=1e-6)
+    assert tips > 0.3 * 3 * len(qs)  # the tip arcs are used, not only the face centres
+    # flexed fingers pinch with their tips across spans that the pad-face centres cannot:
+    # force closed (at half of mu = 0.5) thumb-to-finger spans below 100 mm
+    from fsjax.reachability import _pads_force_closed
+
+    qs = hand.sample_q(rng, 4000, grasp_range=True)
+    with jax.enable_x64(True):
+        for fk, short in ((hand.grasp_contacts, True), (hand.fingertip_poses, False)):
+            p, n = (np.asarray(a) for a in jax.jit(jax.vmap(fk))(jnp.asarray(qs)))
+            ok = _pads_force_closed(p, n, 0.25)
+            span = np.linalg.norm(p[:, :2] - p[:, 2:], axis=-1).max(axis=1)
+            assert ok.any() and (span[ok].min() < 0.1) == short
 
 
 def test_barrett_pads_face_each_other_in_a_pinch():
@@ -162,8 +221,8 @@ def test_open_hand_has_no_self_collision():
         mujoco.mj_kinematics(m, d)
         mujoco.mj_collision(m, d)
         assert d.ncon == 0, q
-    # and a fully closed fist does collide (fingers meet over the palm)
-    d.qpos[:] = np.asarray(hand.qpos(hand.upper))
+    # and a closed fist with the fingers spread round the palm does collide (the tips meet)
+    d.qpos[:] = np.asarray(hand.qpos(np.array([np.pi / 2, hand.upper[1], hand.upper[2], hand.upper[3]])))
     mujoco.mj_kinematics(m, d)
     mujoco.mj_collision(m, d)
     assert d.ncon > 0

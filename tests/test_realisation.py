@@ -98,6 +98,11 @@ def _np_box_sdf(p, half):
     return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
 
 
+def _np_capsule_sdf(p, size):
+    z = np.clip(p[..., 2], -size[1], size[1])
+    return np.linalg.norm(p - np.stack([0 * z, 0 * z, z], -1), axis=-1) - size[0]
+
+
 def test_geom_distances_match_numpy(hand, ball_rz):
     m = hand.model
     d = mujoco.MjData(m)
@@ -112,7 +117,8 @@ def test_geom_distances_match_numpy(hand, ball_rz):
     ref = np.empty((m.ngeom, len(centres)))
     for g in range(m.ngeom):
         local = (centres - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
-        ref[g] = _np_box_sdf(local, m.geom_size[g]) - obj.radii
+        sdf = _np_capsule_sdf if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else _np_box_sdf
+        ref[g] = sdf(local, m.geom_size[g]) - obj.radii
     np.testing.assert_allclose(np.asarray(phi), ref.min(1), atol=ATOL)
     np.testing.assert_array_equal(np.asarray(idx), ref.argmin(1))
 
@@ -164,7 +170,7 @@ def _self_consistent(rz):
     ct = R._contacts(rz, c, rz.centres)
     q = np.asarray(c.qpos)
     qa = np.array([0.0, q[rz.prox_joint[0]], q[rz.prox_joint[1]], q[rz.prox_joint[2]]])
-    tips, pads = rz.hand.fingertip_poses_qpos(jnp.asarray(q, jnp.float32))
+    tips, pads = rz.hand.grasp_contacts_qpos(jnp.asarray(q, jnp.float32))
     return (np.asarray(ct.positions, float), np.asarray(ct.normals, float), np.asarray(tips, float),
             np.asarray(pads, float), qa)
 
@@ -190,7 +196,7 @@ def ball_realised(ball_rz, consistent):
     # samples: the closing hand itself, and the same hand opened a little (farther in code)
     rng = np.random.default_rng(4)
     qs = [qa] + [np.clip(qa + np.r_[0.0, rng.uniform(-0.2, 0.0, 3)], 0, None) for _ in range(5)]
-    fk = [ball_rz.hand.fingertip_poses(jnp.asarray(q, jnp.float32)) for q in qs]
+    fk = [ball_rz.hand.grasp_contacts(jnp.asarray(q, jnp.float32)) for q in qs]
     man = _manifold(ball_rz.hand, np.stack([np.asarray(f[0], float) for f in fk]),
                     np.stack([np.asarray(f[1], float) for f in fk]), np.stack(qs))
     pos = np.stack([targets] * 3)
@@ -222,7 +228,7 @@ def test_realise_reproduces_a_reachable_grasp_and_flags_bad_rows(ball_realised):
     assert r["reason"][0] in (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED)
     assert r["any_free"][0] and r["any_clean"][0] and r["on_pad"][0].all()
     assert r["rho"][0] <= r["rho_init"][0] + 1e-6
-    assert r["rho"][0] < 0.03  # m, the pad centre vs. contact offset of this hand/ball
+    assert r["rho"][0] < 0.03  # m, the sample's contact vs. the realised one, this hand/ball
     np.testing.assert_allclose(np.linalg.norm(r["contact_normals"][0], axis=1), 1.0, atol=1e-4)
     assert np.isfinite(r["quality"][0]) and np.isnan(r["quality"][1:]).all()
     assert r["ok"][0] == (r["quality"][0] > 1e-3)

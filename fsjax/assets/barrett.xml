@@ -15,8 +15,11 @@
         primitive collision boxes (palm 76 x 46 x 12 mm plate at z = 72.4 mm, spine, knuckles),
         distal inner pad box 52 x 11 x 23 mm turned back 6 deg, and the masses
         palm 0.50573 kg, knuckle 0.14109 kg, medial 0.062139 kg, distal 0.041377 kg.
-  Pad: [J] gives the distal inner box as 52 mm long and 23 mm wide (the width of the link);
-  we model its contact face as a flat 52 x 23 mm box 4 mm thick whose outer face is [J]'s.
+  Pad: [J] gives the distal inner box as 52 mm long; the real fingertip's inner face is flat
+  along the link and rounds over its end. We model the whole distal link as one capsule along
+  the link, 52 mm long overall, radius 8 mm (16 mm thick, as the link), whose flat-most line is
+  [J]'s pad face: a flat face of 36 mm, then the rounded tip, whose normal turns from the face
+  normal to the link direction, so a flexed finger can still push at an object with its tip.
   Distal offset: [G] 40 deg, [J] 45 - 6 = 39 deg for the pad face, [O] 50 deg; we take [J]'s.
 
   Frames (hand base = wrist flange, fixed at the origin; scenes add a movable base):
@@ -36,8 +39,9 @@
     spread  kp 2.0 N m/rad, force +-2.0 N m   (drives f0_spread, f1_spread follows the equality)
     fK_prox kp 3.0 N m/rad, force +-1.5 N m
     fK_dist kp 1.5 N m/rad, force +-0.75 N m
-  Sites fingertip_k: centre of the distal pad face, z = outward pad normal (the push direction).
-  Geoms are boxes only (MJX-friendly); pads are named pad_0, pad_1, pad_2.
+  Sites fingertip_k: centre of the distal pad face, x along the link to the tip, z = outward pad
+  normal (the push direction). Geoms are boxes and the three capsule pads (MJX-friendly: a
+  sphere against either is closed form); pads are named pad_0, pad_1, pad_2.
 -->
 <mujoco model="barrett_bh8_280">
   <compiler angle="radian" autolimits="true"/>
@@ -78,9 +82,8 @@
             <inertial pos="0.022825 0 0.0010491" mass="0.041377"
                       diaginertia="0.0000031582 0.000038376 0.000037275"/>
             <joint name="f0_dist" type="hinge" axis="0 -1 0" range="0 0.83775804"/>
-            <geom name="f0_dist_shell" pos="0.0275 0 -0.0025" size="0.0275 0.0095 0.0045"/>
-            <geom name="pad_0" class="pad" pos="0.025751 0 0.004721"
-                  quat="0.99862953 0 0.05233596 0" size="0.026 0.0115 0.002"/>
+            <geom name="pad_0" class="pad" type="capsule" pos="0.025124 0 -0.001246"
+                  quat="0.66913061 0 0.74314483 0" size="0.008 0.018"/>
             <site name="fingertip_0" pos="0.02596 0 0.00671" quat="0.99862953 0 0.05233596 0"/>
           </body>
         </body>
@@ -103,9 +106,8 @@
             <inertial pos="0.022825 0 0.0010491" mass="0.041377"
                       diaginertia="0.0000031582 0.000038376 0.000037275"/>
             <joint name="f1_dist" type="hinge" axis="0 -1 0" range="0 0.83775804"/>
-            <geom name="f1_dist_shell" pos="0.0275 0 -0.0025" size="0.0275 0.0095 0.0045"/>
-            <geom name="pad_1" class="pad" pos="0.025751 0 0.004721"
-                  quat="0.99862953 0 0.05233596 0" size="0.026 0.0115 0.002"/>
+            <geom name="pad_1" class="pad" type="capsule" pos="0.025124 0 -0.001246"
+                  quat="0.66913061 0 0.74314483 0" size="0.008 0.018"/>
             <site name="fingertip_1" pos="0.02596 0 0.00671" quat="0.99862953 0 0.05233596 0"/>
           </body>
         </body>
@@ -122,9 +124,8 @@
           <inertial pos="0.022825 0 0.0010491" mass="0.041377"
                     diaginertia="0.0000031582 0.000038376 0.000037275"/>
           <joint name="f2_dist" type="hinge" axis="0 -1 0" range="0 0.83775804"/>
-          <geom name="f2_dist_shell" pos="0.0275 0 -0.0025" size="0.0275 0.0095 0.0045"/>
-          <geom name="pad_2" class="pad" pos="0.025751 0 0.004721"
-                quat="0.99862953 0 0.05233596 0" size="0.026 0.0115 0.002"/>
+          <geom name="pad_2" class="pad" type="capsule" pos="0.025124 0 -0.001246"
+                quat="0.66913061 0 0.74314483 0" size="0.008 0.018"/>
           <site name="fingertip_2" pos="0.02596 0 0.00671" quat="0.99862953 0 0.05233596 0"/>
         </body>
       </body>
