@@ -92,8 +92,8 @@ def test_samples_are_feasible(name, manifolds):
     assert man.size == s.num_samples and q.shape == (s.num_samples, hand.num_actuated)
     assert np.all(q >= hand.grasp_lower) and np.all(q <= hand.grasp_upper)
     pos, nrm = np.asarray(man.positions, np.float64), np.asarray(man.normals, np.float64)
-    # poses are the fingertip poses of the joints, codes their encoding
-    fk_p, fk_n = jax.vmap(hand.fingertip_poses)(jnp.asarray(q[:200], jnp.float32))
+    # poses are the grasp contacts of the joints, codes their encoding
+    fk_p, fk_n = jax.vmap(hand.grasp_contacts)(jnp.asarray(q[:200], jnp.float32))
     np.testing.assert_allclose(pos[:200], fk_p, atol=1e-5)
     np.testing.assert_allclose(nrm[:200], fk_n, atol=1e-5)
     np.testing.assert_allclose(np.asarray(man.codes), encode_np(pos, nrm, s.normal_weight), atol=1e-5)
@@ -139,8 +139,9 @@ def test_sampler_rejects_and_is_deterministic():
     assert not np.allclose(a["joints"], c["joints"])
     # less friction, fewer configurations can hold
     assert sample_manifold(hand, s, mu=0.2)["acceptance"] < a["acceptance"]
-    # the self-collision filter is live: a fully closed hand collides
-    assert reach._self_collision(hand, (hand.coupling @ hand.upper)[None])[0]
+    # the self-collision filter is live: a closed fist, fingers spread round the palm, collides
+    fist = np.array([np.pi / 2, *hand.upper[1:]])
+    assert reach._self_collision(hand, (hand.coupling @ fist)[None])[0]
 
 
 # -- exact query ------------------------------------------------------------------------------------
