@@ -524,7 +524,9 @@ _HANDS: dict = {}
 # Barrett BH8-280 numbers (see the comment block of assets/barrett.xml for the sources).
 BARRETT_DISTAL_RATIO = 1.0 / 3.0  # distal / proximal flexion before breakaway
 BARRETT_FLEX_MAX = np.deg2rad(140.0)
-BARRETT_PAD = (0.052, 0.016)  # distal capsule pad, overall length x width (diameter)
+# The distal pad, length x width (jhu-lcsr primitive model): the fingertip radii r1, r2 of the
+# fingertip space derive from it; the MJCF's capsule pad has its length and a 16 mm diameter.
+BARRETT_PAD = (0.052, 0.023)
 # Fingertip grasps: the spread within the authors' planner's limit (kth-ros-pkg/
 # hfts_grasp_planner, models/barrett/hand_config.yaml, 1.5357 rad).  Their flexion limit, about
 # 1 rad, is where a flat pad turns towards the palm; the rounded tip still pushes at the grasp

@@ -123,16 +123,16 @@ def test_barrett_mjcf_structure():
     allowed = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
                int(mujoco.mjtGeom.mjGEOM_SPHERE)}
     assert {int(t) for t in m.geom_type} <= allowed
-    # pads: capsules 52 mm long, 16 mm thick, along the link; each fingertip site on the
-    # middle of the capsule's inner line, site x = capsule axis, site z = the face normal
-    assert hand.pad_size == pytest.approx((0.052, 0.016))
+    # pads: capsules as long as the 52 x 23 mm pad, 16 mm thick, along the link; each fingertip
+    # site on the middle of the capsule's inner line, site x = capsule axis, site z = face normal
+    assert hand.pad_size == pytest.approx((0.052, 0.023))
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(hand.qpos(np.array([0.7, 1.0, 0.4, 0.8])))
     mujoco.mj_kinematics(m, d)
     for k in range(3):
         g = m.geom(f"pad_{k}")
         assert g.type == mujoco.mjtGeom.mjGEOM_CAPSULE
-        np.testing.assert_allclose([2 * (g.size[0] + g.size[1]), 2 * g.size[0]], hand.pad_size, atol=1e-9)
+        assert 2 * (g.size[0] + g.size[1]) == pytest.approx(hand.pad_size[0]) and 2 * g.size[0] < hand.pad_size[1]
         gmat = d.geom_xmat[g.id].reshape(3, 3)
         smat = d.site_xmat[m.site(f"fingertip_{k}").id].reshape(3, 3)
         np.testing.assert_allclose(smat[:, 0], gmat[:, 2], atol=1e-6)
