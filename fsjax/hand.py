@@ -204,15 +204,19 @@ class _Geometry:
         return out
 
 
+def _site_frames(kin: _Kinematics, rots: jax.Array, poss: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Fingertip site rotations (K,3,3) and positions (K,3) from the body frames of body_frames."""
+    dtype = rots.dtype
+    sb = np.asarray(kin.site_body)
+    frame = rots[sb] @ jnp.asarray(kin.site_rot, dtype)
+    site = poss[sb] + jnp.einsum("kij,kj->ki", rots[sb], jnp.asarray(kin.site_pos, dtype))
+    return frame, site
+
+
 def _site_poses(kin: _Kinematics, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
     """MuJoCo's mj_kinematics for one qpos (J,): fingertip site positions and z-axes (K,3)."""
-    dtype = qpos.dtype
-    rots, poss = body_frames(kin, qpos)
-    positions, normals = [], []
-    for k, b in enumerate(kin.site_body):
-        positions.append(poss[b] + rots[b] @ jnp.asarray(kin.site_pos[k], dtype))
-        normals.append(rots[b] @ jnp.asarray(kin.site_rot[k][:, 2], dtype))
-    return jnp.stack(positions), jnp.stack(normals)
+    frame, site = _site_frames(kin, *body_frames(kin, qpos))
+    return site, frame[:, :, 2]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,10 +267,7 @@ def _grasp_contacts(kin: _Kinematics, tips: _TipProfile, qpos: jax.Array) -> tup
     the sites.
     """
     dtype = qpos.dtype
-    rots, poss = body_frames(kin, qpos)
-    sb = np.asarray(kin.site_body)
-    frame = rots[sb] @ jnp.asarray(kin.site_rot, dtype)  # (K, 3, 3)
-    site = poss[sb] + jnp.einsum("kij,kj->ki", rots[sb], jnp.asarray(kin.site_pos, dtype))
+    frame, site = _site_frames(kin, *body_frames(kin, qpos))
     x, z = frame[:, :, 0], frame[:, :, 2]
     if not tips.rounded.any():
         return site, z
@@ -472,8 +473,7 @@ class Hand:
         dtype = qpos.dtype
         xmat = rot_b[g.body] @ jnp.asarray(g.rot, dtype)
         xpos = pos_b[g.body] + jnp.einsum("gij,gj->gi", rot_b[g.body], jnp.asarray(g.pos, dtype))
-        sb = np.asarray(kin.site_body)
-        site = pos_b[sb] + jnp.einsum("kij,kj->ki", rot_b[sb], jnp.asarray(kin.site_pos, dtype))
+        _, site = _site_frames(kin, rot_b, pos_b)
         return xpos, xmat, site
 
 

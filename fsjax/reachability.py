@@ -80,7 +80,7 @@ class ReachabilitySettings:
     fingertip grasp (rejection sampling).
 
     A configuration q, uniform within the hand's grasp range (``Hand.grasp_lower`` /
-    ``grasp_upper``; for the Barrett hand the limits of the authors' planner), is kept iff
+    ``grasp_upper``; for the Barrett hand ``hand.BARRETT_GRASP_UPPER``), is kept iff
       * its pads can hold an object between them with friction in reserve: the K pad
         contacts (``Hand.grasp_contacts``: the pad-face centres, or on rounded fingertips the
         tip point nearest the grasp centre, with their push normals) are force closed at
@@ -298,15 +298,15 @@ def _grasp_points(pos: jax.Array) -> jax.Array:
 
 
 def _palm_clearance_fn(hand: Hand):
-    """Jitted (n, A) q -> (n,) least distance of the grasp points to the non-finger geoms."""
+    """Jitted (n, A) q, (n, K, 3) grasp contacts -> (n,) least distance of the grasp points
+    to the non-finger geoms."""
     geometry = hand.geometry
     palm = np.flatnonzero(geometry.finger < 0)
     if palm.size == 0:
-        return jax.jit(lambda q: jnp.full(q.shape[:1], jnp.inf, q.dtype))
+        return jax.jit(lambda q, contacts: jnp.full(q.shape[:1], jnp.inf, q.dtype))
 
-    def one(q):
+    def one(q, contacts):
         xpos, xmat, _ = hand.link_frames(hand.qpos(q))
-        contacts, _ = hand.grasp_contacts(q)
         return jnp.min(geometry.distances(xpos, xmat, _grasp_points(contacts), palm))
 
     return jax.jit(jax.vmap(one))
@@ -388,7 +388,8 @@ def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySet
             tried += len(q)
             idx = np.flatnonzero(_apart(pos, settings))
             passed[0] += idx.size
-            idx = idx[np.asarray(clearance(jnp.asarray(q[idx], jnp.float32))) >= settings.palm_clearance]
+            idx = idx[np.asarray(clearance(jnp.asarray(q[idx], jnp.float32), jnp.asarray(pos[idx], jnp.float32)))
+                      >= settings.palm_clearance]
             passed[1] += idx.size
             if idx.size:
                 idx = idx[_pads_force_closed(pos[idx], nrm[idx], settings.friction_reserve * mu)]

@@ -1084,14 +1084,12 @@ def hand_boxes(rz: Realiser, rot, trans, qpos) -> np.ndarray:
     xpos, xmat = np.asarray(xpos, np.float64), np.asarray(xmat, np.float64)
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
     half = rz.geom_size.copy()
-    rs, hs = rz.geom_size[:, 0], rz.geom_size[:, 1]
+    r, h = rz.geom_size[:, 0], rz.geom_size[:, 1]
     # other primitives are drawn as their bounding boxes
-    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CAPSULE)] = np.stack([rs, rs, hs + rs], -1)[
-        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
-    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_SPHERE)] = np.stack([rs, rs, rs], -1)[
-        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_SPHERE)]
-    half[rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CYLINDER)] = np.stack([rs, rs, hs], -1)[
-        rz.geom_type == int(mujoco.mjtGeom.mjGEOM_CYLINDER)]
+    for gtype, box in ((mujoco.mjtGeom.mjGEOM_CAPSULE, (r, r, h + r)), (mujoco.mjtGeom.mjGEOM_SPHERE, (r, r, r)),
+                       (mujoco.mjtGeom.mjGEOM_CYLINDER, (r, r, h))):
+        sel = rz.geom_type == int(gtype)
+        half[sel] = np.stack(box, -1)[sel]
     local = signs[None] * half[:, None, :]  # (G, 8, 3) box corners
     world_h = xpos[:, None] + np.einsum("gij,gcj->gci", xmat, local)
     return world_h @ np.asarray(rot, np.float64).T + np.asarray(trans, np.float64)
