@@ -33,6 +33,7 @@ FUNNEL_STAGES = (
     ("  aligned hand collision free", "collision_free"),
     ("  realised, pads only", "realised"),
     ("  realised force closed", "realised_force_closed"),
+    ("  bears the load", "load_bearing"),
     ("accepted chains", "accepted"),
     ("dynamically stable", "dynamic"),
 )

@@ -33,7 +33,8 @@ class Reason(enum.IntEnum):
     MISSED = 11  # a finger closed without touching the object
     NON_PAD = 12  # the object touches the hand somewhere other than the pads
     NOT_FORCE_CLOSED = 13  # realised contacts not force closed (Q <= the margin)
-    DROPPED = 14  # the dynamic test: the object moved or turned past the limits
+    WEAK = 14  # realised contacts force closed but resist too small a load for their grip
+    DROPPED = 15  # the dynamic test: the object moved or turned past the limits
 
 
 REASONS = {
@@ -51,6 +52,7 @@ REASONS = {
     Reason.MISSED: "a finger closed without touching the object",
     Reason.NON_PAD: "contact other than at the fingertip pads",
     Reason.NOT_FORCE_CLOSED: "realised contacts not force closed",
+    Reason.WEAK: "realised contacts bear too little load",
     Reason.DROPPED: "dropped in the dynamic test",
 }
 

@@ -86,6 +86,8 @@ __all__ = [
     "l1_quality_unchecked",
     "l1_quality_exact",
     "hull_quality_exact",
+    "force_resistance_exact",
+    "hull_force_resistance_exact",
     "cone_wrenches_np",
     "ContactTables",
     "contact_tables_of",
@@ -1584,3 +1586,47 @@ def l1_quality_exact(positions, normals, *, center, mu, radius, num_edges: int =
     flat = w.reshape((-1,) + w.shape[-2:])
     q = np.array([hull_quality_exact(W) for W in flat], np.float64)
     return q.reshape(w.shape[:-2])
+
+
+def hull_force_resistance_exact(W: np.ndarray) -> float:
+    """The largest pure force every direction of which W (N, 6) resists: the radius of the
+    largest ball about the origin in W's slice by the force space (torque 0), float64.
+
+    A ball of radius r in that slice lies inside every facet n . w + c <= 0 iff
+    r |n_force| <= -c, so the radius is min over facets of -c / |n_force| (facets parallel to
+    the force space bound nothing there).  It does not depend on the torque scale.  0 where
+    the origin is not strictly inside a full-dimensional hull (:func:`hull_quality_exact`
+    decides wherever qhull's least offset is near 0).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    W = np.asarray(W, np.float64)
+    scale = max(1.0, float(np.max(np.abs(W))))
+    try:
+        hull = ConvexHull(W)
+    except QhullError:  # flat or degenerate: no interior unless joggling finds one
+        if not hull_quality_exact(W) > 0:
+            return 0.0
+        hull = ConvexHull(W, qhull_options="QJ")
+    offset = -hull.equations[:, -1]
+    if offset.min() <= _EXACT_CHECK * scale and not hull_quality_exact(W) > 0:
+        return 0.0
+    normal_f = np.linalg.norm(hull.equations[:, :3], axis=1)
+    bounds = normal_f > 1e-12
+    return float(np.min(offset[bounds] / normal_f[bounds])) if bounds.any() else np.inf
+
+
+def force_resistance_exact(positions, normals, *, center, mu, num_edges: int = 8) -> np.ndarray:
+    """Load bearing of grasps: the largest force through ``center`` that each grasp resists
+    in every direction, per unit of total normal force (numpy + scipy, float64).
+
+    A grasp pressing its contacts with total normal force F holds any load through the centre
+    of mass (a weight, a pull) of at most F times this value; 0 where it is not force closed.
+    Same conventions as :func:`l1_quality_exact` (inward normals, E-edge cones); the torque
+    scale drops out.  Returns an array of shape (...).
+    """
+    p, n, c, mu, _, num_edges = _validate(positions, normals, center, mu, 1.0, num_edges)
+    w = cone_wrenches_np(p, n, c, mu, 1.0, num_edges)
+    flat = w.reshape((-1,) + w.shape[-2:])
+    r = np.array([hull_force_resistance_exact(W) for W in flat], np.float64)
+    return r.reshape(w.shape[:-2])

@@ -68,9 +68,11 @@ __all__ = [
 ]
 
 # The verdicts realisation gives (fsjax.grasps.Reason); the first failing check wins.
-OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, COLLIDING = (
+OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, WEAK, COLLIDING = (
     Reason.ACCEPTED, Reason.OFF_OBJECT, Reason.ALIGN_FAILED, Reason.PALM, Reason.BLOCKED, Reason.MISSED,
-    Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.COLLIDING)
+    Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.COLLIDING)
+# every verdict of a candidate whose realised hand touches the object with its pads only
+CLEAN = (OK, NOT_FC, WEAK)
 
 # geom roles in the hand
 _PAD, _DISTAL, _PROXIMAL, _PALM = 0, 1, 2, 3
@@ -99,6 +101,12 @@ class RealisationSettings:
     # first, then by residual) are realised and the one whose verdict is best is kept.
     neighbours: int = 4
     realised: int = 4
+    # Load bearing: the realised contacts must resist a force through the centre of mass of
+    # hold_ratio per unit of their total normal force in every direction
+    # (fsjax.quality.force_resistance_exact); 0 turns it off.  The dynamic test loads one body
+    # weight (0.98 N for 100 g) along six axes on a squeeze of 6-10 N in all; calibrated there
+    # (experiments/results/load_bearing.md).
+    hold_ratio: float = 0.075
 
 
 # ----------------------------------------------------------------------------------------
@@ -863,12 +871,16 @@ class Kernels:
                        realise=lambda a, b, q: realise(c, r, a, b, q))
 
 
+def _unit_rows(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
 def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Q of realised contacts (n, K, 3): the batched kernel where it is exact (K = 3), else the
     exact reference (the walk for K >= 4 is only an upper bound)."""
     if len(positions) == 0:
         return np.zeros(0)
-    normals = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals = _unit_rows(normals)
     args = dict(center=rz.obj.com, mu=rz.obj.mu, radius=rz.obj.radius)
     if rz.num_fingers == 3:
         return np.asarray(_quality.l1_quality(positions, normals, **args), np.float64)
@@ -882,8 +894,8 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     Per hypothesis: the :func:`candidates`, restart rule (c) on each one's aligned hand
     (:func:`make_collision_check`), then the ``settings.realised`` best (collision free
     first, then nearest) are aligned, closed and optimised (:func:`realise_one`), and the one
-    with the best verdict is kept: clean and force closed with the largest realised Q, else the
-    one that got furthest.
+    with the best verdict is kept: clean, force closed and bearing the load
+    (``settings.hold_ratio``) with the largest force resistance, else the one that got furthest.
 
     Args:
         rz: the prepared hand + object (:func:`prepare`).
@@ -898,8 +910,9 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         contact perm[f]), ``sample``, ``joints (n, A)``, ``residual``, and its realisation:
         ``hand_pos``, ``hand_quat`` (wxyz), ``hand_rot``, ``hand_q``, ``hand_qpos``,
         ``contacts``, ``contact_normals``, ``on_pad``, ``breakaway``, ``rho_init``, ``rho``,
-        ``align_rms``, ``surface_dist``, ``quality`` (realised Q, NaN unless clean), and the
-        funnel of the candidates: ``any_free``, ``any_clean`` (n,) bool.
+        ``align_rms``, ``surface_dist``, ``quality`` (realised Q, NaN unless clean),
+        ``force_resistance`` (NaN unless force closed), and the funnel of the candidates:
+        ``any_free``, ``any_clean``, ``any_force_closed`` (n,) bool.
 
     Bad rows (non-finite contacts) get a reason code, not an error; inconsistent shapes raise.
     """
@@ -942,8 +955,17 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     quality = np.full((n, M), np.nan)
     quality[clean] = _realised_quality(rz, o.positions[clean].astype(np.float64), o.normals[clean].astype(np.float64))
     reason[clean & ~_quality.force_closed(quality)] = NOT_FC
-    # The best candidate: accepted ones by realised Q, the others by how far they got.
-    score = np.where(reason == OK, 1e6 + np.nan_to_num(quality, nan=0.0), reason.astype(np.float64))
+    resistance = np.full((n, M), np.nan)
+    closed = reason == OK
+    if s.hold_ratio > 0 and closed.any():
+        resistance[closed] = _quality.force_resistance_exact(
+            o.positions[closed].astype(np.float64), _unit_rows(o.normals[closed].astype(np.float64)),
+            center=rz.obj.com, mu=rz.obj.mu)
+        reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
+    # The best candidate: accepted ones by the load they bear (else realised Q), the others by
+    # how far they got.
+    merit = resistance if s.hold_ratio > 0 else quality
+    score = np.where(reason == OK, 1e6 + np.nan_to_num(merit, nan=0.0), reason.astype(np.float64))
     best = np.argmax(score, axis=1)
 
     def chosen(a):
@@ -971,8 +993,10 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         align_rms=chosen(o.align_rms).astype(np.float64),
         surface_dist=chosen(o.surface_dist).astype(np.float64),
         quality=chosen(quality),
+        force_resistance=chosen(resistance),
         any_free=np.any(free, axis=1) & ~bad,
-        any_clean=np.any(np.isin(reason, (OK, NOT_FC)), axis=1),
+        any_clean=np.any(np.isin(reason, CLEAN), axis=1),
+        any_force_closed=np.any(np.isin(reason, (OK, WEAK)), axis=1),
     )
     return out
 
@@ -982,7 +1006,7 @@ def realise_batch(batch, rz: Realiser, manifold, **kwargs):
     ``realised`` dict holds the results (``ok`` as ``force_closed``, ``collision_free``)."""
     r = realise(rz, manifold, batch.positions, batch.normals, **kwargs)
     r["force_closed"] = r.pop("ok")
-    r["collision_free"] = np.isin(r["reason"], (OK, NOT_FC))
+    r["collision_free"] = np.isin(r["reason"], CLEAN)
     return dataclasses.replace(batch, realised=r)
 
 

@@ -697,7 +697,8 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, quality: Op
                 sample=sample.astype(np.int32), joints=joints, reason=reason.astype(np.int8))
 
 
-FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed")
+FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed",
+          "load_bearing")
 
 
 def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
@@ -709,8 +710,9 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     hypothesis passes the final check of Sec. V-A if (a) its contacts are force closed,
     (b) its exact residual is under ``params.residual_threshold``, and (c) ``realise``
     (if given: ``realise(positions (n,K,3), normals (n,K,3)) -> dict``, see
-    :func:`fsjax.realisation.realise`) realises it cleanly, with force-closed contacts; so
-    with ``realise`` an accepted grasp is a realised one.  Chains that fail take the next
+    :func:`fsjax.realisation.realise`) realises it cleanly, with force-closed contacts that
+    bear the load; so with ``realise`` an accepted grasp is a realised one.  Chains that fail
+    take the next
     round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per chain
     (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
     ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
@@ -756,7 +758,8 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
             times["realise"] += time.perf_counter() - t2
             funnel["collision_free"] += int(np.sum(r["any_free"]))
             funnel["realised"] += int(np.sum(r["any_clean"]))
-            funnel["realised_force_closed"] += int(np.sum(r["ok"]))
+            funnel["realised_force_closed"] += int(np.sum(r.pop("any_force_closed")))
+            funnel["load_bearing"] += int(np.sum(r["ok"]))
             checked["reason"][passed] = np.where(r["ok"], Reason.ACCEPTED, r["reason"])
             perm = r.pop("perm")
             for name in ("positions", "normals", "units"):  # finger f took contact perm[f]
@@ -784,7 +787,7 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     funnel["accepted"] = int(accepted.sum())
     if realised is not None:
         realised["force_closed"] = realised.pop("ok") & accepted
-        realised["collision_free"] = np.isin(realised["reason"], (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED))
+        realised["collision_free"] = np.isin(realised["reason"], (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK))
     return GraspBatch(
         units=result["units"].astype(np.int32), positions=result["positions"], normals=result["normals"],
         quality=result["quality"], residual=result["residual"], theta=result["theta"],

@@ -7,6 +7,7 @@ import trimesh
 
 from fsjax.cli import main
 from fsjax.grasps import Reason
+from fsjax.realisation import RealisationSettings
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings):
@@ -29,10 +30,11 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings)
         # every rejected chain says why; accepted ones are realised with force-closed contacts
         assert np.all(z["reason"][~accepted] > 0)
         assert np.all(z["quality"][accepted] > 1e-3) and np.all(z["quality_realised"][accepted] > 1e-3)
-        assert np.all(z["realised_reason"][accepted] != Reason.NOT_FORCE_CLOSED)
+        assert np.all(z["realised_reason"][accepted] == Reason.ACCEPTED)
+        assert np.all(z["force_resistance"][accepted] >= RealisationSettings().hold_ratio)
         # the funnel is stored with the batch, each stage no larger than the one before
         f = [int(z[f"funnel_{k}"]) for k in ("hypotheses", "force_closed", "reachable", "collision_free",
-                                               "realised", "realised_force_closed", "accepted")]
+                                               "realised", "realised_force_closed", "load_bearing", "accepted")]
         assert all(a >= b for a, b in zip(f, f[1:])) and f[-1] == accepted.sum()
         assert int(z["funnel_dynamic"]) == int(z["dynamic_stable"].sum())
         assert float(z["friction"]) == 0.5

@@ -567,3 +567,83 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="K = 3"):
         Q.l1_quality(np.zeros((4, 3)) + np.eye(4, 3), np.tile([0, 0, 1.0], (4, 1)), **ok,
                      settings=Q.QualitySettings(method="enumerate"))
+
+
+# ---------------------------------------------------------------------------------------
+# Load bearing: the largest force through the centre resisted in every direction
+# ---------------------------------------------------------------------------------------
+
+
+def lp_force_capacity(W, d):
+    """max t with t (d, 0) in conv(W ∪ {0}) scaled to unit total weight: an LP, float64."""
+    from scipy.optimize import linprog
+
+    m = W.shape[0]
+    target = np.r_[d, 0.0, 0.0, 0.0]
+    res = linprog(np.r_[np.zeros(m), -1.0], A_eq=np.c_[W.T, -target], b_eq=np.zeros(6),
+                  A_ub=np.r_[np.ones(m), 0.0][None], b_ub=[1.0], bounds=[(0, None)] * (m + 1),
+                  method="highs")
+    assert res.status == 0
+    return -res.fun
+
+
+def test_force_resistance_closed_form_and_torque_scale():
+    # the 6-D cross-polytope's slice by the force space is the 3-D one: inradius 1/sqrt(3)
+    W = cross_polytope()
+    assert Q.hull_force_resistance_exact(W) == pytest.approx(1 / math.sqrt(3), abs=ATOL_EXACT)
+    # scaling the torque axes (the torque scale) leaves it unchanged
+    assert Q.hull_force_resistance_exact(W * np.r_[1, 1, 1, 7, 0.2, 3]) == pytest.approx(1 / math.sqrt(3), abs=ATOL_EXACT)
+    # not force closed: nothing is borne
+    assert Q.hull_force_resistance_exact(W + 2.0 * np.eye(6)[0]) == 0.0
+    assert Q.hull_force_resistance_exact(cross_polytope(5)) == 0.0
+
+
+def test_force_resistance_is_the_least_lp_capacity_over_directions():
+    """The exact value bounds every direction's LP capacity from below, and a local search
+    over directions from the best of 200 lands on it."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(3)
+    p, n = sphere_grasps(rng, 12)
+    centre = 0.1 * rng.standard_normal(3)
+    r = Q.force_resistance_exact(p, n, center=centre, mu=0.5)
+    closed = Q.l1_quality_exact(p, n, center=centre, mu=0.5, radius=1.0) > 0
+    assert np.all(r[~closed] == 0) and closed.sum() >= 3
+    D = rng.standard_normal((200, 3))
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    for i in np.flatnonzero(closed)[:3]:
+        W = Q.cone_wrenches_np(p[i], n[i], centre, 0.5, 1.0)
+        cap = np.array([lp_force_capacity(W, d) for d in D])
+        assert np.all(cap >= r[i] - 1e-9)
+
+        def f(x):
+            return lp_force_capacity(W, x / np.linalg.norm(x))
+
+        best = minimize(f, D[np.argmin(cap)], method="Nelder-Mead", options=dict(xatol=1e-7, fatol=1e-10))
+        assert best.fun == pytest.approx(r[i], rel=1e-4, abs=1e-7)
+
+
+def test_force_resistance_of_a_ring_pinch():
+    """Three contacts 120 degrees apart on a ring, pressing inwards: along the axis only
+    friction holds, mu per unit normal force; in the ring's plane one contact pushes, the
+    other two slide along their cones' edges."""
+    mu = 0.4
+    a = 2 * np.pi * np.arange(3) / 3
+    p = np.stack([np.cos(a), np.sin(a), np.zeros(3)], -1)
+    W = Q.cone_wrenches_np(p, -p, np.zeros(3), mu, 1.0, num_edges=64)
+    along_axis = lp_force_capacity(W, np.array([0.0, 0.0, 1.0]))
+    assert along_axis == pytest.approx(mu, rel=1e-3)
+    r = Q.hull_force_resistance_exact(W)
+    assert r <= along_axis + 1e-9
+    D = np.array([[np.cos(t), np.sin(t), 0.0] for t in np.linspace(0, 2 * np.pi, 25)])
+    assert r <= min(lp_force_capacity(W, d) for d in D) + 1e-9
+
+
+def test_force_resistance_rejects_bad_input():
+    p, n = sphere_grasps(np.random.default_rng(0), 2)
+    with pytest.raises(ValueError, match="positions"):
+        Q.force_resistance_exact(p[..., :2], n[..., :2], center=np.zeros(3), mu=0.5)
+    with pytest.raises(ValueError, match="mu"):
+        Q.force_resistance_exact(p, n, center=np.zeros(3), mu=-1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        Q.force_resistance_exact(np.full_like(p, np.nan), n, center=np.zeros(3), mu=0.5)

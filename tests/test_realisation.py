@@ -225,13 +225,13 @@ def test_realise_reproduces_a_reachable_grasp_and_flags_bad_rows(ball_realised):
     r, _, targets = ball_realised
     assert list(r["reason"][1:]) == [Reason.OFF_OBJECT, Reason.OFF_OBJECT]
     # grasp 0 is realised with pad contacts only; the verdict is then decided by Q
-    assert r["reason"][0] in (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED)
+    assert r["reason"][0] in (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK)
     assert r["any_free"][0] and r["any_clean"][0] and r["on_pad"][0].all()
     assert r["rho"][0] <= r["rho_init"][0] + 1e-6
     assert r["rho"][0] < 0.03  # m, the sample's contact vs. the realised one, this hand/ball
     np.testing.assert_allclose(np.linalg.norm(r["contact_normals"][0], axis=1), 1.0, atol=1e-4)
     assert np.isfinite(r["quality"][0]) and np.isnan(r["quality"][1:]).all()
-    assert r["ok"][0] == (r["quality"][0] > 1e-3)
+    assert r["ok"][0] == (r["quality"][0] > 1e-3 and r["force_resistance"][0] >= R.RealisationSettings().hold_ratio)
     np.testing.assert_allclose(np.linalg.norm(r["hand_quat"], axis=1), 1.0, atol=1e-6)
     # the chosen finger assignment permutes the contacts consistently
     assert sorted(r["perm"][0]) == [0, 1, 2]
@@ -243,6 +243,25 @@ def test_realised_quality_is_the_exact_reference(ball_rz, ball_realised):
                                         np.linalg.norm(r["contact_normals"][:1], axis=-1, keepdims=True),
                                         center=ball_rz.obj.com, mu=ball_rz.obj.mu, radius=ball_rz.obj.radius)
     np.testing.assert_allclose(r["quality"][0], exact[0], atol=2e-5)
+
+
+def test_load_bearing_is_the_exact_reference_and_gates_the_verdict(ball_rz, ball_realised, consistent):
+    r, man, targets = ball_realised
+    assert r["quality"][0] > 1e-3  # this grasp is force closed: its load decides
+    exact = R._quality.force_resistance_exact(r["contacts"][:1], r["contact_normals"][:1], center=ball_rz.obj.com,
+                                              mu=ball_rz.obj.mu)
+    np.testing.assert_allclose(r["force_resistance"][0], exact[0], rtol=1e-9)
+    assert np.isnan(r["force_resistance"][1:]).all()
+    kernels = R.Kernels.build(ball_rz)  # the check is on the host: no new compile
+    pos, nrm = targets[None], consistent[1][None]
+    # (the kept candidate is the one bearing the most of several, so at or above this one's)
+    for ratio, verdict in ((0.0, Reason.ACCEPTED), (exact[0] * 0.99, Reason.ACCEPTED), (10.0, Reason.WEAK)):
+        rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=ratio))
+        again = R.realise(rz, man, pos, nrm, kernels=kernels, chunk=4)
+        assert again["reason"][0] == verdict and again["ok"][0] == (verdict == Reason.ACCEPTED)
+        assert again["any_clean"][0] and again["any_force_closed"][0]
+        if verdict == Reason.ACCEPTED and ratio > 0:
+            assert again["force_resistance"][0] >= ratio
 
 
 def test_realise_rejects_inconsistent_shapes(ball_rz, ball_realised, consistent):

@@ -265,11 +265,12 @@ def test_synthesize_realises_in_the_final_check(problem, loose):
     def realise(positions, normals):
         n = len(positions)
         seen.append(positions.copy())
-        ok = np.arange(n) % 2 == 0
-        return dict(ok=ok, reason=np.where(ok, Reason.ACCEPTED, Reason.NON_PAD).astype(np.int8),
+        ok, weak = np.arange(n) % 3 == 0, np.arange(n) % 3 == 1
+        reason = np.where(ok, Reason.ACCEPTED, np.where(weak, Reason.WEAK, Reason.NON_PAD))
+        return dict(ok=ok, reason=reason.astype(np.int8),
                     perm=np.tile([1, 0, 2], (n, 1)), sample=np.full(n, 7, np.int32), joints=np.zeros((n, 4)),
-                    residual=np.full(n, 0.001), any_free=np.ones(n, bool), any_clean=ok.copy(),
-                    quality=np.where(ok, 0.1, np.nan))
+                    residual=np.full(n, 0.001), any_free=np.ones(n, bool), any_clean=ok | weak,
+                    any_force_closed=ok | weak, quality=np.where(ok | weak, 0.1, np.nan))
 
     batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, loose, SETTINGS, max_rounds=3,
                               realise=realise)
@@ -285,8 +286,9 @@ def test_synthesize_realises_in_the_final_check(problem, loose):
     planned = np.concatenate(seen)
     assert any(np.allclose(batch.positions[i], p[[1, 0, 2]]) for i in np.flatnonzero(acc) for p in planned)
     f = batch.stats["funnel"]
-    assert f["realised_force_closed"] == f["accepted"] == int(acc.sum())
+    assert f["load_bearing"] == f["accepted"] == int(acc.sum()) < f["realised_force_closed"]
     assert f["realised"] == f["realised_force_closed"] and f["collision_free"] == f["reachable"]
+    assert np.any(batch.reason[~acc] == Reason.WEAK)
 
 
 def test_bad_input(problem, params):
