@@ -8,6 +8,10 @@ import pytest
 
 # Keep the persistent caches of a test run out of the user's cache folder.
 os.environ.setdefault("FSJAX_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "test"))
+# The suite is mostly XLA compiles of small shapes: skip the costly LLVM passes (about 20 %
+# less compile time, measured on test_contact_tables_path_equals_direct; results within the
+# tests' tolerances).  Set XLA_FLAGS to override.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 
 def pytest_configure(config):

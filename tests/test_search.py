@@ -173,43 +173,31 @@ def test_acceptance_limits(problem):
     assert 0.45 < rate < 0.55, rate  # sigmoid(~0) = 1/2
 
 
-def test_vmap_equals_loop_and_jit_equals_eager(problem, params):
-    """Step and extension vmapped over chains equal them chain by chain; jit equals eager.
+def test_jit_equals_eager(problem, params):
+    """Un-jitted equals jitted, on one refinement step from a state that is not force closed,
+    so the bound-gated min-norm part runs (a whole eager chain takes minutes, and so do 16
+    eager Wolfe cycles: 2 of them here).  The vmapped kernel against chains run one by one is
+    test_kernel_matches_sequential_reference."""
+    from fsjax import quality
 
-    From random level-0 (and level-1 parent) states: most are not force closed, so the
-    bound-gated min-norm part runs for some chains and not for others.  (Whole chains are
-    compared with the sequential reference above.)
-    """
     data = problem.data
     rng = np.random.default_rng(11)
-
-    def states(level, exact=True):  # extension reads only the units
-        units = jnp.asarray(rng.integers(0, int(data.size[level]), (CHAINS, problem.num_fingers)), jnp.int32)
-        if not exact:
-            return search.State(units, *[jnp.zeros(CHAINS, jnp.float32)] * 3)
-        theta, q, r = jax.jit(jax.vmap(lambda u: search.objective_units(data, params, level, u, SETTINGS)))(units)
-        return search.State(units, theta, q, r)
-
-    keys = jax.random.split(jax.random.PRNGKey(9), CHAINS)
-    start = states(0)
-    for name, level, begin in (("step", 0, start), ("extend", 0, states(1, exact=False))):
-        fn = functools.partial(getattr(search, name), level=level, settings=SETTINGS)
-        out = jax.jit(jax.vmap(fn, in_axes=(0, 0, None, None)))(keys, begin, data, params)
-        out = out[0] if name == "step" else out
-        single = _jitted(name, level=level, settings=SETTINGS)
-        for c in range(4):
-            one = single(keys[c], jax.tree_util.tree_map(lambda a: a[c], begin), data, params)
-            one = one[0] if name == "step" else one
-            np.testing.assert_array_equal(np.asarray(one.units), np.asarray(out.units[c]))
-            np.testing.assert_allclose(float(one.theta), float(out.theta[c]), atol=1e-6)
-    # un-jitted equals jitted, on one refinement step from a state that is not force closed (a
-    # whole eager chain takes minutes, and so do 16 eager Wolfe cycles: 2 of them here)
+    pos, nrm = np.asarray(data.positions[0], np.float64), np.asarray(data.normals[0], np.float64)
+    args = dict(center=np.asarray(data.center, np.float64), mu=float(data.mu), radius=float(data.torque_scale))
+    for _ in range(50):  # a random level-0 triple that is not force closed (most are not)
+        units = rng.integers(0, int(data.size[0]), problem.num_fingers)
+        q = float(quality.l1_quality_exact(pos[units][None], nrm[units][None], **args)[0])
+        if q < 0:
+            break
+    assert q < 0
+    theta = _theta_oracle(problem, params)(0, units)
+    r = (q - theta) / float(params.alpha)  # θ = Q - αR (alpha stored positive)
+    state = search.State(jnp.asarray(units, jnp.int32), *map(jnp.float32, (theta, q, r)))
     few = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
-    state = jax.tree_util.tree_map(lambda a: a[int(np.argmin(np.asarray(start.quality)))], start)
-    assert float(state.quality) < 0
-    jitted, _ = _jitted("step", level=0, settings=few)(keys[0], state, data, params)
+    key = jax.random.PRNGKey(9)
+    jitted, _ = _jitted("step", level=0, settings=few)(key, state, data, params)
     with jax.disable_jit():
-        eager, _ = search.step(keys[0], state, data, params, level=0, settings=few)
+        eager, _ = search.step(key, state, data, params, level=0, settings=few)
     np.testing.assert_array_equal(np.asarray(eager.units), np.asarray(jitted.units))
     np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
 
