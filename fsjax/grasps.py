@@ -57,6 +57,11 @@ REASONS = {
 }
 
 
+# Realised verdicts, by what they certify: the hand touches the object with its pads only
+# (collision free), and the realised contacts are also force closed (the paper's "Stable").
+CLEAN = (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK)
+FORCE_CLOSED = (Reason.ACCEPTED, Reason.WEAK)
+
 @dataclasses.dataclass(frozen=True)
 class GraspBatch:
     """A batch of synthesised (and possibly realised) fingertip grasps.

@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls, padded_size
-from fsjax.grasps import Reason
+from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
 from fsjax.hand import GEOM_SDF
 from fsjax.scene import ObjectModel
 
@@ -71,8 +71,6 @@ __all__ = [
 OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, WEAK, COLLIDING = (
     Reason.ACCEPTED, Reason.OFF_OBJECT, Reason.ALIGN_FAILED, Reason.PALM, Reason.BLOCKED, Reason.MISSED,
     Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.COLLIDING)
-# every verdict of a candidate whose realised hand touches the object with its pads only
-CLEAN = (OK, NOT_FC, WEAK)
 
 # geom roles in the hand
 _PAD, _DISTAL, _PROXIMAL, _PALM = 0, 1, 2, 3
@@ -871,16 +869,12 @@ class Kernels:
                        realise=lambda a, b, q: realise(c, r, a, b, q))
 
 
-def _unit_rows(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
 def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Q of realised contacts (n, K, 3): the batched kernel where it is exact (K = 3), else the
     exact reference (the walk for K >= 4 is only an upper bound)."""
     if len(positions) == 0:
         return np.zeros(0)
-    normals = _unit_rows(normals)
+    normals = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
     args = dict(center=rz.obj.com, mu=rz.obj.mu, radius=rz.obj.radius)
     if rz.num_fingers == 3:
         return np.asarray(_quality.l1_quality(positions, normals, **args), np.float64)
@@ -959,7 +953,7 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     closed = reason == OK
     if s.hold_ratio > 0 and closed.any():
         resistance[closed] = _quality.force_resistance_exact(
-            o.positions[closed].astype(np.float64), _unit_rows(o.normals[closed].astype(np.float64)),
+            o.positions[closed].astype(np.float64), o.normals[closed].astype(np.float64),
             center=rz.obj.com, mu=rz.obj.mu)
         reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
@@ -996,16 +990,18 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         force_resistance=chosen(resistance),
         any_free=np.any(free, axis=1) & ~bad,
         any_clean=np.any(np.isin(reason, CLEAN), axis=1),
-        any_force_closed=np.any(np.isin(reason, (OK, WEAK)), axis=1),
+        any_force_closed=np.any(np.isin(reason, FORCE_CLOSED), axis=1),
     )
     return out
 
 
 def realise_batch(batch, rz: Realiser, manifold, **kwargs):
     """:func:`realise` the planned contacts of a :class:`~fsjax.grasps.GraspBatch`: a copy whose
-    ``realised`` dict holds the results (``ok`` as ``force_closed``, ``collision_free``)."""
+    ``realised`` dict holds the results, with ``force_closed`` and ``collision_free`` read
+    off each grasp's verdict."""
     r = realise(rz, manifold, batch.positions, batch.normals, **kwargs)
-    r["force_closed"] = r.pop("ok")
+    del r["ok"]
+    r["force_closed"] = np.isin(r["reason"], FORCE_CLOSED)
     r["collision_free"] = np.isin(r["reason"], CLEAN)
     return dataclasses.replace(batch, realised=r)
 

@@ -55,7 +55,7 @@ import numpy as np
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls, padded_size
 from fsjax import reachability as _reach
-from fsjax.grasps import GraspBatch, Reason
+from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
 
 # The friction coefficient of a problem unless the caller says otherwise.  The paper only says μ
 # is known; the authors' planner uses 1.0.  0.5 is rubber on a dry, smooth household surface at
@@ -712,8 +712,7 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     (if given: ``realise(positions (n,K,3), normals (n,K,3)) -> dict``, see
     :func:`fsjax.realisation.realise`) realises it cleanly, with force-closed contacts that
     bear the load; so with ``realise`` an accepted grasp is a realised one.  Chains that fail
-    take the next
-    round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per chain
+    take the next round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per chain
     (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
     ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
     ``stats["funnel"]`` counts, over all rounds, the hypotheses and how many passed each
@@ -786,8 +785,9 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     accepted = result["reason"] == Reason.ACCEPTED
     funnel["accepted"] = int(accepted.sum())
     if realised is not None:
-        realised["force_closed"] = realised.pop("ok") & accepted
-        realised["collision_free"] = np.isin(realised["reason"], (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK))
+        del realised["ok"]
+        realised["force_closed"] = np.isin(realised["reason"], FORCE_CLOSED)
+        realised["collision_free"] = np.isin(realised["reason"], CLEAN)
     return GraspBatch(
         units=result["units"].astype(np.int32), positions=result["positions"], normals=result["normals"],
         quality=result["quality"], residual=result["residual"], theta=result["theta"],

@@ -277,6 +277,9 @@ def test_synthesize_realises_in_the_final_check(problem, loose):
     assert f["load_bearing"] == f["accepted"] == int(acc.sum()) < f["realised_force_closed"]
     assert f["realised"] == f["realised_force_closed"] and f["collision_free"] == f["reachable"]
     assert np.any(batch.reason[~acc] == Reason.WEAK)
+    weak = batch.reason == Reason.WEAK  # force closed and pads only, though bearing too little
+    assert np.all(r["force_closed"][weak]) and np.all(r["collision_free"][weak])
+    assert not np.any(r["force_closed"][batch.reason == Reason.NON_PAD])
 
 
 def test_bad_input(problem, params):
