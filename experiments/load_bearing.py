@@ -1,0 +1,109 @@
+"""Load bearing against the dynamic test, on saved batches (`fsjax synthesize --out DIR`).
+
+    python experiments/load_bearing.py calibrate DIR [DIR ...]   # threshold table
+    python experiments/load_bearing.py trace DIR ROW[,ROW ...]   # per-direction replay
+
+``calibrate``: for the accepted grasps of each batch, the exact force resistance of the realised
+contacts (``fsjax.quality.force_resistance_exact``) against the dynamic verdict, and for a few
+thresholds how many grasps are kept and how many of those held.  ``trace``: replays grasps in
+plain MuJoCo direction by direction and prints, per pad, the contacts' normal and tangential
+force at the squeeze and when the object first passes the displacement limit.  The numbers of
+``experiments/results/load_bearing.md`` came from these two.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from fsjax import dynamic, pointcloud, quality
+
+THRESHOLDS = (0.0, 0.05, 0.075, 0.1)
+
+
+def calibrate(folders) -> None:
+    resistance, held = [], []
+    for folder in folders:
+        with np.load(Path(folder) / "grasps.npz", allow_pickle=True) as z:
+            acc = np.flatnonzero(z["accepted"])
+            com = pointcloud.load_object(str(z["object_name"])).centroid
+            r = quality.force_resistance_exact(z["contacts"][acc], z["contact_normals"][acc], center=com,
+                                               mu=float(z["friction"]))
+            resistance.append(r)
+            held.append(np.asarray(z["dynamic_stable"][acc], bool))
+            for i, ri, h in sorted(zip(acc, r, held[-1]), key=lambda t: t[1]):
+                print(f"{folder} grasp {i}: resistance {ri:.3f} held {bool(h)}")
+    r, h = np.concatenate(resistance), np.concatenate(held)
+    print(f"{r.size} accepted, {int(h.sum())} held")
+    print("threshold  kept  held among kept  holding grasps lost")
+    for t in THRESHOLDS:
+        keep = r >= t
+        print(f"{t:9.3f} {int(keep.sum()):5d} {int(h[keep].sum()):5d} ({100 * h[keep].mean():.0f} %) {int((h & ~keep).sum()):5d}")
+
+
+def _pad_forces(m, d, body) -> dict:
+    """{hand geom: (contacts, normal force, tangential force)} of the object's contacts now."""
+    out = {}
+    for i in range(d.ncon):
+        c = d.contact[i]
+        other = c.geom2 if m.geom_bodyid[c.geom1] == body else c.geom1
+        f = np.zeros(6)
+        mujoco.mj_contactForce(m, d, i, f)
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, other)
+        n, fn, ft = out.get(name, (0, 0.0, 0.0))
+        out[name] = (n + 1, fn + float(f[0]), ft + float(np.linalg.norm(f[1:3])))
+    return {k: (n, round(fn, 2), round(ft, 2)) for k, (n, fn, ft) in out.items()}
+
+
+def trace(folder, rows) -> None:
+    ds, g = dynamic.load_saved(folder)
+    m, s = ds.model, ds.settings
+    d = mujoco.MjData(m)
+    _, _, hold = s.steps(m.opt.timestep)
+    body = ds.object_body
+    for c in rows:
+        print(f"grasp {c}")
+        schedule = ds.control_schedule(g["ctrl_pregrasp"][c], g["ctrl_grasp"][c], g["ctrl_squeeze"][c])
+        for k, direction in enumerate(dynamic.DIRECTIONS):
+            mujoco.mj_resetData(m, d)
+            d.qpos[ds.hand_qpos_adr] = g["qpos_pregrasp"][c]
+            d.ctrl[:] = g["ctrl_pregrasp"][c]
+            d.mocap_pos[0], d.mocap_quat[0] = g["hand_pos"][c], g["hand_quat"][c]
+            mujoco.mj_forward(m, d)
+            start = d.xipos[body].copy()
+            for u in schedule:
+                d.ctrl[:] = u
+                mujoco.mj_step(m, d)
+            com0 = d.xipos[body].copy()
+            if k == 0:
+                print(f"  settle {1e3 * np.linalg.norm(com0 - start):.1f} mm; at the squeeze {_pad_forces(m, d, body)}")
+            d.xfrc_applied[body, :3] = ds.load * direction
+            for t in range(hold):
+                mujoco.mj_step(m, d)
+                if np.linalg.norm(d.xipos[body] - com0) > s.max_displacement:
+                    print(f"  load {direction.astype(int)}: past the limit at {t * m.opt.timestep:.3f} s, "
+                          f"touching {_pad_forces(m, d, body)}")
+                    break
+            else:
+                print(f"  load {direction.astype(int)}: held, {1e3 * np.linalg.norm(d.xipos[body] - com0):.1f} mm")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("calibrate").add_argument("folders", nargs="+")
+    t = sub.add_parser("trace")
+    t.add_argument("folder")
+    t.add_argument("rows")
+    args = ap.parse_args(argv)
+    if args.command == "calibrate":
+        calibrate(args.folders)
+    else:
+        trace(args.folder, [int(r) for r in args.rows.split(",")])
+
+
+if __name__ == "__main__":
+    main()
