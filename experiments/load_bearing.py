@@ -2,13 +2,15 @@
 
     python experiments/load_bearing.py calibrate DIR [DIR ...]   # threshold table
     python experiments/load_bearing.py trace DIR ROW[,ROW ...]   # per-direction replay
+    python experiments/load_bearing.py torque DIR [DIR ...]      # Q(ρ) against it
 
 ``calibrate``: for the accepted grasps of each batch, the exact force resistance of the realised
 contacts (``fsjax.quality.force_resistance_exact``) against the dynamic verdict, and for a few
 thresholds how many grasps are kept and how many of those held.  ``trace``: replays grasps in
 plain MuJoCo direction by direction and prints, per pad, the contacts' normal and tangential
 force at the squeeze and when the object first passes the displacement limit.  The numbers of
-``experiments/results/load_bearing.md`` came from these two.
+``torque``: Spearman correlation of the planned contacts' Q at several torque scales ρ with
+their force resistance.  The numbers of ``experiments/results/load_bearing.md`` came from these.
 """
 
 from __future__ import annotations
@@ -42,6 +44,20 @@ def calibrate(folders) -> None:
     for t in THRESHOLDS:
         keep = r >= t
         print(f"{t:9.3f} {int(keep.sum()):5d} {int(h[keep].sum()):5d} ({100 * h[keep].mean():.0f} %) {int((h & ~keep).sum()):5d}")
+
+
+def torque(folders) -> None:
+    from scipy.stats import spearmanr
+
+    for folder in folders:
+        with np.load(Path(folder) / "grasps.npz", allow_pickle=True) as z:
+            cloud = pointcloud.load_object(str(z["object_name"]))
+            p, n, mu = z["positions"], z["normals"], float(z["friction"])
+        r = quality.force_resistance_exact(p, n, center=cloud.centroid, mu=mu)
+        print(f"{folder}: object radius {cloud.radius:.3f} m, {len(p)} planned grasps")
+        for rho in (cloud.radius, 0.1, 0.05, 0.03, 0.02, 0.01):
+            q = quality.l1_quality_exact(p, n, center=cloud.centroid, mu=mu, radius=rho)
+            print(f"  rho {rho:.3f} m: Spearman(Q, resistance) {spearmanr(q, r)[0]:.3f}")
 
 
 def _pad_forces(m, d, body) -> dict:
@@ -98,9 +114,12 @@ def main(argv=None):
     t = sub.add_parser("trace")
     t.add_argument("folder")
     t.add_argument("rows")
+    sub.add_parser("torque").add_argument("folders", nargs="+")
     args = ap.parse_args(argv)
     if args.command == "calibrate":
         calibrate(args.folders)
+    elif args.command == "torque":
+        torque(args.folders)
     else:
         trace(args.folder, [int(r) for r in args.rows.split(",")])
 
