@@ -84,15 +84,8 @@ def trace(folder, rows) -> None:
         print(f"grasp {c}")
         schedule = ds.control_schedule(g["ctrl_pregrasp"][c], g["ctrl_grasp"][c], g["ctrl_squeeze"][c])
         for k, direction in enumerate(dynamic.DIRECTIONS):
-            mujoco.mj_resetData(m, d)
-            d.qpos[ds.hand_qpos_adr] = g["qpos_pregrasp"][c]
-            d.ctrl[:] = g["ctrl_pregrasp"][c]
-            d.mocap_pos[0], d.mocap_quat[0] = g["hand_pos"][c], g["hand_quat"][c]
-            mujoco.mj_forward(m, d)
-            start = d.xipos[body].copy()
-            for u in schedule:
-                d.ctrl[:] = u
-                mujoco.mj_step(m, d)
+            start = dynamic.squeeze_mujoco(ds, d, g["hand_pos"][c], g["hand_quat"][c], g["qpos_pregrasp"][c],
+                                           g["ctrl_pregrasp"][c], schedule)
             com0 = d.xipos[body].copy()
             if k == 0:
                 print(f"  settle {1e3 * np.linalg.norm(com0 - start):.1f} mm; at the squeeze {_pad_forces(m, d, body)}")

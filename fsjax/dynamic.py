@@ -43,6 +43,7 @@ __all__ = [
     "SceneFiles",
     "dynamic_test",
     "dynamic_test_mujoco",
+    "squeeze_mujoco",
     "make_dynamic_kernel",
     "load_saved",
     "replay",
@@ -229,6 +230,25 @@ def _verdict(settings: DynamicSettings, disp: np.ndarray, rot: np.ndarray) -> np
     return np.all((disp < settings.max_displacement) & (rot < np.deg2rad(settings.max_rotation_deg)), axis=-1)
 
 
+def squeeze_mujoco(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp,
+                   schedule) -> np.ndarray:
+    """Reset ``d`` to one grasp's pre-grasp and run its approach and squeeze (``schedule``, from
+    :meth:`DynamicScene.control_schedule`) in plain MuJoCo; returns the object's centre of mass
+    before them (3,)."""
+    m = ds.model
+    mujoco.mj_resetData(m, d)
+    d.qpos[ds.hand_qpos_adr] = qpos_pregrasp
+    d.ctrl[:] = ctrl_pregrasp
+    d.mocap_pos[0] = hand_pos
+    d.mocap_quat[0] = hand_quat
+    mujoco.mj_forward(m, d)
+    start = d.xipos[ds.object_body].copy()
+    for u in schedule:
+        d.ctrl[:] = u
+        mujoco.mj_step(m, d)
+    return start
+
+
 def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
                         ctrl_squeeze):
     """The same test in plain MuJoCo, every direction reset and replayed (host, float64).
@@ -248,16 +268,7 @@ def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ct
     for c in range(C):
         schedule = ds.control_schedule(ctrl_pregrasp[c], ctrl_grasp[c], ctrl_squeeze[c])
         for k, direction in enumerate(DIRECTIONS):
-            mujoco.mj_resetData(m, d)
-            d.qpos[ds.hand_qpos_adr] = qpos_pregrasp[c]
-            d.ctrl[:] = ctrl_pregrasp[c]
-            d.mocap_pos[0] = hand_pos[c]
-            d.mocap_quat[0] = hand_quat[c]
-            mujoco.mj_forward(m, d)
-            start = d.xipos[ob].copy()
-            for u in schedule:
-                d.ctrl[:] = u
-                mujoco.mj_step(m, d)
+            start = squeeze_mujoco(ds, d, hand_pos[c], hand_quat[c], qpos_pregrasp[c], ctrl_pregrasp[c], schedule)
             com0 = d.xipos[ob].copy()
             quat0 = d.qpos[oadr + 3:oadr + 7].copy()
             settle[c] = np.linalg.norm(com0 - start)
