@@ -62,7 +62,9 @@ class DynamicSettings:
     open_angle: float = 0.2  # rad, the pre-grasp opens every flexion joint by this much
     approach_time: float = 0.4  # s, targets move from the pre-grasp to the realised joints
     squeeze_time: float = 0.4  # s, then on to the squeeze targets
-    squeeze: float = 0.1  # rad past the realised joints: ~12 mm of fingertip travel into the object
+    # rad past the realised joints (~18 mm of fingertip travel into the object): the grip, about
+    # 0.45 N m on each proximal joint (kp 3), 30 % of its force range; deeper pushes grasps out
+    squeeze: float = 0.15
 
     hold_time: float = 2.0  # s under the load, per direction
     max_displacement: float = 0.02  # m of centre-of-mass travel allowed (DexGraspBench: 0.05)

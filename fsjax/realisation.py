@@ -99,6 +99,10 @@ class RealisationSettings:
     # first, then by residual) are realised and the one whose verdict is best is kept.
     neighbours: int = 4
     realised: int = 4
+    # The contact optimisation (about nine tenths of realisation's cost) runs only for the
+    # hypotheses none of whose candidates the plain align-and-close already accepts; True
+    # optimises every candidate.
+    optimise_all: bool = False
     # Load bearing: the realised contacts must resist a force through the centre of mass of
     # hold_ratio per unit of their total normal force in every direction
     # (fsjax.quality.force_resistance_exact); 0 turns it off.  The dynamic test loads one body
@@ -847,10 +851,15 @@ def _shared_kernels(rz: Realiser):
         def bound(centres, radii):
             return dataclasses.replace(template, centres=centres, radii=radii)
 
+        def vmapped(settings):
+            def one(c, r, a, b, q):
+                return realise_one(dataclasses.replace(bound(c, r), settings=settings), Problem(a, b, q))
+            return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
+
         check = jax.jit(lambda c, r, t, tips, q: make_collision_check(bound(c, r))(t, tips, q))
-        realise = jax.jit(jax.vmap(lambda c, r, a, b, q: realise_one(bound(c, r), Problem(a, b, q)),
-                                   in_axes=(None, None, 0, 0, 0)))
-        _SHARED_KERNELS[key] = (check, realise)
+        realise = vmapped(rz.settings)
+        plain = vmapped(dataclasses.replace(rz.settings, opt_steps=0)) if rz.settings.opt_steps > 0 else realise
+        _SHARED_KERNELS[key] = (check, realise, plain)
     return _SHARED_KERNELS[key]
 
 
@@ -860,13 +869,15 @@ class Kernels:
 
     check: object  # (targets, tips, q) -> free, the collision check of make_collision_check
     realise: object  # (targets, tips, q0) -> Outcome, realise_one vmapped
+    plain: object  # the same without the contact optimisation (opt_steps = 0)
 
     @staticmethod
     def build(rz: Realiser) -> "Kernels":
-        check, realise = _shared_kernels(rz)
+        check, realise, plain = _shared_kernels(rz)
         c, r = rz.centres, rz.radii
         return Kernels(check=lambda t, tips, q: check(c, r, t, tips, q),
-                       realise=lambda a, b, q: realise(c, r, a, b, q))
+                       realise=lambda a, b, q: realise(c, r, a, b, q),
+                       plain=lambda a, b, q: plain(c, r, a, b, q))
 
 
 def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -940,22 +951,39 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
 
     t_m, tips_m, q_m, free_m = pick(targets), pick(tips), pick(q0), pick(free)
-    o = _padded_calls(kernels.realise, [t_m.reshape(-1, K, 3), tips_m.reshape(-1, K, 3),
-                                        q_m.reshape(-1, q_m.shape[-1])], chunk)
-    o = jax.tree_util.tree_map(lambda x: x.reshape((n, M) + x.shape[1:]), o)
-    reason = np.where(free_m, o.reason, COLLIDING).astype(np.int64)
-    reason[bad] = OFF_OBJECT
-    clean = reason == OK
-    quality = np.full((n, M), np.nan)
-    quality[clean] = _realised_quality(rz, o.positions[clean].astype(np.float64), o.normals[clean].astype(np.float64))
-    reason[clean & ~_quality.force_closed(quality)] = NOT_FC
-    resistance = np.full((n, M), np.nan)
-    closed = reason == OK
-    if s.hold_ratio > 0 and closed.any():
-        resistance[closed] = _quality.force_resistance_exact(
-            o.positions[closed].astype(np.float64), o.normals[closed].astype(np.float64),
-            center=rz.obj.com, mu=rz.obj.mu)
-        reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
+
+    def judged(kernel, rows):
+        """Realise the candidates of hypotheses ``rows`` with ``kernel``: outcomes (r, M, ...),
+        reason, realised Q and force resistance (r, M)."""
+        o = _padded_calls(kernel, [t_m[rows].reshape(-1, K, 3), tips_m[rows].reshape(-1, K, 3),
+                                   q_m[rows].reshape(-1, q_m.shape[-1])], chunk)
+        o = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((len(rows), M) + x.shape[1:]), o)
+        reason = np.where(free_m[rows], o.reason, COLLIDING).astype(np.int64)
+        reason[bad[rows]] = OFF_OBJECT
+        clean = reason == OK
+        quality = np.full((len(rows), M), np.nan)
+        quality[clean] = _realised_quality(rz, o.positions[clean].astype(np.float64),
+                                           o.normals[clean].astype(np.float64))
+        reason[clean & ~_quality.force_closed(quality)] = NOT_FC
+        resistance = np.full((len(rows), M), np.nan)
+        closed = reason == OK
+        if s.hold_ratio > 0 and closed.any():
+            resistance[closed] = _quality.force_resistance_exact(
+                o.positions[closed].astype(np.float64), o.normals[closed].astype(np.float64),
+                center=rz.obj.com, mu=rz.obj.mu)
+            reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
+        return o, reason, quality, resistance
+
+    # The plain align-and-close first; the optimisation only where no candidate passed it.
+    rows = np.arange(n)
+    o, reason, quality, resistance = judged(kernels.plain if s.opt_steps > 0 and not s.optimise_all
+                                            else kernels.realise, rows)
+    if s.opt_steps > 0 and not s.optimise_all:
+        again = rows[~np.any(reason == OK, axis=1) & ~bad]
+        if again.size:
+            o2, reason2, quality2, resistance2 = judged(kernels.realise, again)
+            o = jax.tree_util.tree_map(lambda a, b: _scatter_rows(a, again, b), o, o2)
+            reason[again], quality[again], resistance[again] = reason2, quality2, resistance2
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
     # how far they got.
     merit = resistance if s.hold_ratio > 0 else quality
@@ -992,6 +1020,12 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         any_clean=np.any(np.isin(reason, CLEAN), axis=1),
         any_force_closed=np.any(np.isin(reason, FORCE_CLOSED), axis=1),
     )
+    return out
+
+
+def _scatter_rows(a: np.ndarray, rows: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.array(a, copy=True)
+    out[rows] = b
     return out
 
 

@@ -264,6 +264,33 @@ def test_load_bearing_is_the_exact_reference_and_gates_the_verdict(ball_rz, ball
             assert again["force_resistance"][0] >= ratio
 
 
+def test_optimisation_runs_only_where_the_plain_closure_is_not_accepted(ball_rz, ball_realised, consistent):
+    _, man, _ = ball_realised
+    targets, normals, *_ = consistent
+    k = R.Kernels.build(ball_rz)
+    M = ball_rz.settings.realised
+    calls = []
+
+    def plain(a, b, q):  # one call per hypothesis (chunk M): hypothesis 0's candidates fail
+        o = k.plain(a, b, q)
+        calls.append(("plain", len(a)))
+        return o._replace(reason=o.reason * 0 + int(Reason.MISSED)) if len(calls) == 1 else o
+
+    def full(a, b, q):
+        calls.append(("full", len(a)))
+        return k.realise(a, b, q)
+
+    pos, nrm = np.stack([targets] * 2), np.stack([normals] * 2)
+    rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0))
+    r = R.realise(rz, man, pos, nrm, kernels=R.Kernels(check=k.check, realise=full, plain=plain), chunk=M)
+    assert calls == [("plain", M), ("plain", M), ("full", M)]  # only hypothesis 0 is optimised
+    assert r["ok"][1] and r["rho"][1] == r["rho_init"][1]  # hypothesis 1: the plain closure's grasp
+    every = dataclasses.replace(rz, settings=dataclasses.replace(rz.settings, optimise_all=True))
+    ref = R.realise(every, man, pos[:1], nrm[:1], kernels=k, chunk=M)
+    for key in ("reason", "rho", "contacts", "hand_pos", "force_resistance"):
+        np.testing.assert_array_equal(r[key][0], ref[key][0])
+
+
 def test_realise_rejects_inconsistent_shapes(ball_rz, ball_realised, consistent):
     _, man, _ = ball_realised
     targets, normals, *_ = consistent
