@@ -57,6 +57,10 @@ from fsjax.dynamic import DynamicScene
 from fsjax.dynamic import DynamicSettings
 from fsjax.dynamic import dynamic_test
 from fsjax.dynamic import replay
+from fsjax.search import SearchSettings
+from fsjax.search import prepare
+from fsjax.evaluation import run_pipeline
+from fsjax.evaluation import synthesize_grasps as synthesize
 
 __all__ = [
     "enable_compilation_cache",
@@ -109,4 +113,8 @@ __all__ = [
     "realise",
     "realise_batch",
     "replay",
+    "SearchSettings",
+    "prepare",
+    "run_pipeline",
+    "synthesize",
 ]

@@ -8,6 +8,7 @@ to ``SUBCOMMANDS``; argparse stays here, library code gets plain values.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -113,6 +114,15 @@ def _add_synthesize(subparsers):
     _search_args(parser, chains=4096)
     parser.add_argument("--no-realise", action="store_true",
                         help="stop after synthesis (no realisation, no stability verdicts)")
+    parser.add_argument("--grasps", type=int, default=None,
+                        help="ask for N grasps that hold instead of a number of chains: blocks of "
+                             "chains run until N are accepted (or --max-chains have run)")
+    parser.add_argument("--max-chains", type=int, default=None,
+                        help="with --grasps: the budget of chains (default 16 x N)")
+    parser.add_argument("--block", type=int, default=None,
+                        help="with --grasps: chains per block (default: from N, 64..4096)")
+    parser.add_argument("--dynamic", action="store_true",
+                        help="with --grasps: count only grasps that also pass the dynamic test")
     parser.set_defaults(func=_run_synthesize)
 
 
@@ -195,6 +205,12 @@ def _run_synthesize(args) -> int:
 
     if args.chains < 1:  # before the (slow) preparation
         raise ValueError(f"num_chains must be >= 1, got {args.chains}")
+    if args.grasps is not None:
+        if args.no_realise:
+            raise ValueError("--grasps counts realised grasps: it cannot be combined with --no-realise")
+        if args.grasps < 1:
+            raise ValueError(f"--grasps must be >= 1, got {args.grasps}")
+        return _run_grasps(args, Path(args.out or "out/synthesize"))
     if not args.no_realise:
         return _run_pipeline(args, Path(args.out or "out/synthesize"))
     _, problem = _prepare_problem(args)
@@ -208,6 +224,45 @@ def _run_synthesize(args) -> int:
         path = batch.save(Path(args.out))
         print(f"wrote        {path}")
     return 0 if batch.accepted.any() else 1
+
+
+def _run_grasps(args, out: Path) -> int:
+    """``synthesize --grasps N``: blocks of chains until N grasps hold; their funnel and rate."""
+    import jax
+    import numpy as np
+
+    from fsjax import dynamic, evaluation
+    from fsjax.fingertip import NoUnitsError
+    from fsjax.grasps import GraspBatch, Reason
+
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        _, problem = _prepare_problem(args)
+    except NoUnitsError as error:
+        batch = GraspBatch.unrun(0, 3, 4, Reason.NO_UNITS, object_name=str(args.object), message=str(error))
+        print(f"none found   {error}")
+        print(f"wrote        {batch.save(out / 'grasps')}")
+        return 1
+    from fsjax import search
+
+    result = evaluation.synthesize_grasps(
+        problem, jax.random.PRNGKey(args.key), args.grasps, dynamic=args.dynamic, block=args.block,
+        max_chains=args.max_chains, params=_search_params(args), settings=search.SearchSettings(max_iter=args.iters),
+        max_rounds=args.rounds, progress=True)
+    batch, st = result.batch, result.batch.stats
+    if st["found"] and not args.dynamic:  # the returned grasps' dynamic verdicts, for the summary
+        ds = dynamic.DynamicScene.build(result.realiser)
+        batch = dynamic.dynamic_test(batch, result.realiser, ds, use_mjx=jax.default_backend() != "cpu")
+        st["funnel"]["dynamic"] = int(np.sum(batch.realised["dynamic_stable"]))  # of those returned
+    print()
+    for line in evaluation.summary_lines(dataclasses.replace(result, batch=batch)):
+        print(line)
+    print(f"grasps       {st['found']} of {st['requested']} found, {st['chains_run']} chains in blocks of "
+          f"{st['block']}, {st['seconds']:.1f} s, {st['grasps_per_s']:.2f} grasps/s")
+    if st["message"]:
+        print(f"none found   {st['message']}" if not st["found"] else f"short        {st['message']}")
+    print(f"wrote        {batch.save(out / 'grasps')}")
+    return 0 if st["found"] == st["requested"] else 1
 
 
 def _add_demo(subparsers):

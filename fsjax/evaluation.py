@@ -21,7 +21,7 @@ import numpy as np
 from fsjax import dynamic, realisation, search
 from fsjax.grasps import GraspBatch, Reason, REASONS
 
-__all__ = ["PipelineResult", "run_pipeline", "fig6_row", "summary_lines", "FUNNEL_STAGES"]
+__all__ = ["PipelineResult", "run_pipeline", "synthesize_grasps", "fig6_row", "summary_lines", "FUNNEL_STAGES"]
 
 # The funnel as printed: (label, key of stats["funnel"]), each stage a subset of the one before
 # within a round; hypotheses count every round's, the last three count chains.
@@ -63,17 +63,19 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                  realisation_settings: realisation.RealisationSettings = realisation.RealisationSettings(),
                  dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
                  run_dynamic: bool = True, tolerance: bool = False, use_mjx: Optional[bool] = None,
-                 mesh=None, progress: bool = False) -> PipelineResult:
+                 mesh=None, progress: bool = False, realiser: Optional[realisation.Realiser] = None) -> PipelineResult:
     """Synthesise ``num_chains`` grasps with realisation in the final check, then test them.
 
     ``use_mjx`` picks MJX or plain MuJoCo for the dynamic test (default: MJX on an
     accelerator, plain MuJoCo on the CPU, where it is faster; both give the same verdicts).
     An object the hand cannot grasp at all (``realisation.size_problem``) is not searched: every
-    chain gets ``Reason.SIZE`` and the batch says why.
+    chain gets ``Reason.SIZE`` and the batch says why.  ``realiser``: one prepared for this
+    problem (:func:`fsjax.realisation.prepare`) to reuse; ``realisation_settings`` and ``mesh``
+    are then not read.
     """
     times = {}
     t0 = time.perf_counter()
-    rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
+    rz = realiser or realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
     kernels = realisation.Kernels.build(rz)
     times["prepare_realisation"] = time.perf_counter() - t0
     problem_text = realisation.size_problem(rz)
@@ -112,6 +114,98 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
         times["tolerance"] = time.perf_counter() - t0
     batch = dataclasses.replace(batch, stats=dict(batch.stats, funnel=funnel))
     return PipelineResult(problem, batch, rz, times, tol)
+
+
+def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic: bool = False,
+                      block: Optional[int] = None, max_chains: Optional[int] = None, params=None,
+                      settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 10,
+                      realisation_settings: realisation.RealisationSettings = realisation.RealisationSettings(),
+                      dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
+                      use_mjx: Optional[bool] = None, mesh=None, progress: bool = False) -> PipelineResult:
+    """Ask for grasps, not chains: ``num_grasps`` grasps that hold, or as many as a budget allows.
+
+    Runs :func:`run_pipeline` on blocks of ``block`` chains (one compiled shape; block ``i``
+    uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them.
+    A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
+    force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test.
+
+    Args:
+        num_grasps: how many grasps to return (>= 1).
+        block: chains per block (default: the next power of two above 1.25 x num_grasps,
+            within 64..4096).
+        max_chains: the budget: no block starts once this many chains have run (default 16 x
+            num_grasps, at least one block).
+
+    Returns:
+        a :class:`PipelineResult` whose batch holds the grasps found (at most ``num_grasps``,
+        all accepted; if none, the last block's chains with their reasons) with ``stats``: ``requested``, ``found``, ``blocks``, ``chains_run``,
+        ``seconds`` (wall, realisation's preparation included), ``grasps_per_s``, the funnel
+        summed over every chain run, and ``message`` naming why fewer were found.
+    """
+    n = int(num_grasps)
+    if n < 1:
+        raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
+    block = int(block or min(4096, max(64, 1 << int(np.ceil(np.log2(1.25 * n))))))
+    max_chains = int(max_chains if max_chains is not None else 16 * n)
+    if block < 1 or max_chains < 1:
+        raise ValueError(f"block and max_chains must be >= 1, got {block}, {max_chains}")
+    t0 = time.perf_counter()
+    rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
+    parts, funnel, times, chains_run, blocks, message = [], {}, {}, 0, 0, ""
+    found = 0
+    while found < n and chains_run < max_chains:
+        res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
+                           max_rounds=max_rounds, dynamic_settings=dynamic_settings, scene_settings=scene_settings,
+                           run_dynamic=dynamic, use_mjx=use_mjx, progress=progress, realiser=rz)
+        blocks += 1
+        chains_run += block
+        b = res.batch
+        for k, v in b.stats["funnel"].items():
+            funnel[k] = funnel.get(k, 0) + int(v)
+        for k, v in res.times.items():
+            times[k] = times.get(k, 0.0) + v
+        if b.stats.get("message"):  # the hand cannot grasp this object: no block will do better
+            message = b.stats["message"]
+            parts.append(b)
+            break
+        holds = np.asarray(b.accepted)
+        if dynamic and b.realised is not None and "dynamic_stable" in b.realised:
+            holds = holds & np.asarray(b.realised["dynamic_stable"])
+        idx = np.flatnonzero(holds)[: n - found]
+        if idx.size:
+            parts.append(_take(b, idx))
+            found += idx.size
+        if progress:
+            print(f"block {blocks}: {found}/{n} grasps hold after {chains_run} chains", flush=True)
+    # none found: the last block's chains, each with the reason it was rejected
+    out = _concat(parts) if found else b
+    if found < n and not message:
+        message = (f"{found} of {n} grasps {'hold' if dynamic else 'accepted'} within the budget of "
+                   f"{max_chains} chains ({blocks} block{'s' * (blocks != 1)} of {block})")
+    seconds = time.perf_counter() - t0
+    stats = dict(funnel=funnel, requested=n, found=found, blocks=blocks, chains_run=chains_run, block=block,
+                 seconds=seconds, grasps_per_s=found / seconds, message=message,
+                 rounds_run=max(int(b.stats.get("rounds_run", 0)), 0),
+                 **{"time_" + {"final_check": "check"}.get(k, k): v for k, v in times.items()})
+    out = dataclasses.replace(out, stats=stats)
+    return PipelineResult(problem, out, rz, times, None)
+
+
+def _concat(batches: list[GraspBatch]) -> GraspBatch:
+    """The batches' rows one after the other (realised fields too; shared entries from the first)."""
+    first = batches[0]
+    fields = {}
+    for f in dataclasses.fields(first):
+        value = getattr(first, f.name)
+        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(first):
+            value = np.concatenate([np.asarray(getattr(b, f.name)) for b in batches])
+        fields[f.name] = value
+    if first.realised is not None:
+        fields["realised"] = {
+            k: (np.concatenate([np.asarray(b.realised[k]) for b in batches])
+                if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == len(first) else v)
+            for k, v in first.realised.items()}
+    return dataclasses.replace(first, **fields)
 
 
 def _take(batch: GraspBatch, index) -> GraspBatch:

@@ -953,12 +953,15 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     t_m, tips_m, q_m, free_m = pick(targets), pick(tips), pick(q0), pick(free)
 
     def judged(kernel, rows):
-        """Realise the candidates of hypotheses ``rows`` with ``kernel``: outcomes (r, M, ...),
-        reason, realised Q and force resistance (r, M)."""
-        o = _padded_calls(kernel, [t_m[rows].reshape(-1, K, 3), tips_m[rows].reshape(-1, K, 3),
-                                   q_m[rows].reshape(-1, q_m.shape[-1])], chunk)
-        o = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((len(rows), M) + x.shape[1:]), o)
-        reason = np.where(free_m[rows], o.reason, COLLIDING).astype(np.int64)
+        """Realise the collision-free candidates of hypotheses ``rows`` with ``kernel``: outcomes
+        (r, M, ...), reason, realised Q and force resistance (r, M).  A colliding candidate is
+        not realised: it keeps its aligned targets and NaN measures."""
+        run = free_m[rows] & ~bad[rows, None]
+        o = _unrealised(t_m[rows], q_m[rows], hand.num_joints)
+        if run.any():
+            got = _padded_calls(kernel, [t_m[rows][run], tips_m[rows][run], q_m[rows][run]], chunk)
+            o = Outcome(*[_scatter_mask(a, run, np.asarray(b)) for a, b in zip(o, got)])
+        reason = np.where(run, o.reason, COLLIDING).astype(np.int64)
         reason[bad[rows]] = OFF_OBJECT
         clean = reason == OK
         quality = np.full((len(rows), M), np.nan)
@@ -979,7 +982,7 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     o, reason, quality, resistance = judged(kernels.plain if s.opt_steps > 0 and not s.optimise_all
                                             else kernels.realise, rows)
     if s.opt_steps > 0 and not s.optimise_all:
-        again = rows[~np.any(reason == OK, axis=1) & ~bad]
+        again = rows[~np.any(reason == OK, axis=1) & np.any(free_m, axis=1) & ~bad]
         if again.size:
             o2, reason2, quality2, resistance2 = judged(kernels.realise, again)
             o = jax.tree_util.tree_map(lambda a, b: _scatter_rows(a, again, b), o, o2)
@@ -1020,6 +1023,25 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         any_clean=np.any(np.isin(reason, CLEAN), axis=1),
         any_force_closed=np.any(np.isin(reason, FORCE_CLOSED), axis=1),
     )
+    return out
+
+
+def _unrealised(targets: np.ndarray, q: np.ndarray, num_joints: int) -> "Outcome":
+    """Outcomes (n, M, ...) of candidates that were not realised: identity pose, the planned
+    targets as contacts, NaN measures, reason COLLIDING."""
+    n, M, K, _ = targets.shape
+    nan = np.full((n, M), np.nan)
+    return Outcome(rot=np.broadcast_to(np.eye(3), (n, M, 3, 3)).copy(), trans=np.zeros((n, M, 3)), q=q.copy(),
+                   qpos=np.full((n, M, num_joints), np.nan), positions=targets.copy(),
+                   normals=np.full((n, M, K, 3), np.nan), on_pad=np.zeros((n, M, K), bool), rho_init=nan.copy(),
+                   rho=nan.copy(), align_rms=nan.copy(), surface_dist=np.full((n, M, K), np.nan),
+                   reason=np.full((n, M), int(COLLIDING), np.int32), breakaway=np.zeros((n, M, K), bool))
+
+
+def _scatter_mask(a: np.ndarray, mask: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a`` (n, M, ...) with the entries where ``mask`` (n, M) holds set to ``b`` (mask.sum(), ...)."""
+    out = np.array(a, dtype=np.result_type(a.dtype, b.dtype), copy=True)
+    out[mask] = b
     return out
 
 

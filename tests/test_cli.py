@@ -40,6 +40,26 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings)
         assert float(z["friction"]) == 0.5
 
 
+def test_synthesize_asks_for_grasps_not_chains(tmp_path, capsys, small_manifold_settings):
+    common = ["synthesize", "--object", "bunny", "--radius", "r1", "--iters", "10", "--rounds", "1",
+              "--manifold-samples", str(small_manifold_settings.num_samples), "--block", "16"]
+    rc = main(common + ["--grasps", "2", "--max-chains", "48", "--out", str(tmp_path / "a")])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "grasps       2 of 2 found" in printed
+    with np.load(tmp_path / "a" / "grasps" / "grasps.npz") as z:
+        assert z["accepted"].shape == (2,) and z["accepted"].all()
+        assert np.all(z["realised_reason"] != Reason.NOT_FORCE_CLOSED) and np.all(z["quality_realised"] > 1e-3)
+        assert int(z["funnel_chains"]) in (16, 32, 48) and int(z["funnel_accepted"]) >= 2
+    # a budget too small for the request: what was found, and why not more
+    rc = main(common + ["--grasps", "64", "--max-chains", "16", "--out", str(tmp_path / "b")])
+    printed = capsys.readouterr().out
+    assert rc == 1 and "within the budget of 16 chains (1 block of 16)" in printed
+    with np.load(tmp_path / "b" / "grasps" / "grasps.npz") as z:
+        found = len(z["accepted"])
+        assert 0 < found <= 16 and z["accepted"].all() and int(z["funnel_chains"]) == 16
+    assert f"grasps       {found} of 64 found" in printed
+
+
 def test_synthesize_bad_input_is_a_clear_error(capsys):
     assert main(["synthesize", "--object", "bunny", "--chains", "0", "--no-realise"]) == 2
     assert "num_chains must be >= 1" in capsys.readouterr().err

@@ -268,27 +268,53 @@ def test_optimisation_runs_only_where_the_plain_closure_is_not_accepted(ball_rz,
     _, man, _ = ball_realised
     targets, normals, *_ = consistent
     k = R.Kernels.build(ball_rz)
-    M = ball_rz.settings.realised
-    calls = []
+    seen = {"plain": [], "full": []}
 
-    def plain(a, b, q):  # one call per hypothesis (chunk M): hypothesis 0's candidates fail
+    def of_first(a):  # (c,) the candidate realises hypothesis 0 (its targets, in some finger order)
+        a = np.asarray(a)
+        return np.all(np.abs(a[:, 0, None] - targets[None]) < 5e-5, axis=-1).any(axis=1)
+
+    def plain(a, b, q):  # hypothesis 0 fails the plain closure, hypothesis 1 (shifted 0.1 mm) passes
+        seen["plain"].append(of_first(a))
         o = k.plain(a, b, q)
-        calls.append(("plain", len(a)))
-        return o._replace(reason=o.reason * 0 + int(Reason.MISSED)) if len(calls) == 1 else o
+        return o._replace(reason=jnp.where(jnp.asarray(of_first(a)), int(Reason.MISSED), o.reason))
 
     def full(a, b, q):
-        calls.append(("full", len(a)))
+        seen["full"].append(of_first(a))
         return k.realise(a, b, q)
 
-    pos, nrm = np.stack([targets] * 2), np.stack([normals] * 2)
+    pos, nrm = np.stack([targets, targets + np.array([1e-4, 0.0, 0.0])]), np.stack([normals] * 2)
     rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0))
-    r = R.realise(rz, man, pos, nrm, kernels=R.Kernels(check=k.check, realise=full, plain=plain), chunk=M)
-    assert calls == [("plain", M), ("plain", M), ("full", M)]  # only hypothesis 0 is optimised
+    r = R.realise(rz, man, pos, nrm, kernels=R.Kernels(check=k.check, realise=full, plain=plain), chunk=64)
+    plain_rows = np.concatenate(seen["plain"])
+    assert plain_rows.any() and not plain_rows.all()  # both hypotheses ran the plain closure
+    assert len(seen["full"]) == 1 and np.concatenate(seen["full"]).all()  # only hypothesis 0 is optimised
     assert r["ok"][1] and r["rho"][1] == r["rho_init"][1]  # hypothesis 1: the plain closure's grasp
     every = dataclasses.replace(rz, settings=dataclasses.replace(rz.settings, optimise_all=True))
-    ref = R.realise(every, man, pos[:1], nrm[:1], kernels=k, chunk=M)
+    ref = R.realise(every, man, pos[:1], nrm[:1], kernels=k, chunk=64)
     for key in ("reason", "rho", "contacts", "hand_pos", "force_resistance"):
         np.testing.assert_array_equal(r[key][0], ref[key][0])
+
+
+def test_colliding_candidates_are_not_realised(ball_rz, ball_realised, consistent):
+    _, man, _ = ball_realised
+    targets, normals, *_ = consistent
+    k = R.Kernels.build(ball_rz)
+    ran = []
+
+    def never(t, tips, q):  # every aligned hand collides
+        return jnp.zeros(len(t), bool)
+
+    def count(kernel):
+        def run(a, b, q):
+            ran.append(len(a))
+            return kernel(a, b, q)
+        return run
+
+    r = R.realise(ball_rz, man, targets[None], normals[None],
+                  kernels=R.Kernels(check=never, realise=count(k.realise), plain=count(k.plain)))
+    assert ran == [] and r["reason"][0] == Reason.COLLIDING and not r["any_free"][0]
+    assert np.isnan(r["rho"][0]) and np.isnan(r["quality"][0]) and not r["ok"][0]
 
 
 def test_realise_rejects_inconsistent_shapes(ball_rz, ball_realised, consistent):
