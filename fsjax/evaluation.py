@@ -116,6 +116,11 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     return PipelineResult(problem, batch, rz, times, tol)
 
 
+def default_block(num_grasps: int) -> int:
+    """Chains per block of :func:`synthesize_grasps`: the power of two above 1.25 N, in 64..4096."""
+    return min(4096, max(64, 1 << int(np.ceil(np.log2(1.25 * max(int(num_grasps), 1))))))
+
+
 def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic: bool = False,
                       block: Optional[int] = None, max_chains: Optional[int] = None, params=None,
                       settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 10,
@@ -145,13 +150,14 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     n = int(num_grasps)
     if n < 1:
         raise ValueError(f"num_grasps must be >= 1, got {num_grasps}")
-    block = int(block or min(4096, max(64, 1 << int(np.ceil(np.log2(1.25 * n))))))
+    block = int(block or default_block(n))
     max_chains = int(max_chains if max_chains is not None else 16 * n)
     if block < 1 or max_chains < 1:
         raise ValueError(f"block and max_chains must be >= 1, got {block}, {max_chains}")
     t0 = time.perf_counter()
     rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
-    parts, funnel, times, chains_run, blocks, message = [], {}, {}, 0, 0, ""
+    parts, funnel, chains_run, blocks, message = [], {}, 0, 0, ""
+    times = {"prepare_realisation": time.perf_counter() - t0}
     found = 0
     while found < n and chains_run < max_chains:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
