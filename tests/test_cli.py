@@ -43,13 +43,16 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings)
 def test_synthesize_asks_for_grasps_not_chains(tmp_path, capsys, small_manifold_settings):
     common = ["synthesize", "--object", "bunny", "--radius", "r1", "--iters", "10", "--rounds", "1",
               "--manifold-samples", str(small_manifold_settings.num_samples), "--block", "16"]
-    rc = main(common + ["--grasps", "2", "--max-chains", "48", "--out", str(tmp_path / "a")])
+    # more grasps than one block of 16 chains can give: the blocks' grasps are joined
+    rc = main(common + ["--grasps", "20", "--max-chains", "80", "--out", str(tmp_path / "a")])
     printed = capsys.readouterr().out
-    assert rc == 0 and "grasps       2 of 2 found" in printed
+    assert rc == 0 and "grasps       20 of 20 found" in printed
     with np.load(tmp_path / "a" / "grasps" / "grasps.npz") as z:
-        assert z["accepted"].shape == (2,) and z["accepted"].all()
-        assert np.all(z["realised_reason"] != Reason.NOT_FORCE_CLOSED) and np.all(z["quality_realised"] > 1e-3)
-        assert int(z["funnel_chains"]) in (16, 32, 48) and int(z["funnel_accepted"]) >= 2
+        assert z["accepted"].shape == (20,) and z["accepted"].all()
+        assert np.all(np.isin(z["realised_reason"], (Reason.ACCEPTED, Reason.DROPPED)))  # tested after
+        assert np.all(z["quality_realised"] > 1e-3)
+        # a block gives at most 16: these 20 came from two or more blocks of different keys
+        assert int(z["funnel_chains"]) in (32, 48, 64, 80) and int(z["funnel_accepted"]) >= 20
     # a budget too small for the request: what was found, and why not more
     rc = main(common + ["--grasps", "64", "--max-chains", "16", "--out", str(tmp_path / "b")])
     printed = capsys.readouterr().out
