@@ -63,7 +63,8 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                  realisation_settings: realisation.RealisationSettings = realisation.RealisationSettings(),
                  dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
                  run_dynamic: bool = True, tolerance: bool = False, use_mjx: Optional[bool] = None,
-                 mesh=None, progress: bool = False, realiser: Optional[realisation.Realiser] = None) -> PipelineResult:
+                 mesh=None, progress: bool = False, realiser: Optional[realisation.Realiser] = None,
+                 enough: Optional[int] = None) -> PipelineResult:
     """Synthesise ``num_chains`` grasps with realisation in the final check, then test them.
 
     ``use_mjx`` picks MJX or plain MuJoCo for the dynamic test (default: MJX on an
@@ -71,7 +72,8 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     An object the hand cannot grasp at all (``realisation.size_problem``) is not searched: every
     chain gets ``Reason.SIZE`` and the batch says why.  ``realiser``: one prepared for this
     problem (:func:`fsjax.realisation.prepare`) to reuse; ``realisation_settings`` and ``mesh``
-    are then not read.
+    are then not read.  ``enough``: stop restarting once this many chains are accepted
+    (:func:`fsjax.search.synthesize`).
     """
     times = {}
     t0 = time.perf_counter()
@@ -89,7 +91,7 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
         return realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels)
 
     batch = search.synthesize(problem, key, num_chains, params, settings, max_rounds=max_rounds,
-                              realise=realise, progress=progress)
+                              realise=realise, progress=progress, enough=enough)
     times["search"] = batch.stats["time_search"]
     times["final_check"] = batch.stats["time_check"]
     times["realise"] = batch.stats["time_realise"]
@@ -130,7 +132,8 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     """Ask for grasps, not chains: ``num_grasps`` grasps that hold, or as many as a budget allows.
 
     Runs :func:`run_pipeline` on blocks of ``block`` chains (one compiled shape; block ``i``
-    uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them.
+    uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them;
+    a block stops restarting its chains once it has accepted as many as are still missing.
     A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
     force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test.
 
@@ -162,7 +165,8 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     while found < n and chains_run < max_chains:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
                            max_rounds=max_rounds, dynamic_settings=dynamic_settings, scene_settings=scene_settings,
-                           run_dynamic=dynamic, use_mjx=use_mjx, progress=progress, realiser=rz)
+                           run_dynamic=dynamic, use_mjx=use_mjx, progress=progress, realiser=rz,
+                           enough=None if dynamic else n - found)
         blocks += 1
         chains_run += block
         b = res.batch

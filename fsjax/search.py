@@ -703,7 +703,8 @@ FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised
 
 def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
                settings: SearchSettings = SearchSettings(), *, max_rounds: int = 10,
-               realise: Optional[Callable] = None, progress: bool = False) -> GraspBatch:
+               realise: Optional[Callable] = None, progress: bool = False,
+               enough: Optional[int] = None) -> GraspBatch:
     """Synthesise ``num_chains`` grasps: Alg. 1 on every chain, the final check, restarts.
 
     Every round runs all C chains in one jitted call (one compile per shape).  A chain's
@@ -716,7 +717,8 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
     ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
     ``stats["funnel"]`` counts, over all rounds, the hypotheses and how many passed each
-    stage (``FUNNEL``); ``realised`` holds each chain's last realisation.
+    stage (``FUNNEL``); ``realised`` holds each chain's last realisation.  ``enough``: no
+    restart once this many chains are accepted (the others keep their last rejection).
     """
     if int(num_chains) < 1:
         raise ValueError(f"num_chains must be >= 1, got {num_chains}")
@@ -779,7 +781,7 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
         pending = pending[checked["reason"] != Reason.ACCEPTED]
         if progress:
             print(f"round {round_index + 1}: {num_chains - len(pending)}/{num_chains} accepted", flush=True)
-        if len(pending) == 0:
+        if len(pending) == 0 or (enough is not None and num_chains - len(pending) >= enough):
             break
     evals = evaluations_per_chain(settings, problem.data.num_levels)
     accepted = result["reason"] == Reason.ACCEPTED

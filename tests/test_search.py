@@ -280,6 +280,11 @@ def test_synthesize_realises_in_the_final_check(problem, loose):
     weak = batch.reason == Reason.WEAK  # force closed and pads only, though bearing too little
     assert np.all(r["force_closed"][weak]) and np.all(r["collision_free"][weak])
     assert not np.any(r["force_closed"][batch.reason == Reason.NON_PAD])
+    # enough: no restart once that many chains are accepted
+    first = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, loose, SETTINGS, max_rounds=3,
+                              realise=realise, enough=1)
+    assert first.stats["rounds_run"] == 1 < batch.stats["rounds_run"] and first.accepted.any()
+    assert np.all(first.rounds == 1)
 
 
 def test_bad_input(problem, params):
