@@ -133,7 +133,8 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
 
     Runs :func:`run_pipeline` on blocks of ``block`` chains (one compiled shape; block ``i``
     uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them;
-    a block stops restarting its chains once it has accepted as many as are still missing.
+    a block stops restarting its chains once it has accepted as many as are still missing
+    (with ``dynamic``, 10 % more, for the grasps the dynamic test will drop).
     A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
     force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test.
 
@@ -166,7 +167,7 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
                            max_rounds=max_rounds, dynamic_settings=dynamic_settings, scene_settings=scene_settings,
                            run_dynamic=dynamic, use_mjx=use_mjx, progress=progress, realiser=rz,
-                           enough=None if dynamic else n - found)
+                           enough=int(np.ceil((1.1 if dynamic else 1.0) * (n - found))))
         blocks += 1
         chains_run += block
         b = res.batch
