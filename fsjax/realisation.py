@@ -618,7 +618,7 @@ def _penalty(c: Closure, ct: Contacts) -> jax.Array:
     return bad.astype(jnp.float32)
 
 
-def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Contacts]:
+def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Contacts, jax.Array]:
     """Stages 2-3: open-and-close, then minimise rho = ||C_g+ - C_g*|| (Sec. IV-D).
 
     Variables: the pose (rotation about the contacts' centroid, translation) and the
@@ -672,7 +672,7 @@ def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Conta
                  jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), ct0))
     (_, _, best), trace = jax.lax.scan(step, (z0, opt.init(z0), init_best), None, length=steps)
     _, z_best, rho_best, c, ct = best
-    return st._replace(z=z_best, rho_init=trace[0], rho=rho_best), c, ct
+    return st._replace(z=z_best, rho_init=trace[0], rho=rho_best), c, ct, trace
 
 
 class Outcome(NamedTuple):
@@ -710,9 +710,15 @@ def verdict(rz: Realiser, p: Problem, st: State, c: Closure, ct: Contacts) -> Ou
 
 def realise_one(rz: Realiser, p: Problem) -> Outcome:
     """The whole realisation of one grasp: ``align -> optimise (open, close) -> verdict``."""
+    return realise_traced(rz, p)[0]
+
+
+def realise_traced(rz: Realiser, p: Problem) -> tuple[Outcome, jax.Array]:
+    """:func:`realise_one` and rho at every evaluated iterate of the optimisation
+    ``(opt_steps + 1,)`` (the realisation curve of Fig. 13)."""
     st = align(rz, p)
-    st, c, ct = optimise(rz, p, st)
-    return verdict(rz, p, st, c, ct)
+    st, c, ct, trace = optimise(rz, p, st)
+    return verdict(rz, p, st, c, ct), trace
 
 
 def make_realise_kernel(rz: Realiser):

@@ -317,6 +317,16 @@ def test_colliding_candidates_are_not_realised(ball_rz, ball_realised, consisten
     assert np.isnan(r["rho"][0]) and np.isnan(r["quality"][0]) and not r["ok"][0]
 
 
+def test_realise_traced_reports_rho_at_every_iterate(ball_rz, consistent):
+    targets, _, tips, _, qa = consistent
+    out, trace = jax.jit(lambda a, b, c: R.realise_traced(ball_rz, R.Problem(a, b, c)))(
+        jnp.asarray(targets, jnp.float32), jnp.asarray(tips, jnp.float32), jnp.asarray(qa, jnp.float32))
+    trace = np.asarray(trace)
+    assert trace.shape == (ball_rz.settings.opt_steps + 1,) and np.all(np.isfinite(trace))
+    assert float(out.rho_init) == trace[0]
+    assert np.any(np.isclose(trace, float(out.rho), rtol=0, atol=1e-7))  # the kept iterate is one of them
+
+
 def test_realise_rejects_inconsistent_shapes(ball_rz, ball_realised, consistent):
     _, man, _ = ball_realised
     targets, normals, *_ = consistent
