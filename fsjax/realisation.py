@@ -99,7 +99,7 @@ class RealisationSettings:
     # first, then by residual) are realised and the one whose verdict is best is kept.
     neighbours: int = 4
     realised: int = 4
-    # The contact optimisation (about nine tenths of realisation's cost) runs only for the
+    # The contact optimisation (most of realisation's cost) runs only for the
     # hypotheses none of whose candidates the plain align-and-close already accepts; True
     # optimises every candidate.
     optimise_all: bool = False
@@ -904,9 +904,11 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
 
     Per hypothesis: the :func:`candidates`, restart rule (c) on each one's aligned hand
     (:func:`make_collision_check`), then the ``settings.realised`` best (collision free
-    first, then nearest) are aligned, closed and optimised (:func:`realise_one`), and the one
-    with the best verdict is kept: clean, force closed and bearing the load
-    (``settings.hold_ratio``) with the largest force resistance, else the one that got furthest.
+    first, then nearest) and collision free are aligned and closed, then optimised
+    (:func:`realise_one`) only for the hypotheses none of whose plain closures passes
+    (``settings.optimise_all`` optimises every one), and the one with the best verdict is
+    kept: clean, force closed and bearing the load (``settings.hold_ratio``) with the largest
+    force resistance, else the one that got furthest.
 
     Args:
         rz: the prepared hand + object (:func:`prepare`).
