@@ -5,8 +5,9 @@
 
 A few chains of Alg. 1 run with ``SearchSettings(trace=True)``; the curves are each chain's θ,
 Q and (fast) R after every iteration, level by level from the top (the boundaries marked).
-The best final hypothesis is then realised (the nearest collision-free manifold sample, every
-finger assignment the hand allows) with :func:`fsjax.realisation.realise_traced`, whose trace
+The best final hypothesis is then realised (:func:`fsjax.realisation.realise` picks the
+candidate), and that candidate again, optimised, with
+:func:`fsjax.realisation.realise_traced`, whose trace
 is ρ = ||C_g+ - C_g*|| at every iterate of the contact optimisation (Sec. IV-D).  Writes
 ``fig13_<platform>.png`` and ``.json`` (device, commit, date, the curves).
 """
@@ -14,6 +15,7 @@ is ρ = ||C_g+ - C_g*|| at every iterate of the contact optimisation (Sec. IV-D)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -42,7 +44,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     problem = fsjax.prepare(args.object, radius=args.radius, mu=args.mu)
-    settings = dataclasses_replace(search.SearchSettings(max_iter=args.iters, trace=True), problem)
+    # the problem's friction-cone edges, as search.synthesize sets them
+    settings = dataclasses.replace(search.SearchSettings(max_iter=args.iters, trace=True), num_edges=problem.num_edges)
     params = search.Params.default()
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.chains)
     state, info = search.run_chains(keys, problem.data, params, settings, problem.num_fingers)
@@ -52,21 +55,15 @@ def main(argv=None):
     pos = np.asarray(problem.data.positions[0], np.float64)[units][None]
     nrm = np.asarray(problem.data.normals[0], np.float64)[units][None]
 
-    # Realise the best chain's hypothesis with the trace of its optimisation.
+    # Realise the best chain's hypothesis (realise picks its candidate), then replay that
+    # candidate with the trace of its optimisation.
     rz = realisation.prepare(problem)
-    sample, perm_id, resid = realisation.candidates(problem.manifold, problem.hand.symmetries, pos, nrm,
-                                                    rz.settings.neighbours)
-    perms = np.asarray(problem.hand.symmetries)[perm_id[0]]  # (P, K)
-    targets = pos[0][perms]
-    tips = np.asarray(problem.manifold.positions)[sample[0]]
-    q0 = np.asarray(problem.manifold.joints)[sample[0]]
-    check = jax.jit(realisation.make_collision_check(rz))
-    free = np.asarray(check(jnp.asarray(targets, jnp.float32), jnp.asarray(tips, jnp.float32),
-                            jnp.asarray(q0, jnp.float32)))
-    pick = int(np.argmin(np.where(free, 0.0, 1e3) + resid[0]))
+    chosen = realisation.realise(rz, problem.manifold, pos, nrm)
+    sample, perm = int(chosen["sample"][0]), chosen["perm"][0]
     traced = jax.jit(lambda a, b, c: realisation.realise_traced(rz, realisation.Problem(a, b, c)))
-    outcome, rho = traced(jnp.asarray(targets[pick], jnp.float32), jnp.asarray(tips[pick], jnp.float32),
-                          jnp.asarray(q0[pick], jnp.float32))
+    outcome, rho = traced(jnp.asarray(pos[0][perm], jnp.float32),
+                          jnp.asarray(np.asarray(problem.manifold.positions)[sample], jnp.float32),
+                          jnp.asarray(np.asarray(problem.manifold.joints)[sample], jnp.float32))
     rho = np.asarray(rho, np.float64)
     reason = int(outcome.reason)
     levels = settings.levels or problem.data.num_levels
@@ -77,7 +74,7 @@ def main(argv=None):
                   mu=args.mu, chains=args.chains, max_iter=args.iters, levels=int(levels),
                   level_sizes=[int(x) for x in problem.level_sizes], best_chain=best,
                   theta=theta.tolist(), quality=q.tolist(), residual=r.tolist(),
-                  realisation=dict(candidate_free=bool(free[pick]), reason=reason, rho_mm=(1e3 * rho).tolist(),
+                  realisation=dict(reason=reason, sample=sample, rho_mm=(1e3 * rho).tolist(),
                                    rho_best_mm=1e3 * float(outcome.rho)))
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.out / f"fig13_{device.platform}"
@@ -86,13 +83,6 @@ def main(argv=None):
     print(f"best chain {best}: θ {theta[best, -1]:.4f}, Q {q[best, -1]:.4f}, R {r[best, -1]:.4f}; "
           f"ρ {1e3 * rho[0]:.1f} -> {1e3 * float(outcome.rho):.1f} mm, reason {reason}")
     print(f"wrote {stem.with_suffix('.png')} and .json")
-
-
-def dataclasses_replace(settings, problem):
-    """The search's settings with the problem's friction-cone edges (as synthesize does)."""
-    import dataclasses
-
-    return dataclasses.replace(settings, num_edges=problem.num_edges)
 
 
 def plot(result, theta, q, r, rho, path):

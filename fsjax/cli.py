@@ -226,25 +226,31 @@ def _run_synthesize(args) -> int:
     return 0 if batch.accepted.any() else 1
 
 
+def _no_units(args, out: Path, error, chains: int) -> int:
+    """An object without fingertip units: the verdict printed and a saved batch that names it."""
+    from fsjax import search
+    from fsjax.grasps import GraspBatch, Reason
+
+    mu = search.DEFAULT_MU if args.mu is None else args.mu
+    batch = GraspBatch.unrun(chains, 3, 4, Reason.NO_UNITS, object_name=str(args.object), mu=mu, message=str(error))
+    print(f"none found   {error}")
+    print(f"wrote        {batch.save(out / 'grasps')}")
+    return 1
+
+
 def _run_grasps(args, out: Path) -> int:
     """``synthesize --grasps N``: blocks of chains until N grasps hold; their funnel and rate."""
     import jax
     import numpy as np
 
-    from fsjax import dynamic, evaluation
+    from fsjax import dynamic, evaluation, search
     from fsjax.fingertip import NoUnitsError
-    from fsjax.grasps import GraspBatch, Reason
 
     out.mkdir(parents=True, exist_ok=True)
     try:
         _, problem = _prepare_problem(args)
     except NoUnitsError as error:
-        batch = GraspBatch.unrun(0, 3, 4, Reason.NO_UNITS, object_name=str(args.object), message=str(error))
-        print(f"none found   {error}")
-        print(f"wrote        {batch.save(out / 'grasps')}")
-        return 1
-    from fsjax import search
-
+        return _no_units(args, out, error, 0)
     result = evaluation.synthesize_grasps(
         problem, jax.random.PRNGKey(args.key), args.grasps, dynamic=args.dynamic, block=args.block,
         max_chains=args.max_chains, params=_search_params(args), settings=search.SearchSettings(max_iter=args.iters),
@@ -291,7 +297,6 @@ def _run_pipeline(args, out: Path) -> int:
 
     from fsjax import evaluation, search
     from fsjax.fingertip import NoUnitsError
-    from fsjax.grasps import GraspBatch, Reason
     from fsjax.plotting import plot_grasps
 
     params = _search_params(args)
@@ -300,12 +305,7 @@ def _run_pipeline(args, out: Path) -> int:
     try:
         cloud, problem = _prepare_problem(args)
     except NoUnitsError as error:
-        mu = search.DEFAULT_MU if args.mu is None else args.mu
-        batch = GraspBatch.unrun(args.chains, 3, 4, Reason.NO_UNITS, object_name=str(args.object), mu=mu,
-                                 message=str(error))
-        print(f"none found   {error}")
-        print(f"wrote        {batch.save(out / 'grasps')}")
-        return 1
+        return _no_units(args, out, error, args.chains)
     t0 = time.perf_counter()
     result = evaluation.run_pipeline(problem, jax.random.PRNGKey(args.key), args.chains, params=params,
                                      settings=settings, max_rounds=args.rounds, progress=True)

@@ -177,7 +177,6 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
             times[k] = times.get(k, 0.0) + v
         if b.stats.get("message"):  # the hand cannot grasp this object: no block will do better
             message = b.stats["message"]
-            parts.append(b)
             break
         holds = np.asarray(b.accepted)
         if dynamic and b.realised is not None and "dynamic_stable" in b.realised:
@@ -196,7 +195,7 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     seconds = time.perf_counter() - t0
     stats = dict(funnel=funnel, requested=n, found=found, blocks=blocks, chains_run=chains_run, block=block,
                  seconds=seconds, grasps_per_s=found / seconds, message=message,
-                 rounds_run=max(int(b.stats.get("rounds_run", 0)), 0),
+                 rounds_run=int(b.stats.get("rounds_run", 0)),
                  **{"time_" + {"final_check": "check"}.get(k, k): v for k, v in times.items()})
     out = dataclasses.replace(out, stats=stats)
     return PipelineResult(problem, out, rz, times, None)

@@ -987,8 +987,7 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
 
     # The plain align-and-close first; the optimisation only where no candidate passed it.
     rows = np.arange(n)
-    o, reason, quality, resistance = judged(kernels.plain if s.opt_steps > 0 and not s.optimise_all
-                                            else kernels.realise, rows)
+    o, reason, quality, resistance = judged(kernels.realise if s.optimise_all else kernels.plain, rows)
     if s.opt_steps > 0 and not s.optimise_all:
         again = rows[~np.any(reason == OK, axis=1) & np.any(free_m, axis=1) & ~bad]
         if again.size:
