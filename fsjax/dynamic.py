@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from fsjax._batch import chunked_calls
+from fsjax._batch import chunked_calls, replicate
 
 from fsjax.grasps import Reason
 
@@ -218,9 +218,8 @@ def make_dynamic_kernel(ds: DynamicScene):
     squeezing moved it (m).  The six directions fork from one closing: the simulation is
     deterministic, so this equals resetting and closing again for each.
     """
-    m = mjx.put_model(ds.model)
-    qpos0 = jnp.asarray(ds.model.qpos0, jnp.float32)
-    forces = jnp.asarray(ds.load * DIRECTIONS, jnp.float32)
+    m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0, jnp.float32),
+                                  jnp.asarray(ds.load * DIRECTIONS, jnp.float32)))
     static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
                   object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
                   hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))

@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsjax import quality as _quality
-from fsjax._batch import chunked_calls, padded_size
+from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_multiple, to_host
 from fsjax import reachability as _reach
 from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
 
@@ -740,10 +740,12 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     funnel = dict.fromkeys(FUNNEL, 0)
     for round_index in range(max_rounds):
         keys = jax.random.split(jax.random.fold_in(key, round_index), num_chains)
+        # the chains split over every device: padded to a multiple of their count
+        keys = put_rows(pad_rows(to_host(keys), rows_multiple(num_chains)))
         t0 = time.perf_counter()
         state, _ = run_chains(keys, problem.data, params, settings, num_fingers)
-        units = np.asarray(jax.block_until_ready(state.units))
-        theta, q_search = np.asarray(state.theta), np.asarray(state.quality)
+        units = to_host(jax.block_until_ready(state.units))[:num_chains]
+        theta, q_search = to_host(state.theta)[:num_chains], to_host(state.quality)[:num_chains]
         t1 = time.perf_counter()
         checked = final_check(problem, units[pending], params, q_search[pending])
         checked["units"], checked["theta"] = units[pending].copy(), theta[pending].copy()

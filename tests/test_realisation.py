@@ -11,36 +11,17 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-import trimesh
 
 from fsjax import dynamic as D
 from fsjax import realisation as R
 from fsjax import reachability
 from fsjax.grasps import GraspBatch, Reason
 from fsjax.hand import barrett
-from fsjax.scene import ObjectSettings, SceneSettings, object_model
+
+from cases import BALL_SETTINGS, DYNAMIC_ROWS, MU, ball as _ball, batch_of as _batch, block as _block, make_dynamic_case
+from fsjax.scene import SceneSettings
 
 ATOL = 2e-5  # float32 kernels vs float64 references
-MU = 0.5  # friction coefficient of the test objects
-
-
-def _ball(radius=0.035, centre=(0.0, 0.0, 0.15), n=1500, spheres=24):
-    rng = np.random.default_rng(0)
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return object_model(np.asarray(centre) + radius * u, u, name="ball", mu=MU,
-                        settings=ObjectSettings(num_spheres=spheres, max_radius=0.05), use_cache=False)
-
-
-def _block(zc=0.15, half_y=0.03, spheres=48, transform=None):
-    box = trimesh.creation.box(extents=[0.08, 2 * half_y, 0.08])
-    box.apply_translation([0, 0, zc])
-    if transform is not None:
-        box.apply_transform(transform)
-    pts, fi = trimesh.sample.sample_surface_even(box, 2000, seed=0)
-    return object_model(pts, box.face_normals[fi], name="block", mesh=box, mu=MU,
-                        settings=ObjectSettings(num_spheres=spheres, max_radius=0.05, exclude=0.002),
-                        use_cache=False)
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +31,7 @@ def hand():
 
 @pytest.fixture(scope="module")
 def ball_rz(hand):
-    settings = R.RealisationSettings(opt_steps=2, close_steps=8, close_iters=3)
-    return R.Realiser.build(hand, _ball(), settings)
+    return R.Realiser.build(hand, _ball(), BALL_SETTINGS)
 
 
 def _random_rotation(rng):
@@ -180,14 +160,6 @@ def _manifold(hand, tips, pads, joints):
     s = reachability.ReachabilitySettings(num_samples=len(tips))
     data = dict(joints=joints, positions=tips, normals=pads, codes=reachability.encode_np(tips, pads))
     return reachability._to_device(data, None, hand, s, None, f"test{len(tips)}", MU)
-
-
-def _batch(pos, nrm, sample, joints):
-    C = len(pos)
-    return GraspBatch(units=np.zeros((C, 3), np.int32), positions=pos, normals=nrm,
-                      quality=np.zeros(C), residual=np.zeros(C), theta=np.zeros(C), sample=sample,
-                      joints=joints, accepted=np.ones(C, bool), rounds=np.ones(C, np.int32),
-                      reason=np.zeros(C, np.int8), object_name="ball", mu=MU)
 
 
 @pytest.fixture(scope="module")
@@ -366,37 +338,15 @@ def test_shared_kernels_serve_every_object_of_one_size(hand, ball_rz):
 # -- dynamic test: MJX vs plain MuJoCo, and replay of saved grasps ---------------------------
 
 
-# The grasp in a frame where the hand's base is not at the origin: a rotation by 120 degrees
-# about (1, 1, 1) (x -> y -> z -> x) and a shift, the hand's base pose with the object moved alike.
-HAND_QUAT = np.array([0.5, 0.5, 0.5, 0.5])
-HAND_POS = np.array([0.05, -0.02, 0.03])
-_POSE = np.eye(4)
-_POSE[:3, :3] = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
-_POSE[:3, 3] = HAND_POS
-
-
 @pytest.fixture(scope="module")
 def dynamic_case(hand):
-    settings = R.RealisationSettings(opt_steps=0, close_steps=8, close_iters=3)
-    local = R.Realiser.build(hand, _block(zc=0.13, spheres=24), settings)  # in the hand's frame
-    c = jax.jit(lambda q: R._close(local, q, local.centres))(jnp.asarray([0.8, 0.0, 0.0, 0.0]))
-    held = np.asarray(c.qpos, float)  # closing from open lands the pads on the block's top edges
-    rz = R.Realiser.build(hand, _block(zc=0.13, spheres=24, transform=_POSE), settings)
-    settings = D.DynamicSettings(approach_time=0.2, squeeze_time=0.2, hold_time=0.2)
-    ds = D.DynamicScene.build(rz, SceneSettings(), settings)
-    C = 2
-    realised = dict(hand_pos=np.tile(HAND_POS, (C, 1)), hand_quat=np.tile(HAND_QUAT, (C, 1)),
-                    hand_qpos=np.stack([held, np.zeros(8)]),
-                    reason=np.array([Reason.ACCEPTED, Reason.ACCEPTED], np.int8))
-    b = dataclasses.replace(_batch(np.zeros((C, 3, 3)), np.zeros((C, 3, 3)), np.zeros(C, int), np.zeros((C, 4))),
-                            realised=realised)
-    return rz, ds, b
+    return make_dynamic_case(hand)
 
 
 def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     rz, ds, b = dynamic_case
     mj = D.dynamic_test(b, rz, ds, use_mjx=False).realised
-    mx = D.dynamic_test(b, rz, ds, use_mjx=True, chunk=2).realised
+    mx = D.dynamic_test(b, rz, ds, use_mjx=True, chunk=DYNAMIC_ROWS).realised
     # grasp 0 holds the block; grasp 1 is an open hand: the object leaves under the first force
     assert mj["dynamic_stable"][0] and mj["displacement"][0] < ds.settings.max_displacement
     assert not mj["dynamic_stable"][1] and mj["displacement"][1] > ds.settings.max_displacement
@@ -426,9 +376,10 @@ def test_dynamic_kernel_is_shared_by_scenes_of_one_structure(dynamic_case, hand)
     other = R.Realiser.build(hand, _block(zc=0.14, spheres=24), rz.settings)
     ds2 = D.DynamicScene.build(other, SceneSettings(), ds.settings)
     before = D._dynamic_batch._cache_size()
-    # the shapes of the test above (two grasps), whose compile this reuses
-    args = [np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.zeros((2, 8)), np.zeros((2, 7)), np.zeros((2, 7)),
-            np.zeros((2, 7))]
+    # the shapes of the test above, whose compile this reuses
+    C = DYNAMIC_ROWS
+    args = [np.zeros((C, 3)), np.tile([1.0, 0, 0, 0], (C, 1)), np.zeros((C, 8)), np.zeros((C, 7)), np.zeros((C, 7)),
+            np.zeros((C, 7))]
     for scene in (ds, ds2):
         D.make_dynamic_kernel(scene)(*[jnp.asarray(a, jnp.float32) for a in args])
     assert D._dynamic_batch._cache_size() - before <= 1
