@@ -36,7 +36,7 @@ from fsjax.fingertip import NoUnitsError
 
 ROOT = Path(__file__).resolve().parents[1]
 CSV_COLUMNS = ("object", "radius", "units", "chains", "accepted", "stable_pct", "dynamic_pct", "rounds",
-               "time_per_round_s", "mu", "replay_agree_pct", "note")
+               "time_per_round_s", "mu", "dynamic_tested", "replay_agree_pct", "note")
 # Fig. 6 of the paper: (object, radius) -> (units, Stable %, Rounds, Time/Round s).
 PAPER = {("bunny", "r1"): (3276, 98, 1.73, 13.08), ("bunny", "r2"): (293, 100, 1.64, 6.03),
          ("plane", "r1"): (579, 75, 3.16, 8.35), ("plane", "r2"): (96, 89, 3.98, 5.97),
@@ -57,6 +57,7 @@ class Fig6Settings:
     memo_tuples: int = 20 ** 3  # the top level only, the same table shape for every object
     replay: int = 64  # accepted grasps per row replayed in plain MuJoCo
     processes: int = 8  # plain-MuJoCo replay workers
+    dynamic_sample: int | None = None  # dynamic test on this many accepted grasps (None: all)
     seed: int = 0
 
 
@@ -74,15 +75,17 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
     units = len(problem.space)
     settings = search.SearchSettings(max_iter=s.max_iter)
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, settings=settings,
-                                  max_rounds=s.max_rounds, progress=True)
+                                  max_rounds=s.max_rounds, progress=True, dynamic_sample=s.dynamic_sample)
     fig = evaluation.fig6_row(res)
     b = res.batch
     row.update(units=units, accepted=fig["accepted"], stable_pct=fig["stable_pct"], dynamic_pct=fig["dynamic_pct"],
                rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"], funnel=fig["funnel"],
                times=fig["times"], note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
+    row["dynamic_tested"] = fig["dynamic_tested"]
     acc = np.flatnonzero(b.accepted)
-    if acc.size and "dynamic_stable" in (b.realised or {}):
-        pick = acc[np.linspace(0, acc.size - 1, min(s.replay, acc.size)).astype(int)]
+    tested = acc[np.isfinite(b.realised["displacement"][acc])] if "displacement" in (b.realised or {}) else acc[:0]
+    if tested.size:
+        pick = tested[np.linspace(0, tested.size - 1, min(s.replay, tested.size)).astype(int)]
         with tempfile.TemporaryDirectory() as folder:
             b.save(folder)
             _, _, stable = dynamic.replay(folder, rows=pick, processes=s.processes)
@@ -107,11 +110,15 @@ def main(argv=None):
     ap.add_argument("--mu", type=float, nargs="+", default=[search.DEFAULT_MU, 1.0])
     ap.add_argument("--cases", default=None, help="object:radius,... (default: all twelve)")
     ap.add_argument("--chains", type=int, default=None)
+    ap.add_argument("--dynamic-sample", type=int, default=None,
+                    help="run the dynamic test on this many accepted grasps per row, spread evenly")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     s = QUICK if args.quick else Fig6Settings()
     if args.chains:
         s = dataclasses.replace(s, chains=args.chains)
+    if args.dynamic_sample:
+        s = dataclasses.replace(s, dynamic_sample=args.dynamic_sample)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]

@@ -64,7 +64,7 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                  dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
                  run_dynamic: bool = True, tolerance: bool = False, use_mjx: Optional[bool] = None,
                  mesh=None, progress: bool = False, realiser: Optional[realisation.Realiser] = None,
-                 enough: Optional[int] = None) -> PipelineResult:
+                 enough: Optional[int] = None, dynamic_sample: Optional[int] = None) -> PipelineResult:
     """Synthesise ``num_chains`` grasps with realisation in the final check, then test them.
 
     ``use_mjx`` picks MJX or plain MuJoCo for the dynamic test (default: MJX on an
@@ -73,7 +73,9 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     chain gets ``Reason.SIZE`` and the batch says why.  ``realiser``: one prepared for this
     problem (:func:`fsjax.realisation.prepare`) to reuse; ``realisation_settings`` and ``mesh``
     are then not read.  ``enough``: stop restarting once this many chains are accepted
-    (:func:`fsjax.search.synthesize`).
+    (:func:`fsjax.search.synthesize`).  ``dynamic_sample``: run the dynamic test on at most this
+    many accepted grasps, spread evenly over them (``funnel["dynamic_tested"]`` says how many;
+    the others keep NaN displacements), for rows whose every grasp would cost too long.
     """
     times = {}
     t0 = time.perf_counter()
@@ -98,15 +100,20 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     funnel = dict(batch.stats["funnel"], chains=len(batch))
     tol = None
     acc = np.flatnonzero(batch.accepted)
+    tested = acc
+    if dynamic_sample is not None and acc.size > dynamic_sample:
+        tested = acc[np.linspace(0, acc.size - 1, int(dynamic_sample)).astype(int)]
     if run_dynamic and acc.size:
         if use_mjx is None:
             use_mjx = jax.default_backend() != "cpu"
         t0 = time.perf_counter()
         ds = dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
-        sub = dynamic.dynamic_test(_take(batch, acc), rz, ds, use_mjx=use_mjx)
+        sub = dynamic.dynamic_test(_take(batch, tested), rz, ds, use_mjx=use_mjx)
         times["dynamic"] = time.perf_counter() - t0
-        batch = _scatter(batch, acc, sub.realised)
+        batch = _scatter(batch, tested, sub.realised)
         funnel["dynamic"] = int(np.sum(batch.realised["dynamic_stable"]))
+        if tested.size < acc.size:
+            funnel["dynamic_tested"] = int(tested.size)
     if tolerance and acc.size:
         t0 = time.perf_counter()
         cloud = problem.cloud
@@ -126,7 +133,7 @@ def default_block(num_grasps: int) -> int:
 def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic: bool = False,
                       block: Optional[int] = None, max_chains: Optional[int] = None, params=None,
                       settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 10,
-                      realisation_settings: realisation.RealisationSettings = realisation.RealisationSettings(),
+                      realisation_settings: realisation.RealisationSettings = realisation.THROUGHPUT_SETTINGS,
                       dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
                       use_mjx: Optional[bool] = None, mesh=None, progress: bool = False) -> PipelineResult:
     """Ask for grasps, not chains: ``num_grasps`` grasps that hold, or as many as a budget allows.
@@ -137,6 +144,9 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     (with ``dynamic``, 10 % more, for the grasps the dynamic test will drop).
     A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
     force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test.
+    Realisation skips the contact optimisation by default (``realisation.THROUGHPUT_SETTINGS``:
+    a chain whose closures all fail restarts, which is cheaper per grasp that holds); pass
+    ``realisation_settings=RealisationSettings()`` for the paper's optimisation of Sec. IV-D.
 
     Args:
         num_grasps: how many grasps to return (>= 1).
@@ -263,13 +273,16 @@ def fig6_row(result: PipelineResult) -> dict:
     n_acc = int(acc.sum())
     fc = np.asarray(r.get("force_closed", np.zeros(len(b), bool)))
     dyn = np.asarray(r.get("dynamic_stable", np.zeros(len(b), bool)))
+    # the accepted grasps the dynamic test ran on (all, or run_pipeline's dynamic_sample)
+    tested = acc & np.isfinite(np.asarray(r.get("displacement", np.zeros(len(b)))))
     rounds_run = max(1, b.stats.get("rounds_run", 1))
     round_time = sum(b.stats.get(k, 0.0) for k in ("time_search", "time_check", "time_realise")) / rounds_run
     row = dict(
         object=result.problem.cloud.name, radius_mm=1e3 * result.problem.radius, units=len(result.problem.space),
         chains=len(b), accepted=n_acc, mu=float(result.problem.mu),
         stable_pct=100.0 * fc[acc].mean() if n_acc else float("nan"),
-        dynamic_pct=100.0 * dyn[acc].mean() if n_acc else float("nan"),
+        dynamic_pct=100.0 * dyn[tested].mean() if tested.any() else float("nan"),
+        dynamic_tested=int(tested.sum()),
         rounds=float(b.rounds[acc].mean()) if n_acc else float("nan"),
         time_per_round_batch_s=round_time, time_per_round_per_chain_s=round_time / len(b),
         funnel=dict(b.stats["funnel"]), times=result.times,
@@ -296,7 +309,9 @@ def summary_lines(result: PipelineResult) -> list[str]:
     if acc.any():
         lines.append(f"{'accepted share of chains':<34}{100.0 * acc.mean():>7.1f}%")
         if "dynamic" in funnel:
-            lines.append(f"{'dynamic share of accepted':<34}{100.0 * funnel['dynamic'] / acc.sum():>7.1f}%")
+            tested = funnel.get("dynamic_tested", int(acc.sum()))
+            lines.append(f"{'dynamic share of tested':<34}{100.0 * funnel['dynamic'] / tested:>7.1f}%"
+                         + (f" (of {tested} accepted, sampled)" if tested < acc.sum() else ""))
     codes, counts = np.unique(b.reason[~acc], return_counts=True)
     for code, count in zip(codes, counts):
         lines.append(f"  chain left at: {REASONS[Reason(int(code))]:<44} {count}")
