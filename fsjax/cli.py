@@ -123,6 +123,9 @@ def _add_synthesize(subparsers):
                         help="with --grasps: chains per block (default: from N, 64..4096)")
     parser.add_argument("--dynamic", action="store_true",
                         help="with --grasps: count only grasps that also pass the dynamic test")
+    parser.add_argument("--optimise", action="store_true",
+                        help="with --grasps: optimise the contacts of hypotheses whose plain closures "
+                             "fail (Sec. IV-D) instead of restarting them; fewer rounds, fewer grasps/s")
     parser.set_defaults(func=_run_synthesize)
 
 
@@ -243,7 +246,7 @@ def _run_grasps(args, out: Path) -> int:
     import jax
     import numpy as np
 
-    from fsjax import dynamic, evaluation, search
+    from fsjax import dynamic, evaluation, realisation, search
     from fsjax.fingertip import NoUnitsError
 
     out.mkdir(parents=True, exist_ok=True)
@@ -254,7 +257,8 @@ def _run_grasps(args, out: Path) -> int:
     result = evaluation.synthesize_grasps(
         problem, jax.random.PRNGKey(args.key), args.grasps, dynamic=args.dynamic, block=args.block,
         max_chains=args.max_chains, params=_search_params(args), settings=search.SearchSettings(max_iter=args.iters),
-        max_rounds=args.rounds, progress=True)
+        max_rounds=args.rounds, progress=True,
+        realisation_settings=realisation.RealisationSettings() if args.optimise else realisation.THROUGHPUT_SETTINGS)
     batch, st = result.batch, result.batch.stats
     if st["found"] and not args.dynamic:  # the returned grasps' dynamic verdicts, for the summary
         ds = dynamic.DynamicScene.build(result.realiser)

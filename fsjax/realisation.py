@@ -111,6 +111,12 @@ class RealisationSettings:
     hold_ratio: float = 0.075
 
 
+# What fsjax.synthesize realises with: no contact optimisation.  A hypothesis none of whose
+# plain closures passes restarts its chain instead, which costs about an eighth as much per
+# accepted grasp; the share that then holds is the same (experiments/results/throughput.md).
+THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0)
+
+
 # ----------------------------------------------------------------------------------------
 # Small geometry kernels (pure JAX, one grasp)
 # ----------------------------------------------------------------------------------------

@@ -51,6 +51,8 @@ def test_synthesize_asks_for_grasps_not_chains(tmp_path, capsys, small_manifold_
         assert z["accepted"].shape == (20,) and z["accepted"].all()
         assert np.all(np.isin(z["realised_reason"], (Reason.ACCEPTED, Reason.DROPPED)))  # tested after
         assert np.all(z["quality_realised"] > 1e-3)
+        # realised without the contact optimisation (THROUGHPUT_SETTINGS): rho is the closing's
+        np.testing.assert_array_equal(z["rho"], z["rho_init"])
         # a block gives at most 16: these 20 came from two or more blocks of different keys
         assert int(z["funnel_chains"]) in (32, 48, 64, 80) and int(z["funnel_accepted"]) >= 20
     # a budget too small for the request: what was found, and why not more
