@@ -4,8 +4,9 @@
 
 For each case, ``fsjax.synthesize(..., dynamic=True)`` asks for ``--grasps`` grasps that pass
 the dynamic test twice: realising with the cascade (``RealisationSettings()``: the contact
-optimisation of Sec. IV-D for hypotheses whose plain closures all fail) and with
-``realisation.THROUGHPUT_SETTINGS`` (no optimisation: such a chain restarts).  A warm-up call
+optimisation of Sec. IV-D for hypotheses whose plain closures all fail) and without it (such a
+chain restarts), with 4, 2 or 1 candidates realised per hypothesis, and
+``realisation.THROUGHPUT_SETTINGS`` (``--variants`` picks them).  A warm-up call
 of the same block size compiles each variant first.  Prints and appends to
 ``throughput_modes_<platform>.json``: grasps found, seconds, grasps per second, the accepted and
 held counts of the funnel, the rounds run and the time of every stage.
@@ -14,6 +15,7 @@ held counts of the funnel, the rounds run and the time of every stage.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -26,7 +28,11 @@ import fsjax
 from fsjax import evaluation, realisation
 
 ROOT = Path(__file__).resolve().parents[1]
-VARIANTS = {"cascade": realisation.RealisationSettings(), "no optimisation": realisation.THROUGHPUT_SETTINGS}
+_NO_OPT = realisation.RealisationSettings(opt_steps=0)
+VARIANTS = {"cascade": realisation.RealisationSettings(), "no optimisation": _NO_OPT,
+            "no optimisation 2 candidates": dataclasses.replace(_NO_OPT, realised=2),
+            "no optimisation 1 candidate": dataclasses.replace(_NO_OPT, realised=1),
+            "throughput": realisation.THROUGHPUT_SETTINGS}
 
 
 def main(argv=None):
@@ -34,6 +40,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     ap.add_argument("--cases", default="bunny:r1,waschmittel:r2,plane:r1")
     ap.add_argument("--grasps", type=int, default=100)
+    ap.add_argument("--variants", default="cascade,no optimisation", help=f"comma-separated, of {list(VARIANTS)}")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     device = jax.devices()[0]
@@ -43,7 +50,8 @@ def main(argv=None):
     for case in args.cases.split(","):
         obj, radius = case.split(":")
         problem = fsjax.prepare(obj, radius=radius)
-        for name, rs in VARIANTS.items():
+        for name in args.variants.split(","):
+            rs = VARIANTS[name]
             fsjax.synthesize(problem, jax.random.PRNGKey(99), 1, block=evaluation.default_block(n), max_chains=1,
                              dynamic=True, realisation_settings=rs)
             res = fsjax.synthesize(problem, jax.random.PRNGKey(0), n, dynamic=True, realisation_settings=rs)

@@ -7,6 +7,7 @@ The pipeline, one module per stage (the paper's Fig. 1):
 
 __version__ = "0.1.0"
 
+from fsjax._batch import on_devices
 from fsjax._cache import enable_compilation_cache
 from fsjax.pointcloud import OBJECTS
 from fsjax.pointcloud import PointCloud
@@ -64,6 +65,7 @@ from fsjax.evaluation import synthesize_grasps as synthesize
 
 __all__ = [
     "enable_compilation_cache",
+    "on_devices",
     "OBJECTS",
     "PointCloud",
     "estimate_normals",

@@ -31,3 +31,26 @@ def enable_compilation_cache() -> Path:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return path
+
+
+def code_digest(*modules: str) -> str:
+    """A short hash of the source of fsjax modules (names like "quality"): cached results that
+    those modules compute are keyed by it, so that a change to the code rebuilds them."""
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    for name in modules:
+        h.update((here / f"{name}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def array_digest(*arrays) -> str:
+    """A short hash of arrays' shapes, dtypes and bytes."""
+    import numpy as np
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(f"{a.shape}{a.dtype}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+

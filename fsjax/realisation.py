@@ -47,7 +47,7 @@ import optax
 from scipy.spatial import cKDTree
 
 from fsjax import quality as _quality
-from fsjax._batch import chunked_calls, padded_size
+from fsjax._batch import chunked_calls
 from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
 from fsjax.hand import GEOM_SDF
 from fsjax.scene import ObjectModel
@@ -841,15 +841,16 @@ def candidates(manifold, symmetries, positions: np.ndarray, normals: np.ndarray,
 def _padded_calls(fn, args, chunk: int):
     """fn on (n, ...) arrays in chunks of one compiled size, the last padded; outputs (n, ...).
 
-    On an accelerator every chunk is ``chunk`` long (one compile for every round of a
-    synthesis); on a CPU, where a call's cost grows with its size, a small batch is padded only
-    to the next power of two (at least 64)."""
+    On an accelerator every chunk is ``chunk`` long; on a CPU, where a call's cost grows with
+    its size, chunks of at most ``CPU_CHUNK``, so that padding wastes little.  Either way one
+    compile serves every round of a synthesis."""
     size = int(chunk)
     if jax.default_backend() == "cpu":
-        size = min(size, padded_size(len(args[0])))
+        size = min(size, CPU_CHUNK)
     return chunked_calls(fn, args, size)
 
 
+CPU_CHUNK = 64  # rows per realisation call on a CPU
 _SHARED_KERNELS: dict = {}
 
 

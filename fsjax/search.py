@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -566,9 +567,8 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         problems of different sizes share one compiled search kernel (their memo tables must
         have the same shapes too, e.g. only the top level's).
 
-    The manifold is cached on disk (keyed by hand and settings); the rest is rebuilt, which
-    takes about a second for the bunny, and the memo tables (the bunny's top level: about 9 s
-    on a 2-core CPU, mostly the compile; its top two on an H100: 23 s, compile included).
+    The manifold and the memo tables are cached on disk (keyed by their inputs, see
+    :func:`load_or_build_memo`); the rest is rebuilt, which takes about a second for the bunny.
     """
     from fsjax import fingertip, hand as hand_mod, hierarchy, pointcloud
 
@@ -588,7 +588,7 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
     data = _search_data(tree.packed(pad_units), cloud, mu, manifold, num_edges)
-    data = build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
+    data = load_or_build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
 
 
@@ -632,6 +632,35 @@ def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
             r.append(rb[:MEMO_BLOCK - pad])
         memo.append(MemoLevel(jnp.concatenate(q).reshape((n,) * K), jnp.concatenate(r).reshape((n,) * K)))
     return dataclasses.replace(data, memo=tuple(memo), memo_key=_memo_key(settings) if memo else None)
+
+
+def load_or_build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
+                       settings: SearchSettings = SearchSettings()) -> SearchData:
+    """:func:`build_memo`, cached on disk (``cache_dir("memo")``): keyed by the hierarchy, the
+    object's centre, scale and μ, the manifold's key, the settings, the backend (float32 sums
+    round differently there) and the source of the modules that compute Q and R."""
+    from fsjax._cache import array_digest, cache_dir, cache_key, code_digest
+
+    memo_tuples = _check_memo_tuples(memo_tuples)
+    arrays = array_digest(data.positions, data.normals, data.size, data.child_start, data.child_count,
+                          data.nbr_start, data.nbr_count, data.center, data.mu, data.torque_scale)
+    key = cache_key(arrays=arrays, manifold=data.reach.key, fingers=int(num_fingers), tuples=memo_tuples,
+                    settings=repr(settings), memo=repr(_memo_key(settings)), backend=jax.default_backend(),
+                    code=code_digest("quality", "reachability", "search"))
+    path = cache_dir("memo") / f"memo_{key}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            levels = int(z["levels"])
+            memo = tuple(MemoLevel(jnp.asarray(z[f"quality_{i}"]), jnp.asarray(z[f"residual_{i}"]))
+                         for i in range(levels))
+        return dataclasses.replace(data, memo=memo, memo_key=_memo_key(settings) if memo else None)
+    data = build_memo(data, num_fingers, memo_tuples, settings)
+    tables = {f"{name}_{i}": np.asarray(getattr(m, name)) for i, m in enumerate(data.memo)
+              for name in ("quality", "residual")}
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, levels=len(data.memo), **tables)
+    os.replace(tmp, path)  # atomic: parallel processes never read a partial file
+    return data
 
 
 def _search_data(packed, cloud, mu: float, manifold, num_edges: int = 8) -> SearchData:

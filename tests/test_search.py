@@ -136,6 +136,27 @@ def test_memo_tables_are_the_kernels_values(problem, params):
         search.prepare("bunny", radius="r2", memo_tuples=-5)
 
 
+def test_memo_tables_are_cached_on_disk(problem, tmp_path, monkeypatch):
+    """The second build of the same tables reads them from disk (bit for bit); another μ, or
+    another top level, is another entry."""
+    monkeypatch.setenv("FSJAX_CACHE_DIR", str(tmp_path))
+    data, settings = problem.data, search.SearchSettings(num_edges=problem.num_edges)
+    top = int(np.asarray(data.size)[data.num_levels - 1]) ** 3  # the top level only: one block
+    built = search.load_or_build_memo(data, 3, top, settings)
+    assert len(list((tmp_path / "memo").glob("*.npz"))) == 1
+
+    def not_again(*args, **kwargs):
+        raise AssertionError("built again")
+
+    monkeypatch.setattr(search, "build_memo", not_again)
+    loaded = search.load_or_build_memo(data, 3, top, settings)
+    assert len(loaded.memo) == len(built.memo) == 1 and loaded.memo_key == built.memo_key
+    np.testing.assert_array_equal(np.asarray(loaded.memo[0].quality), np.asarray(built.memo[0].quality))
+    np.testing.assert_array_equal(np.asarray(loaded.memo[0].residual), np.asarray(built.memo[0].residual))
+    with pytest.raises(AssertionError, match="built again"):  # μ is part of the key
+        search.load_or_build_memo(dataclasses.replace(data, mu=data.mu * 2), 3, top, settings)
+
+
 def test_proposals_are_valid_neighbours(problem, params):
     """Every state visited on every level is a valid node; each move is to a G_Φ neighbour."""
     settings = SETTINGS
