@@ -338,7 +338,37 @@ def _run_pipeline(args, out: Path) -> int:
     return 0 if batch.accepted.any() else 1
 
 
-SUBCOMMANDS = [_add_units, _add_demo, _add_synthesize]
+def _add_bench(subparsers):
+    parser = subparsers.add_parser(
+        "bench", help="end to end: grasps that hold per second (search, realisation, verdicts)")
+    parser.add_argument("--cases", default=None, help="object:radius,... (default: bunny:r1,bunny:r2)")
+    parser.add_argument("--grasps", type=int, default=None, help="grasps asked for per case (default 1000)")
+    parser.add_argument("--block", type=int, default=None, help="chains per block")
+    parser.add_argument("--iters", type=int, default=None, help="maxIter of Alg. 1")
+    parser.add_argument("--mu", type=float, default=None, help="friction coefficient (default 0.5)")
+    parser.add_argument("--manifold-samples", type=int, default=None, help="a smaller manifold (tests)")
+    parser.add_argument("--quick", action="store_true", help="CPU sizes: the bunny at r1, 100 grasps")
+    parser.add_argument("--out", default="experiments/results", help="folder for e2e_<platform>.json/.png")
+    parser.set_defaults(func=_run_bench)
+
+
+def _run_bench(args) -> int:
+    from fsjax import bench
+
+    s = bench.QUICK if args.quick else bench.BenchSettings()
+    changes = dict(num_grasps=args.grasps, block=args.block, max_iter=args.iters, mu=args.mu,
+                   manifold_samples=args.manifold_samples)
+    s = dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
+    if args.cases:
+        s = dataclasses.replace(s, cases=tuple(tuple(c.split(":")) for c in args.cases.split(",")))
+    if s.num_grasps < 1:
+        raise ValueError(f"--grasps must be >= 1, got {s.num_grasps}")
+    print(f"{'object':<12} {'r':<3} {'accepted/s':>9} {'held/s':>9}")
+    bench.run(s, Path(args.out))
+    return 0
+
+
+SUBCOMMANDS = [_add_units, _add_demo, _add_synthesize, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

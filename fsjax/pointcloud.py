@@ -56,6 +56,7 @@ __all__ = [
     "object_path",
     "sample_surface",
     "subsample",
+    "virtual_scan",
 ]
 
 DATA_DIR = Path(__file__).parent / "data" / "objects"
@@ -395,6 +396,72 @@ def subsample_indices(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.sort(order[first])
 
 
+def _pca_normals(points: np.ndarray, k: int):
+    """Unoriented unit normals by local PCA of the ``k`` nearest neighbours, and those (N, k)."""
+    _, nbr = cKDTree(points).query(points, k=k, workers=-1)  # (N, k)
+    local = points[nbr]  # (N, k, 3)
+    local -= local.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", local, local)
+    _, vectors = np.linalg.eigh(cov)
+    return vectors[:, :, 0], nbr  # eigenvalues ascending
+
+
+def virtual_scan(mesh, cameras, *, noise: float = 0.0, pixels: int = 192, samples: int = 400_000,
+                 k_normals: int = 16, seed: int = 0, name: str = "scan") -> PointCloud:
+    """What a depth sensor sees of a mesh from ``cameras`` (V, 3), each aimed at its centre.
+
+    Each camera's image (``pixels`` x ``pixels``, its field of view just holding the mesh's
+    bounding sphere) keeps, per pixel, the nearest of ``samples`` area-weighted surface samples
+    that face it (a z-buffer over a dense sampling: the first hit of the pixel's ray, to the
+    samples' spacing).  Gaussian noise of standard deviation ``noise`` (m) then moves each
+    point along its viewing ray, and its normal is estimated from its own view's noisy points
+    (local PCA, ``k_normals`` neighbours) and turned towards that camera.  The views are merged.
+
+    Returns:
+      a :class:`PointCloud` of the visible, noisy points with estimated outward normals.
+    """
+    cameras = np.atleast_2d(np.asarray(cameras, np.float64))
+    if cameras.ndim != 2 or cameras.shape[1] != 3 or not np.all(np.isfinite(cameras)):
+        raise ValueError(f"cameras must be finite (V, 3) positions, got shape {cameras.shape}")
+    if not noise >= 0 or pixels < 8:
+        raise ValueError(f"noise must be >= 0 and pixels >= 8, got {noise}, {pixels}")
+    pts, nrm = sample_surface(mesh, samples, seed)
+    centre = np.asarray(mesh.bounds, np.float64).mean(axis=0)
+    radius = float(np.linalg.norm(np.asarray(mesh.vertices) - centre, axis=1).max())
+    rng = np.random.default_rng(seed)
+    clouds, normals = [], []
+    for cam in cameras:
+        fwd = centre - cam
+        dist = float(np.linalg.norm(fwd))
+        if dist <= radius:
+            raise ValueError(f"camera {cam.tolist()} is inside the object's bounding sphere")
+        fwd /= dist
+        up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        right = np.cross(fwd, up)
+        right /= np.linalg.norm(right)
+        upv = np.cross(right, fwd)
+        rel = pts - cam
+        depth = rel @ fwd
+        half = radius / np.sqrt(dist ** 2 - radius ** 2)  # tan of the half field of view
+        u, v = (rel @ right) / depth / half, (rel @ upv) / depth / half
+        facing = np.einsum("ij,ij->i", nrm, rel) < 0
+        keep = facing & (np.abs(u) < 1) & (np.abs(v) < 1) & (depth > 0)
+        px = np.minimum(((u[keep] + 1) * 0.5 * pixels).astype(np.int64), pixels - 1)
+        py = np.minimum(((v[keep] + 1) * 0.5 * pixels).astype(np.int64), pixels - 1)
+        pid, idx = py * pixels + px, np.flatnonzero(keep)
+        order = np.lexsort((depth[idx], pid))
+        first = np.r_[True, pid[order][1:] != pid[order][:-1]]
+        seen = pts[idx[order][first]]
+        ray = seen - cam
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        seen = seen + rng.normal(0.0, noise, len(seen))[:, None] * ray
+        n, _ = _pca_normals(seen, min(k_normals, len(seen)))
+        n *= np.where(np.einsum("ij,ij->i", n, ray) > 0, -1.0, 1.0)[:, None]  # towards the camera
+        clouds.append(seen)
+        normals.append(n)
+    return PointCloud(np.concatenate(clouds), np.concatenate(normals), name=name)
+
+
 def estimate_normals(points, *, k: int = 16) -> np.ndarray:
     """Outward unit normals of a cloud by local PCA, consistently oriented.
 
@@ -425,13 +492,7 @@ def estimate_normals(points, *, k: int = 16) -> np.ndarray:
 
     bar = tqdm(total=3, desc="estimating normals", unit="stage", leave=False,
                disable=n < 50_000)  # a few seconds from about 100k points on
-    tree = cKDTree(points)
-    _, nbr = tree.query(points, k=k, workers=-1)  # (N, k)
-    local = points[nbr]  # (N, k, 3)
-    local -= local.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", local, local)
-    _, vectors = np.linalg.eigh(cov)
-    normals = vectors[:, :, 0]  # (N, 3), eigenvalues ascending
+    normals, nbr = _pca_normals(points, k)
     bar.update()
 
     rows = np.repeat(np.arange(n), k - 1)

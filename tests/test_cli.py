@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import trimesh
 
@@ -63,6 +65,23 @@ def test_synthesize_asks_for_grasps_not_chains(tmp_path, capsys, small_manifold_
         found = len(z["accepted"])
         assert 0 < found <= 16 and z["accepted"].all() and int(z["funnel_chains"]) == 16
     assert f"grasps       {found} of 64 found" in printed
+
+
+def test_bench_writes_records_and_a_plot(tmp_path, capsys, small_manifold_settings):
+    """``fsjax bench`` (the sizes of the test above, so its compiles serve): a record with the
+    issue's fields per case, a table line, and the plot."""
+    rc = main(["bench", "--cases", "bunny:r1", "--grasps", "2", "--block", "16", "--iters", "10",
+               "--manifold-samples", str(small_manifold_settings.num_samples), "--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "bunny" in printed and "held/s" in printed
+    rec = json.loads((tmp_path / "e2e_cpu.json").read_text())["records"][-1]
+    for key in ("device", "commit", "date", "stable_grasps_per_s", "dynamic_grasps_per_s", "warmup_s"):
+        assert key in rec
+    assert rec["stable"]["found"] == rec["dynamic"]["found"] == 2 and rec["stable_grasps_per_s"] > 0
+    assert rec["dynamic"]["funnel"]["dynamic"] >= 2 and rec["block"] == 16
+    assert (tmp_path / "e2e_cpu.png").stat().st_size > 5_000
+    assert main(["bench", "--grasps", "0", "--out", str(tmp_path)]) == 2
+    assert "--grasps must be >= 1" in capsys.readouterr().err
 
 
 def test_synthesize_bad_input_is_a_clear_error(capsys):

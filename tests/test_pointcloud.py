@@ -7,7 +7,7 @@ import trimesh
 from fsjax.fingertip import FINGERTIP_RADII
 from fsjax.pointcloud import (DATA_DIR, MILK_BOX_SIZE, OBJECT_SCALES, OBJECTS, PLANE_SPAN,
                               PointCloud, estimate_normals, load_mesh, load_object, sample_surface,
-                              subsample, subsample_indices)
+                              subsample, subsample_indices, virtual_scan)
 
 
 def unit_sphere_points(num=2000, seed=0):
@@ -268,3 +268,28 @@ def test_mesh_cache(tmp_path, monkeypatch):
     entries[0].write_bytes(b"damaged")
     third = load_mesh(path)  # a damaged entry is parsed again
     np.testing.assert_array_equal(first.faces, third.faces)
+
+
+def test_virtual_scan_sees_the_facing_surface_with_noise_along_the_rays():
+    """A unit box scanned from +z only: every point on the top face (the others are hidden),
+    normals up; with noise, points leave the face along the viewing rays by about sigma."""
+    box = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    cam = np.array([[0.0, 0.0, 0.5]])
+    clean = virtual_scan(box, cam, pixels=64, samples=100_000)
+    assert len(clean) > 1000
+    np.testing.assert_allclose(clean.points[:, 2], 0.05, atol=1e-9)
+    assert np.all(clean.normals[:, 2] > 0.99)
+    both = virtual_scan(box, np.array([[0.0, 0.0, 0.5], [0.0, 0.0, -0.5]]), pixels=64, samples=100_000)
+    assert set(np.round(both.points[:, 2], 9)) == {0.05, -0.05}
+    assert np.all(both.normals[:, 2] * np.sign(both.points[:, 2]) > 0.99)  # each towards its camera
+    noisy = virtual_scan(box, cam, noise=0.002, pixels=64, samples=100_000)
+    off = noisy.points - clean.points  # same pixels, same samples: only the noise differs
+    ray = clean.points - cam
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    along = np.einsum("ij,ij->i", off, ray)
+    np.testing.assert_allclose(off, along[:, None] * ray, atol=1e-12)
+    assert 0.0017 < along.std() < 0.0023 and abs(along.mean()) < 3e-4
+    with pytest.raises(ValueError, match="inside"):
+        virtual_scan(box, np.array([[0.0, 0.0, 0.05]]))
+    with pytest.raises(ValueError, match="cameras"):
+        virtual_scan(box, np.array([0.0, 0.5]))
