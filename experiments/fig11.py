@@ -127,9 +127,12 @@ def header(s: ScanSettings, experiment: str, paper) -> dict:
                 rows=[])
 
 
-def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings):
-    """The command line shared with fig12.py: (args, the settings it picks)."""
+def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
+    """The command line shared with fig12.py (``extra(parser)`` adds its own arguments): (args,
+    the settings it picks)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    if extra is not None:
+        extra(ap)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     ap.add_argument("--quick", action="store_true", help="small sizes for the CPU")
     ap.add_argument("--noise", type=float, default=None, help=f"sensor noise, m (default {full.noise:g})")
