@@ -7,7 +7,8 @@ Per object (bunny, plane, Waschmittel, at r2 as in the paper) a virtual depth se
 (:func:`fsjax.pointcloud.virtual_scan`) looks at the mesh from the six axis directions and adds
 Gaussian noise of ``noise`` (m) along each viewing ray; normals are estimated from the noisy
 points.  The whole planner runs on that cloud alone: fingertip space, hierarchy, Alg. 1 with
-restarts and realisation in the final check against a sphere model fitted to the scan.  Its
+restarts and realisation in the final check against a sphere model fitted to the scan (smoothed
+first by ``pointcloud.denoise`` when the scan is noisy).  Its
 accepted grasps are then executed on the true object: the planned contacts realised again
 (align, open, close, optimise) against the true object's model, the paper's verdict on the
 realised contacts (touching only at the pads, force closed: Stable %), whether they also bear
@@ -35,6 +36,7 @@ import fsjax
 from fsjax import dynamic, evaluation, pointcloud, realisation, search
 from fsjax.fingertip import NoUnitsError
 from fsjax.grasps import Reason
+from fsjax.scene import ObjectSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 # Fig. 11 of the paper: object -> (units, Stable %, Rounds, Time/Round s), noisy, r2.
@@ -54,6 +56,8 @@ class ScanSettings:
     # clouds keep 0.68, 1.16 and 0.89 of the noise-free units (bunny, plane, Waschmittel at
     # r2), the paper's Fig. 11 / Fig. 6 ratios being 0.42, 1.16 and 0.90.
     noise: float = 0.001
+    # the planner's sphere fit smooths its scan first (ObjectSettings.denoise), when noisy
+    denoise: int = 24
     distance: float = 3.0  # camera distance from the object's centre, in bounding radii
     pixels: int = 192
     chains: int = 1024
@@ -88,9 +92,10 @@ def scan_row(obj: str, view: str, cloud: pointcloud.PointCloud, s: ScanSettings)
     except NoUnitsError as error:
         return dict(row, units=0, accepted=0, note=str(error), wall_s=time.perf_counter() - t0)
     row["units"] = len(problem.space)
+    planner = realisation.prepare(problem, object_settings=ObjectSettings(denoise=s.denoise if s.noise > 0 else 0))
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains,
                                   settings=search.SearchSettings(max_iter=s.max_iter), max_rounds=s.max_rounds,
-                                  run_dynamic=False)
+                                  run_dynamic=False, realiser=planner)
     fig = evaluation.fig6_row(res)
     row.update(accepted=fig["accepted"], rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"],
                funnel=fig["funnel"], note=res.batch.stats.get("message", ""))

@@ -50,6 +50,7 @@ __all__ = [
     "OBJECT_SCALES",
     "PLANE_SPAN",
     "PointCloud",
+    "denoise",
     "estimate_normals",
     "load_mesh",
     "load_object",
@@ -404,6 +405,20 @@ def _pca_normals(points: np.ndarray, k: int):
     cov = np.einsum("nki,nkj->nij", local, local)
     _, vectors = np.linalg.eigh(cov)
     return vectors[:, :, 0], nbr  # eigenvalues ascending
+
+
+def denoise(points, normals, k: int = 24) -> np.ndarray:
+    """Points moved along their normals onto the plane through the mean of their ``k`` nearest
+    neighbours: one tangent-plane projection, which removes most of a scan's noise along the
+    normals and moves points of a smooth surface by about k / density times its curvature."""
+    points = _as_points(points, "points")
+    normals = _as_points(normals, "normals")
+    if normals.shape != points.shape or k < 2:
+        raise ValueError(f"denoise needs (N, 3) points and normals and k >= 2, got {points.shape}, "
+                         f"{normals.shape}, k = {k}")
+    _, nbr = cKDTree(points).query(points, k=min(int(k), len(points)), workers=-1)
+    mean = points[nbr].mean(axis=1)
+    return points - np.einsum("ij,ij->i", points - mean, normals)[:, None] * normals
 
 
 def virtual_scan(mesh, cameras, *, noise: float = 0.0, pixels: int = 192, samples: int = 400_000,

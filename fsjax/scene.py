@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fsjax._cache import cache_dir, cache_key
+from fsjax.pointcloud import denoise
 
 __all__ = [
     "ObjectSettings",
@@ -60,6 +61,10 @@ class ObjectSettings:
     neighbours: int = 24  # cloud points tested per shrinking-ball iteration
     max_points: int = 20000  # a larger cloud is subsampled (deterministically) before fitting
     mass: float = 0.1  # kg, object mass (DexGraspBench's 100 g)
+    # neighbours of the tangent-plane projection that smooths a noisy scan before the fit
+    # (pointcloud.denoise); 0: none.  Sensor noise otherwise puts the spheres' surface off
+    # the planned contacts (experiments/results/scan_model_check_cpu_2026-12-16.log).
+    denoise: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,14 +256,20 @@ def object_model(
     normals = np.asarray(normals, dtype=np.float64)
     if settings.mass <= 0 or not mu > 0:
         raise ValueError(f"mass and mu must be positive, got {settings.mass}, {mu}")
+    if settings.denoise < 0:
+        raise ValueError(f"ObjectSettings.denoise must be >= 0, got {settings.denoise}")
     digest = hashlib.sha256(points.tobytes() + normals.tobytes()).hexdigest()[:16]
-    key = cache_key(kind="spheres-v1", cloud=digest, settings=dataclasses.asdict(settings))
+    fields = dataclasses.asdict(settings)
+    if not settings.denoise:
+        del fields["denoise"]  # the key of a fit without it, as before the field existed
+    key = cache_key(kind="spheres-v1", cloud=digest, settings=fields)
     path = cache_dir("objects") / f"{key}.npz" if use_cache else None
     if path is not None and path.exists():
         with np.load(path) as f:
             centres, radii = f["centres"], f["radii"]
     else:
-        centres, radii = fit_spheres(points, normals, settings)
+        fit = denoise(points, normals, settings.denoise) if settings.denoise else points
+        centres, radii = fit_spheres(fit, normals, settings)
         if path is not None:
             tmp = path.with_suffix(".tmp.npz")
             np.savez(tmp, centres=centres, radii=radii)

@@ -7,7 +7,7 @@ import trimesh
 from fsjax.fingertip import FINGERTIP_RADII
 from fsjax.pointcloud import (DATA_DIR, MILK_BOX_SIZE, OBJECT_SCALES, OBJECTS, PLANE_SPAN,
                               PointCloud, estimate_normals, load_mesh, load_object, sample_surface,
-                              subsample, subsample_indices, virtual_scan)
+                              subsample, subsample_indices, virtual_scan, denoise)
 
 
 def unit_sphere_points(num=2000, seed=0):
@@ -293,3 +293,14 @@ def test_virtual_scan_sees_the_facing_surface_with_noise_along_the_rays():
         virtual_scan(box, np.array([[0.0, 0.0, 0.05]]))
     with pytest.raises(ValueError, match="cameras"):
         virtual_scan(box, np.array([0.0, 0.5]))
+
+
+def test_denoise_flattens_noise_along_the_normals():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.05, 0.05, (5000, 2))
+    z = rng.normal(0.0, 0.001, 5000)
+    out = denoise(np.c_[xy, z], np.tile([0.0, 0.0, 1.0], (5000, 1)), 24)
+    assert out[:, 2].std() < 0.3 * z.std()  # about 1 / sqrt(24) of it
+    np.testing.assert_array_equal(out[:, :2], xy)  # moved along the normals only
+    with pytest.raises(ValueError, match="k >= 2"):
+        denoise(np.c_[xy, z], np.tile([0.0, 0.0, 1.0], (5000, 1)), 1)
