@@ -74,8 +74,7 @@ QUICK = ScanSettings(chains=64, max_rounds=2, max_iter=20)
 
 def cameras(mesh, directions, distance: float) -> np.ndarray:
     """Camera positions: the mesh's centre plus ``distance`` bounding radii along each direction."""
-    centre = np.asarray(mesh.bounds).mean(axis=0)
-    radius = float(np.linalg.norm(np.asarray(mesh.vertices) - centre, axis=1).max())
+    centre, radius = pointcloud.bounding_sphere(mesh)
     d = np.atleast_2d(np.asarray(directions, float))
     return centre + distance * radius * d / np.linalg.norm(d, axis=1, keepdims=True)
 

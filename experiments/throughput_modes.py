@@ -5,8 +5,8 @@
 For each case, ``fsjax.synthesize(..., dynamic=True)`` asks for ``--grasps`` grasps that pass
 the dynamic test twice: realising with the cascade (``RealisationSettings()``: the contact
 optimisation of Sec. IV-D for hypotheses whose plain closures all fail) and without it (such a
-chain restarts), with 4, 2 or 1 candidates realised per hypothesis, and
-``realisation.THROUGHPUT_SETTINGS`` (``--variants`` picks them).  A warm-up call
+chain restarts: ``realisation.THROUGHPUT_SETTINGS``), with 4, 2 or 1 candidates realised per
+hypothesis (``--variants`` picks them).  A warm-up call
 of the same block size compiles each variant first.  Prints and appends to
 ``throughput_modes_<platform>.json``: grasps found, seconds, grasps per second, the accepted and
 held counts of the funnel, the rounds run and the time of every stage.
@@ -28,11 +28,10 @@ import fsjax
 from fsjax import evaluation, realisation
 
 ROOT = Path(__file__).resolve().parents[1]
-_NO_OPT = realisation.RealisationSettings(opt_steps=0)
+_NO_OPT = realisation.THROUGHPUT_SETTINGS
 VARIANTS = {"cascade": realisation.RealisationSettings(), "no optimisation": _NO_OPT,
             "no optimisation 2 candidates": dataclasses.replace(_NO_OPT, realised=2),
-            "no optimisation 1 candidate": dataclasses.replace(_NO_OPT, realised=1),
-            "throughput": realisation.THROUGHPUT_SETTINGS}
+            "no optimisation 1 candidate": dataclasses.replace(_NO_OPT, realised=1)}
 
 
 def main(argv=None):

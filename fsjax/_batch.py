@@ -67,8 +67,8 @@ def rows_multiple(n: int) -> int:
 
 
 def put_rows(a):
-    """A host batch (n, ...) on the devices, split along its first axis when there are several
-    devices (n must then be a multiple of their count, see :func:`rows_multiple`)."""
+    """A batch (n, ...), host or device, on the devices, split along its first axis when there
+    are several devices (n must then be a multiple of their count, see :func:`rows_multiple`)."""
     if num_shards() == 1:
         return jnp.asarray(a)
     a = np.asarray(a)

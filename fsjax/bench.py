@@ -8,7 +8,7 @@ closed, bearing the load) and ``num_grasps`` that also pass the dynamic test.  E
 carries ``device`` (as the runtime names it), ``platform``, ``commit``, ``date``,
 ``stable_grasps_per_s``, ``dynamic_grasps_per_s``, the funnel and the time of every stage; the
 records are appended to ``e2e_<platform>.json`` as they finish, and ``e2e_<platform>.png``
-plots the latest record of every case.
+plots this run's.
 """
 
 from __future__ import annotations
@@ -71,18 +71,15 @@ def _plot(records: list, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    latest = {}
-    for r in records:
-        latest[(r["object"], r["radius"])] = r
-    names = [f"{o} {r}" for o, r in latest]
+    names = [f"{r['object']} {r['radius']}" for r in records]
     x = range(len(names))
     fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(names)), 3.2))
-    ax.bar([i - 0.2 for i in x], [r["stable_grasps_per_s"] for r in latest.values()], 0.4, label="accepted")
-    ax.bar([i + 0.2 for i in x], [r["dynamic_grasps_per_s"] for r in latest.values()], 0.4,
+    ax.bar([i - 0.2 for i in x], [r["stable_grasps_per_s"] for r in records], 0.4, label="accepted")
+    ax.bar([i + 0.2 for i in x], [r["dynamic_grasps_per_s"] for r in records], 0.4,
            label="also held in the dynamic test")
     ax.set_xticks(list(x), names)
     ax.set_ylabel("grasps that hold per second")
-    first = next(iter(latest.values()))
+    first = records[0]
     ax.set_title(f"fsjax end to end on {first['device']} ({first['commit']}, {first['date']})", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -50,6 +50,7 @@ __all__ = [
     "OBJECT_SCALES",
     "PLANE_SPAN",
     "PointCloud",
+    "bounding_sphere",
     "denoise",
     "estimate_normals",
     "load_mesh",
@@ -421,6 +422,12 @@ def denoise(points, normals, k: int = 24) -> np.ndarray:
     return points - np.einsum("ij,ij->i", points - mean, normals)[:, None] * normals
 
 
+def bounding_sphere(mesh) -> tuple[np.ndarray, float]:
+    """The centre of a mesh's bounding box and the largest distance of a vertex from it."""
+    centre = np.asarray(mesh.bounds, np.float64).mean(axis=0)
+    return centre, float(np.linalg.norm(np.asarray(mesh.vertices) - centre, axis=1).max())
+
+
 def virtual_scan(mesh, cameras, *, noise: float = 0.0, pixels: int = 192, samples: int = 400_000,
                  k_normals: int = 16, seed: int = 0, name: str = "scan") -> PointCloud:
     """What a depth sensor sees of a mesh from ``cameras`` (V, 3), each aimed at its centre.
@@ -441,8 +448,7 @@ def virtual_scan(mesh, cameras, *, noise: float = 0.0, pixels: int = 192, sample
     if not noise >= 0 or pixels < 8:
         raise ValueError(f"noise must be >= 0 and pixels >= 8, got {noise}, {pixels}")
     pts, nrm = sample_surface(mesh, samples, seed)
-    centre = np.asarray(mesh.bounds, np.float64).mean(axis=0)
-    radius = float(np.linalg.norm(np.asarray(mesh.vertices) - centre, axis=1).max())
+    centre, radius = bounding_sphere(mesh)
     rng = np.random.default_rng(seed)
     clouds, normals = [], []
     for cam in cameras:

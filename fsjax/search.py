@@ -645,7 +645,7 @@ def load_or_build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
     arrays = array_digest(data.positions, data.normals, data.size, data.child_start, data.child_count,
                           data.nbr_start, data.nbr_count, data.center, data.mu, data.torque_scale)
     key = cache_key(arrays=arrays, manifold=data.reach.key, fingers=int(num_fingers), tuples=memo_tuples,
-                    settings=repr(settings), memo=repr(_memo_key(settings)), backend=jax.default_backend(),
+                    settings=repr(settings), backend=jax.default_backend(),
                     code=code_digest("quality", "reachability", "search"))
     path = cache_dir("memo") / f"memo_{key}.npz"
     if path.exists():
@@ -770,7 +770,7 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     for round_index in range(max_rounds):
         keys = jax.random.split(jax.random.fold_in(key, round_index), num_chains)
         # the chains split over every device: padded to a multiple of their count
-        keys = put_rows(pad_rows(to_host(keys), rows_multiple(num_chains)))
+        keys = put_rows(pad_rows(keys, rows_multiple(num_chains)))
         t0 = time.perf_counter()
         state, _ = run_chains(keys, problem.data, params, settings, num_fingers)
         units = to_host(jax.block_until_ready(state.units))[:num_chains]
