@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 
 def cache_dir(*parts: str) -> Path:
     """The user cache folder (``$FSJAX_CACHE_DIR`` or ``~/.cache/fsjax``), created on demand."""
@@ -28,7 +30,8 @@ def enable_compilation_cache() -> Path:
 
     path = cache_dir("jax")
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # every compile: a fresh process otherwise recompiles ~100 small host-side ops (~3 s on a CPU)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return path
 
@@ -45,8 +48,6 @@ def code_digest(*modules: str) -> str:
 
 def array_digest(*arrays) -> str:
     """A short hash of arrays' shapes, dtypes and bytes."""
-    import numpy as np
-
     h = hashlib.sha256()
     for a in arrays:
         a = np.ascontiguousarray(np.asarray(a))
@@ -54,3 +55,148 @@ def array_digest(*arrays) -> str:
         h.update(a.tobytes())
     return h.hexdigest()[:16]
 
+
+def all_code_digest() -> str:
+    """:func:`code_digest` of every fsjax module, computed once per process."""
+    global _ALL_CODE
+    if _ALL_CODE is None:
+        here = Path(__file__).resolve().parent
+        _ALL_CODE = code_digest(*sorted(p.stem for p in here.glob("*.py")))
+    return _ALL_CODE
+
+
+_ALL_CODE = None
+
+
+class PersistentJit:
+    """``jax.jit(fn)`` whose traced program also persists across processes (``jax.export``).
+
+    JAX's compilation cache skips the compile in a fresh process but not the Python tracing
+    and lowering, which for the search kernel takes longer than running it.  A top-level call
+    on one device saves the exported (traced and lowered) program under the cache folder,
+    keyed by the code of every fsjax module, ``identity``, the static arguments and the
+    arguments' shapes and dtypes; a later process loads it and only lowers a call to it, whose
+    compile the compilation cache then serves.  Calls under a trace (vmap, grad, an enclosing
+    jit), with inputs spread over several devices, or without the ``flatbuffers`` package that
+    serialisation needs run the plain ``jax.jit``, the same program; so does every call with
+    ``FSJAX_EXPORT=0`` in the environment.
+
+    Args:
+        fn: the function to compile.
+        name: a stable name for the cache files.
+        static_argnames: ``fn``'s static arguments, as for ``jax.jit``; they must have a
+            ``repr`` that identifies them (frozen dataclasses, numbers, tuples).
+        identity: a string naming what ``fn`` closes over (arrays captured as constants),
+            for functions built at run time.
+    """
+
+    def __init__(self, fn, name: str, static_argnames=(), identity: str = ""):
+        import functools
+        import inspect
+
+        import jax
+
+        self._fn = fn
+        self._name = name
+        self._static = tuple(static_argnames)
+        self._identity = identity
+        self._signature = inspect.signature(fn)
+        self._jit = jax.jit(fn, static_argnames=self._static)
+        self._loaded: dict = {}
+        functools.update_wrapper(self, fn)
+
+    def lower(self, *args, **kwargs):
+        return self._jit.lower(*args, **kwargs)
+
+    def __call__(self, *args, **kwargs):
+        import warnings
+
+        import jax
+
+        bound = self._signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        static = {k: v for k, v in bound.arguments.items() if k in self._static}
+        dynamic = {k: v for k, v in bound.arguments.items() if k not in self._static}
+        leaves, in_tree = jax.tree_util.tree_flatten(dynamic)
+        if not _exportable(leaves):
+            return self._jit(*args, **kwargs)
+        avals = [(tuple(np.shape(x)), str(x.dtype if hasattr(x, "dtype") else np.result_type(x)),
+                  bool(getattr(x, "weak_type", False))) for x in leaves]
+        key = cache_key(name=self._name, code=all_code_digest(), identity=self._identity,
+                        static=repr(sorted(static.items())), tree=str(in_tree), avals=avals,
+                        backend=jax.default_backend(), jax=jax.__version__)
+        if key not in self._loaded:
+            self._loaded[key] = self._load_or_export(key, static, in_tree, leaves)
+        call, out_tree = self._loaded[key]
+        if call is None:  # export failed for this signature: the plain jit serves it
+            out = self._jit(*args, **kwargs)  # raises the caller's own error, if that was it
+            if out_tree is not None:
+                warnings.warn(f"fsjax: {self._name} is not exported, it is traced in every process ({out_tree})")
+                self._loaded[key] = (None, None)
+            return out
+        return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+
+    def _load_or_export(self, key, static, in_tree, leaves):
+        import inspect
+        import pickle
+        import warnings
+
+        import jax
+
+        path = cache_dir("export") / f"{self._name}-{key}.pkl"
+        if path.exists():
+            try:
+                blob, out_tree = pickle.loads(path.read_bytes())
+                return jax.jit(jax.export.deserialize(bytearray(blob)).call), out_tree
+            except Exception as error:  # a stale or partial file: export it again
+                warnings.warn(f"fsjax: re-exporting {self._name} ({type(error).__name__}: {error})")
+        box = {}
+
+        def flat(*flat_leaves):
+            arguments = dict(jax.tree_util.tree_unflatten(in_tree, list(flat_leaves)), **static)
+            ordered = {k: arguments[k] for k in self._signature.parameters if k in arguments}
+            bound = inspect.BoundArguments(self._signature, ordered)
+            out = self._fn(*bound.args, **bound.kwargs)
+            out_leaves, box["tree"] = jax.tree_util.tree_flatten(out)
+            return out_leaves
+
+        try:
+            exported = jax.export.export(jax.jit(flat))(*leaves)
+            blob = exported.serialize()
+        except Exception as error:  # the failure, to report once the plain jit has run
+            return None, f"{type(error).__name__}: {error}"
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(pickle.dumps((bytes(blob), box["tree"])))
+        tmp.replace(path)  # atomic: a concurrent process reads the old file or the new one
+        return jax.jit(exported.call), box["tree"]
+
+
+def _exportable(leaves) -> bool:
+    """Concrete arrays on one device, and serialisation available."""
+    import jax
+
+    if not _HAVE_FLATBUFFERS or os.environ.get("FSJAX_EXPORT", "1") == "0":
+        return False
+    for x in leaves:
+        if isinstance(x, jax.core.Tracer):
+            return False
+        sharding = getattr(x, "sharding", None)
+        if sharding is not None and len(sharding.device_set) > 1:
+            return False
+    return True
+
+
+def persistent_jit(fn=None, *, name: str | None = None, static_argnames=(), identity: str = ""):
+    """:class:`PersistentJit` as a decorator (``@persistent_jit(static_argnames=...)``) or call."""
+    def wrap(f):
+        return PersistentJit(f, name or f"{f.__module__.rsplit('.', 1)[-1]}.{f.__qualname__}",
+                             static_argnames, identity)
+    return wrap if fn is None else wrap(fn)
+
+
+try:
+    import flatbuffers  # noqa: F401  (jax.export's serialisation needs it)
+
+    _HAVE_FLATBUFFERS = True
+except ImportError:
+    _HAVE_FLATBUFFERS = False

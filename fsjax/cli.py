@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -85,7 +86,8 @@ def _print_summary(cloud, space, hierarchy, packed, figure, times):
     print(f"units       {len(space)} kept, {int((~space.accepted).sum())} rejected")
     print(f"hierarchy   level sizes {hierarchy.level_sizes}, eta {hierarchy.eta:g}")
     print(f"packed      L={packed.num_levels}, Z={packed.positions.shape[1]}")
-    print("time        " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+    if times:
+        print("time        " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
     print(f"figure      {figure}")
 
 
@@ -241,8 +243,27 @@ def _no_units(args, out: Path, error, chains: int) -> int:
     return 1
 
 
+def _since_start() -> float:
+    """Seconds since this process started (from /proc on Linux, else since fsjax.cli loaded)."""
+    try:
+        start_ticks = float(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.perf_counter() - _LOADED
+
+
+_LOADED = time.perf_counter()
+
+
 def _run_grasps(args, out: Path) -> int:
     """``synthesize --grasps N``: blocks of chains until N grasps hold; their funnel and rate."""
+    return _grasps(args, out)[0]
+
+
+def _grasps(args, out: Path):
+    """Blocks of chains until ``args.grasps`` grasps hold: prints the funnel, the time to the
+    first grasp and the rate, saves the batch; returns (exit status, result or None)."""
     import jax
     import numpy as np
 
@@ -253,7 +274,7 @@ def _run_grasps(args, out: Path) -> int:
     try:
         _, problem = _prepare_problem(args)
     except NoUnitsError as error:
-        return _no_units(args, out, error, 0)
+        return _no_units(args, out, error, 0), None
     result = evaluation.synthesize_grasps(
         problem, jax.random.PRNGKey(args.key), args.grasps, dynamic=args.dynamic, block=args.block,
         max_chains=args.max_chains, params=_search_params(args), settings=search.SearchSettings(max_iter=args.iters),
@@ -264,30 +285,74 @@ def _run_grasps(args, out: Path) -> int:
         ds = dynamic.DynamicScene.build(result.realiser)
         batch = dynamic.dynamic_test(batch, result.realiser, ds, use_mjx=jax.default_backend() != "cpu")
         st["funnel"]["dynamic"] = int(np.sum(batch.realised["dynamic_stable"]))  # of those returned
+        st["funnel"]["dynamic_tested"] = len(batch)
     print()
     for line in evaluation.summary_lines(dataclasses.replace(result, batch=batch)):
         print(line)
     print(f"grasps       {st['found']} of {st['requested']} found, {st['chains_run']} chains in blocks of "
           f"{st['block']}, {st['seconds']:.1f} s, {st['grasps_per_s']:.2f} grasps/s")
+    if st["first_s"] is not None:
+        print(f"first grasp  after {st['first_s']:.1f} s of synthesis ({_since_start():.1f} s after the "
+              f"command started, the end of its first block)")
     if st["message"]:
         print(f"none found   {st['message']}" if not st["found"] else f"short        {st['message']}")
     print(f"wrote        {batch.save(out / 'grasps')}")
-    return 0 if st["found"] == st["requested"] else 1
+    return (0 if st["found"] == st["requested"] else 1), dataclasses.replace(result, batch=batch)
 
 
 def _add_demo(subparsers):
     parser = subparsers.add_parser(
-        "demo", help="the main job: fingertip space, hierarchy, synthesis, realisation, verdicts")
-    _search_args(parser, chains=128)
+        "demo", help="the main job: grasps that hold (the dynamic test too) on an object, with pictures")
+    _search_args(parser, chains=64)
+    parser.add_argument("--grasps", type=int, default=10, help="grasps that hold to ask for")
+    parser.add_argument("--block", type=int, default=None, help="chains per block (default: from N, 64..4096)")
     parser.set_defaults(func=_run_demo, out="out/demo")
 
 
 def _run_demo(args) -> int:
+    """``fsjax synthesize --grasps N --dynamic`` on the object, then Fig. 3's picture of its
+    fingertip space and hierarchy and one of the best grasps with the hand."""
+    from fsjax.plotting import plot_fingertip_space
+
     out = Path(args.out or "out/demo")
-    results = _units_and_hierarchy(args, out, f"fingertip_space_{Path(args.object).stem}")
-    _print_summary(*results)
+    args.dynamic, args.max_chains, args.optimise = True, None, False
+    status, result = _grasps(args, out)
+    if result is None:
+        return status
+    problem = result.problem
+    space, hierarchy, cloud = problem.space, problem.hierarchy, problem.cloud
+    figure = out / f"fingertip_space_{Path(args.object).stem}.png"
+    plot_fingertip_space(space, hierarchy, figure, cloud=cloud,
+                         title=f"{cloud.name}: fingertip space at r = {space.radius * 1e3:.1f} mm "
+                               f"({args.radius}), lambda = {space.settings.lam:g}")
     print()
-    return _run_pipeline(args, out)
+    _print_summary(cloud, space, hierarchy, hierarchy.packed(), figure, {})
+    _grasps_figure(result, out)
+    return status
+
+
+def _grasps_figure(result, out: Path) -> None:
+    """The best three accepted grasps by realised Q (those that held the dynamic test first),
+    the hand drawn, realised against planned contacts."""
+    import numpy as np
+
+    from fsjax.plotting import plot_grasps
+
+    batch, problem = result.batch, result.problem
+    r = batch.realised
+    if r is None or not batch.accepted.any():
+        return
+    good = np.flatnonzero(batch.accepted)
+    held = np.asarray(r.get("dynamic_stable", np.zeros(len(batch), bool)))
+    best = good[np.lexsort((-np.asarray(r["quality"])[good], ~held[good]))][:3]
+    grasps = [dict(hand_rot=r["hand_rot"][i], hand_pos=r["hand_pos"][i], hand_qpos=r["hand_qpos"][i],
+                   planned=batch.positions[i], realised=r["contacts"][i]) for i in best]
+    titles = [f"Q planned {batch.quality[i]:.3f}, realised {r['quality'][i]:.3f}"
+              + (", held the dynamic test" if held[i] else ", dropped in the dynamic test")
+              for i in best]
+    fig = plot_grasps(problem.cloud, result.realiser, grasps, out / "best_grasps.png", titles=titles,
+                      suptitle=f"{problem.cloud.name}: realised grasps (r = {problem.radius * 1e3:.1f} mm)")
+    print(f"figure       {fig}")
 
 
 def _run_pipeline(args, out: Path) -> int:
@@ -297,11 +362,9 @@ def _run_pipeline(args, out: Path) -> int:
     with the funnel printed and a saved batch whose reason names the cause (exit status 1).
     """
     import jax
-    import numpy as np
 
     from fsjax import evaluation, search
     from fsjax.fingertip import NoUnitsError
-    from fsjax.plotting import plot_grasps
 
     params = _search_params(args)
     settings = search.SearchSettings(max_iter=args.iters)
@@ -321,20 +384,7 @@ def _run_pipeline(args, out: Path) -> int:
         print(line)
     path = batch.save(out / "grasps")
     print(f"wrote        {path}")
-    r = batch.realised
-    if r is not None and batch.accepted.any():
-        good = np.flatnonzero(batch.accepted)
-        held = np.asarray(r.get("dynamic_stable", np.zeros(len(batch), bool)))
-        # the best by realised Q, those that held the dynamic test first
-        best = good[np.lexsort((-np.asarray(r["quality"])[good], ~held[good]))][:3]
-        grasps = [dict(hand_rot=r["hand_rot"][i], hand_pos=r["hand_pos"][i], hand_qpos=r["hand_qpos"][i],
-                       planned=batch.positions[i], realised=r["contacts"][i]) for i in best]
-        titles = [f"Q planned {batch.quality[i]:.3f}, realised {r['quality'][i]:.3f}"
-                  + (", held the dynamic test" if held[i] else ", dropped in the dynamic test")
-                  for i in best]
-        fig = plot_grasps(problem.cloud, result.realiser, grasps, out / "best_grasps.png", titles=titles,
-                          suptitle=f"{problem.cloud.name}: realised grasps (r = {problem.radius * 1e3:.1f} mm)")
-        print(f"figure       {fig}")
+    _grasps_figure(result, out)
     return 0 if batch.accepted.any() else 1
 
 

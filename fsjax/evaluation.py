@@ -93,7 +93,8 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
         return realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels)
 
     batch = search.synthesize(problem, key, num_chains, params, settings, max_rounds=max_rounds,
-                              realise=realise, progress=progress, enough=enough)
+                              realise=realise, progress=progress, enough=enough,
+                              realise_group=realisation.hypotheses_per_call(rz))
     times["search"] = batch.stats["time_search"]
     times["final_check"] = batch.stats["time_check"]
     times["realise"] = batch.stats["time_realise"]
@@ -143,7 +144,9 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     a block stops restarting its chains once it has accepted as many as are still missing
     (with ``dynamic``, 10 % more, for the grasps the dynamic test will drop).
     A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
-    force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test.
+    force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test,
+    which then runs on a block's accepted grasps in order until enough hold
+    (``funnel["dynamic_tested"]`` counts those tested).
     Realisation skips the contact optimisation by default (``realisation.THROUGHPUT_SETTINGS``:
     a chain whose closures all fail restarts, which is cheaper per grasp that holds); pass
     ``realisation_settings=RealisationSettings()`` for the paper's optimisation of Sec. IV-D.
@@ -157,8 +160,10 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
 
     Returns:
         a :class:`PipelineResult` whose batch holds the grasps found (at most ``num_grasps``,
-        all accepted; if none, the last block's chains with their reasons) with ``stats``: ``requested``, ``found``, ``blocks``, ``chains_run``,
-        ``seconds`` (wall, realisation's preparation included), ``grasps_per_s``, the funnel
+        all accepted; if none, the last block's chains with their reasons) with ``stats``:
+        ``requested``, ``found``, ``blocks``, ``chains_run``,
+        ``seconds`` (wall, realisation's preparation included), ``grasps_per_s``, ``first_s``
+        (seconds until the first block with a grasp that holds ended; None if none), the funnel
         summed over every chain run, and ``message`` naming why fewer were found.
     """
     n = int(num_grasps)
@@ -172,11 +177,13 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
     parts, funnel, chains_run, blocks, message = [], {}, 0, 0, ""
     times = {"prepare_realisation": time.perf_counter() - t0}
-    found = 0
+    if use_mjx is None:
+        use_mjx = jax.default_backend() != "cpu"
+    scene = None
+    found, first_s = 0, None
     while found < n and chains_run < max_chains:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
-                           max_rounds=max_rounds, dynamic_settings=dynamic_settings, scene_settings=scene_settings,
-                           run_dynamic=dynamic, use_mjx=use_mjx, progress=progress, realiser=rz,
+                           max_rounds=max_rounds, run_dynamic=False, progress=progress, realiser=rz,
                            enough=int(np.ceil((1.1 if dynamic else 1.0) * (n - found))))
         blocks += 1
         chains_run += block
@@ -189,14 +196,23 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
             message = b.stats["message"]
             break
         holds = np.asarray(b.accepted)
-        if dynamic and b.realised is not None and "dynamic_stable" in b.realised:
-            holds = holds & np.asarray(b.realised["dynamic_stable"])
+        if dynamic and holds.any():
+            t1 = time.perf_counter()
+            if scene is None:  # (the argument ``dynamic`` hides the module here)
+                scene = _dynamic_scene(rz, scene_settings, dynamic_settings)
+            b, held, tested = _dynamic_until(b, np.flatnonzero(holds), n - found, rz, scene, use_mjx)
+            funnel["dynamic"] = funnel.get("dynamic", 0) + int(held.sum())
+            funnel["dynamic_tested"] = funnel.get("dynamic_tested", 0) + tested
+            times["dynamic"] = times.get("dynamic", 0.0) + time.perf_counter() - t1
+            holds = held
         idx = np.flatnonzero(holds)[: n - found]
         if idx.size:
             parts.append(_take(b, idx))
             found += idx.size
+            first_s = time.perf_counter() - t0 if first_s is None else first_s
         if progress:
-            print(f"block {blocks}: {found}/{n} grasps hold after {chains_run} chains", flush=True)
+            print(f"block {blocks}: {found}/{n} grasps hold after {chains_run} chains, "
+                  f"{time.perf_counter() - t0:.1f} s", flush=True)
     # none found: the last block's chains, each with the reason it was rejected
     out = _concat(parts) if found else b
     if found < n and not message:
@@ -204,11 +220,34 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
                    f"{max_chains} chains ({blocks} block{'s' * (blocks != 1)} of {block})")
     seconds = time.perf_counter() - t0
     stats = dict(funnel=funnel, requested=n, found=found, blocks=blocks, chains_run=chains_run, block=block,
-                 seconds=seconds, grasps_per_s=found / seconds, message=message,
+                 seconds=seconds, grasps_per_s=found / seconds, message=message, first_s=first_s,
                  rounds_run=int(b.stats.get("rounds_run", 0)),
                  **{"time_" + {"final_check": "check"}.get(k, k): v for k, v in times.items()})
     out = dataclasses.replace(out, stats=stats)
     return PipelineResult(problem, out, rz, times, None)
+
+
+def _dynamic_scene(rz, scene_settings, dynamic_settings):
+    return dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
+
+
+def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene, use_mjx: bool):
+    """The dynamic test of the ``accepted`` grasps, in order, until ``need`` of them hold.
+
+    Plain MuJoCo tests one grasp at a time, so it stops at the chunk (a quarter more than still
+    needed) that reaches ``need``; MJX tests them all in its one compiled shape.  Returns the
+    batch with the tested grasps' verdicts, (n,) held, and how many were tested."""
+    held = np.zeros(len(batch), bool)
+    step = accepted.size if use_mjx else max(4, int(np.ceil(1.25 * need)))
+    start = 0
+    while start < accepted.size and held.sum() < need:
+        part = accepted[start:start + step]
+        sub = dynamic.dynamic_test(_take(batch, part), rz, scene, use_mjx=use_mjx)
+        batch = _scatter(batch, part, sub.realised)
+        held[part] = np.asarray(sub.realised["dynamic_stable"])
+        start += part.size
+        step = max(4, int(np.ceil(1.25 * (need - held.sum()))))
+    return batch, held, start
 
 
 def _concat(batches: list[GraspBatch]) -> GraspBatch:
@@ -307,11 +346,12 @@ def summary_lines(result: PipelineResult) -> list[str]:
             lines.append(f"{label:<34}{funnel[key]:>8}")
     acc = b.accepted
     if acc.any():
-        lines.append(f"{'accepted share of chains':<34}{100.0 * acc.mean():>7.1f}%")
+        chains, accepted = funnel.get("chains", len(b)), funnel.get("accepted", int(acc.sum()))
+        lines.append(f"{'accepted share of chains':<34}{100.0 * accepted / max(chains, 1):>7.1f}%")
         if "dynamic" in funnel:
-            tested = funnel.get("dynamic_tested", int(acc.sum()))
+            tested = funnel.get("dynamic_tested", accepted)
             lines.append(f"{'dynamic share of tested':<34}{100.0 * funnel['dynamic'] / tested:>7.1f}%"
-                         + (f" (of {tested} accepted, sampled)" if tested < acc.sum() else ""))
+                         + (f" (of {tested} accepted, sampled)" if tested < accepted else ""))
     codes, counts = np.unique(b.reason[~acc], return_counts=True)
     for code, count in zip(codes, counts):
         lines.append(f"  chain left at: {REASONS[Reason(int(code))]:<44} {count}")

@@ -15,6 +15,7 @@ INWARD contact normal of a grasp (docs/INTERFACES.md).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 from functools import cached_property
 from pathlib import Path
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fsjax._cache import cache_dir
+from fsjax._cache import array_digest, cache_dir, cache_key
 
 __all__ = ["Hand", "barrett", "synthetic_hand", "BARRETT_MJCF"]
 
@@ -335,6 +336,15 @@ class Hand:
         if perms[0] != identity or any(sorted(p) != list(identity) for p in perms):
             raise ValueError(f"hand {self.name!r}: symmetries must be permutations of the fingers, identity first")
         object.__setattr__(self, "symmetries", perms)
+
+    @cached_property
+    def digest(self) -> str:
+        """A short hash of everything that defines the hand: its MJCF file, coupling and ranges."""
+        return cache_key(name=self.name, mjcf=hashlib.sha256(Path(self.mjcf_path).read_bytes()).hexdigest(),
+                         arrays=array_digest(self.lower, self.upper, self.coupling, self.coupling_offset,
+                                             self.actuator_coupling, self.grasp_lower, self.grasp_upper),
+                         names=[self.actuated, self.joint_names, self.actuator_names, self.site_names],
+                         pad=self.pad_size, symmetries=self.symmetries)
 
     @cached_property
     def model(self) -> mujoco.MjModel:

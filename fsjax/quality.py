@@ -77,6 +77,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fsjax._cache import persistent_jit
+
 __all__ = [
     "QualitySettings",
     "tangent_frame",
@@ -1378,7 +1380,7 @@ def quality_finish(bound: QualityBound, need=True, num_edges: int = 8,
     return q.reshape(batch)
 
 
-_l1_quality_jit = jax.jit(l1_quality_unchecked, static_argnames=("num_edges", "settings"))
+_l1_quality_jit = persistent_jit(l1_quality_unchecked, name="quality.l1_quality", static_argnames=("num_edges", "settings"))
 
 
 def _validate(positions, normals, center, mu, radius, num_edges):

@@ -48,6 +48,7 @@ from scipy.spatial import cKDTree
 
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls
+from fsjax._cache import array_digest, cache_key, persistent_jit
 from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
 from fsjax.hand import GEOM_SDF
 from fsjax.scene import ObjectModel
@@ -233,7 +234,7 @@ class Realiser:
         # The largest fingertip spread, from random configurations (host, once).
         rng = np.random.default_rng(0)
         qs = hand.sample_q(rng, 256)
-        tips = np.asarray(jax.vmap(lambda q: hand.grasp_contacts(q)[0])(jnp.asarray(qs, jnp.float32)))
+        tips = np.asarray(jax.jit(jax.vmap(lambda q: hand.grasp_contacts(q)[0]))(jnp.asarray(qs, jnp.float32)))
         span = float(np.max(np.linalg.norm(tips[:, :, None] - tips[:, None], axis=-1)))
 
         hand.kinematics  # raises unless the hand is a fixed-base tree of hinges
@@ -851,6 +852,12 @@ def _padded_calls(fn, args, chunk: int):
 
 
 CPU_CHUNK = 64  # rows per realisation call on a CPU
+
+
+def hypotheses_per_call(rz: Realiser, chunk: int = 1024) -> int:
+    """Hypotheses whose realised candidates fill one call of :func:`realise`'s kernels."""
+    rows = min(chunk, CPU_CHUNK) if jax.default_backend() == "cpu" else chunk
+    return max(1, rows // max(rz.settings.realised, 1))
 _SHARED_KERNELS: dict = {}
 
 
@@ -867,13 +874,21 @@ def _shared_kernels(rz: Realiser):
         def vmapped(settings):
             def one(c, r, a, b, q):
                 return realise_one(dataclasses.replace(bound(c, r), settings=settings), Problem(a, b, q))
-            return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)))
+            return persistent_jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)), name="realisation.realise",
+                                  identity=_kernel_identity(rz, settings))
 
-        check = jax.jit(lambda c, r, t, tips, q: make_collision_check(bound(c, r))(t, tips, q))
+        check = persistent_jit(lambda c, r, t, tips, q: make_collision_check(bound(c, r))(t, tips, q),
+                               name="realisation.check", identity=_kernel_identity(rz, rz.settings))
         realise = vmapped(rz.settings)
         plain = vmapped(dataclasses.replace(rz.settings, opt_steps=0)) if rz.settings.opt_steps > 0 else realise
         _SHARED_KERNELS[key] = (check, realise, plain)
     return _SHARED_KERNELS[key]
+
+
+def _kernel_identity(rz: Realiser, settings: RealisationSettings) -> str:
+    """What a shared kernel closes over: the hand, the settings and the static tables."""
+    tables = [v for f in dataclasses.fields(rz) if isinstance(v := getattr(rz, f.name), np.ndarray)]
+    return cache_key(hand=rz.hand.digest, settings=repr(settings), tables=array_digest(*tables), span=rz.span)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

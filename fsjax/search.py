@@ -55,6 +55,7 @@ import numpy as np
 
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_multiple, to_host
+from fsjax._cache import persistent_jit
 from fsjax import reachability as _reach
 from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
 
@@ -464,7 +465,7 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
     return state, info
 
 
-@functools.partial(jax.jit, static_argnames=("settings", "num_fingers"))
+@persistent_jit(static_argnames=("settings", "num_fingers"))
 def run_chains(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
     """Alg. 1 for C chains at once: ``keys (C, 2)``; returns State and Info with a chain axis.
 
@@ -733,7 +734,7 @@ FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised
 def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
                settings: SearchSettings = SearchSettings(), *, max_rounds: int = 10,
                realise: Optional[Callable] = None, progress: bool = False,
-               enough: Optional[int] = None) -> GraspBatch:
+               enough: Optional[int] = None, realise_group: Optional[int] = None) -> GraspBatch:
     """Synthesise ``num_chains`` grasps: Alg. 1 on every chain, the final check, restarts.
 
     Every round runs all C chains in one jitted call (one compile per shape).  A chain's
@@ -747,7 +748,9 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
     ``stats["funnel"]`` counts, over all rounds, the hypotheses and how many passed each
     stage (``FUNNEL``); ``realised`` holds each chain's last realisation.  ``enough``: no
-    restart once this many chains are accepted (the others keep their last rejection).
+    restart once this many chains are accepted (the others keep their last rejection); with
+    ``realise_group``, a round realises its hypotheses that many at a time and stops once
+    ``enough`` are accepted (the rest get ``Reason.NOT_RUN``).
     """
     if int(num_chains) < 1:
         raise ValueError(f"num_chains must be >= 1, got {num_chains}")
@@ -786,7 +789,10 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
         funnel["reachable"] += passed.size
         if realise is not None and passed.size:
             t2 = time.perf_counter()
-            r = realise(checked["positions"][passed], checked["normals"][passed])
+            r, done = _realise_until(realise, checked, passed, realise_group,
+                                     None if enough is None else enough - (num_chains - len(pending)))
+            checked["reason"][passed[done:]] = Reason.NOT_RUN  # not realised: enough were accepted first
+            passed = passed[:done]
             times["realise"] += time.perf_counter() - t2
             funnel["collision_free"] += int(np.sum(r["any_free"]))
             funnel["realised"] += int(np.sum(r["any_clean"]))
@@ -830,6 +836,21 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
         stats=dict(time_search=times["search"], time_check=times["check"], time_realise=times["realise"],
                    rounds_run=round_index + 1, evaluations_per_run=evals, funnel=funnel),
     )
+
+
+def _realise_until(realise, checked: dict, passed: np.ndarray, group: Optional[int], need: Optional[int]):
+    """``realise`` on the ``passed`` hypotheses, ``group`` at a time until ``need`` are accepted:
+    the joined outputs and how many of ``passed`` (a prefix) were realised."""
+    if group is None or need is None:
+        group = max(len(passed), 1)
+    parts, done, ok = [], 0, 0
+    while done < len(passed) and (need is None or ok < need):
+        rows = passed[done:done + group]
+        parts.append(realise(checked["positions"][rows], checked["normals"][rows]))
+        ok += int(np.sum(parts[-1]["ok"]))
+        done += len(rows)
+    joined = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return joined, done
 
 
 def _empty_like(value: np.ndarray, n: int) -> np.ndarray:

@@ -12,33 +12,31 @@ from fsjax.grasps import Reason
 from fsjax.realisation import RealisationSettings
 
 
-def test_demo_runs_the_whole_pipeline(tmp_path, capsys, small_manifold_settings):
+def test_demo_asks_for_grasps_that_hold(tmp_path, capsys, small_manifold_settings):
+    """``fsjax demo``: grasps that pass the dynamic test too, the funnel, the time to the first
+    grasp, the two pictures (the block of the test below, so its compiles serve)."""
     out = tmp_path / "demo"
-    rc = main(["demo", "--object", "bunny", "--radius", "r1", "--chains", "16", "--iters", "10",
+    rc = main(["demo", "--object", "bunny", "--radius", "r1", "--grasps", "3", "--block", "16", "--iters", "10",
                "--rounds", "1", "--manifold-samples", str(small_manifold_settings.num_samples),
                "--out", str(out)])
     printed = capsys.readouterr().out
     for stage in ("hypotheses (all rounds)", "reachable (R <= threshold)", "realised, pads only",
-                  "accepted chains", "dynamically stable", "rounds per accepted grasp"):
+                  "accepted chains", "dynamically stable", "grasps       3 of 3 found", "first grasp  after"):
         assert stage in printed
     assert rc == 0
     assert (out / "fingertip_space_bunny.png").stat().st_size > 10_000
     assert (out / "best_grasps.png").stat().st_size > 10_000
     with np.load(out / "grasps" / "grasps.npz") as z:
-        accepted = z["accepted"]
-        assert accepted.shape == (16,) and z["positions"].shape == (16, 3, 3)
-        assert np.all(z["rounds"] == 1)
-        assert accepted.any()
-        # every rejected chain says why; accepted ones are realised with force-closed contacts
-        assert np.all(z["reason"][~accepted] > 0)
-        assert np.all(z["quality"][accepted] > 1e-3) and np.all(z["quality_realised"][accepted] > 1e-3)
-        assert np.all(z["realised_reason"][accepted] == Reason.ACCEPTED)
-        assert np.all(z["force_resistance"][accepted] >= RealisationSettings().hold_ratio)
-        # the funnel is stored with the batch, each stage no larger than the one before
+        # three grasps, each realised with force-closed contacts that bear the load, and held
+        assert z["accepted"].shape == (3,) and z["positions"].shape == (3, 3, 3) and z["accepted"].all()
+        assert np.all(z["quality"] > 1e-3) and np.all(z["quality_realised"] > 1e-3)
+        assert np.all(z["realised_reason"] == Reason.ACCEPTED) and z["dynamic_stable"].all()
+        assert np.all(z["force_resistance"] >= RealisationSettings().hold_ratio)
+        # the funnel of every chain run is stored with the batch, each stage no larger than the one before
         f = [int(z[f"funnel_{k}"]) for k in ("hypotheses", "force_closed", "reachable", "collision_free",
                                                "realised", "realised_force_closed", "load_bearing", "accepted")]
-        assert all(a >= b for a, b in zip(f, f[1:])) and f[-1] == accepted.sum()
-        assert int(z["funnel_dynamic"]) == int(z["dynamic_stable"].sum())
+        assert all(a >= b for a, b in zip(f, f[1:])) and f[-1] >= 3
+        assert 3 <= int(z["funnel_dynamic"]) <= int(z["funnel_dynamic_tested"]) <= f[-1]
         assert float(z["friction"]) == 0.5
 
 
