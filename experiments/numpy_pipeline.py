@@ -30,9 +30,11 @@ MuJoCo (the host counterpart of the library's kernels):
   which the library itself runs on a CPU).
 
 It stops after ``numpy_grasps`` accepted grasps or ``numpy_seconds``, whichever comes first
-(``numpy.stopped_by`` says which).  The library side is ``fsjax.synthesize`` after one warm-up
-block that compiles every shape, as ``fsjax bench`` runs it: ``library_grasps`` accepted grasps,
-then as many that also pass the dynamic test.
+(``numpy.stopped_by`` says which).  The library side is ``fsjax.synthesize`` as ``fsjax bench``
+runs it: ``library_grasps`` accepted grasps, then as many that also pass the dynamic test, after
+an untimed warm-up call of the same request (which compiles the shapes its rounds meet); it runs
+once before the sequential side and once after (``library`` and ``library_after``, ``ratio`` and
+``ratio_after``), so that on a shared machine the pair shows the noise.
 
 Written to ``numpy_pipeline_<platform>.json`` (device, commit, date, settings, both sides, the
 ratios) and ``.png`` (seconds per accepted grasp by stage):
@@ -95,7 +97,7 @@ class PipelineSettings:
     seed: int = 0
 
 
-QUICK = PipelineSettings(library_grasps=100, numpy_grasps=20, numpy_seconds=240.0, agreement=24)
+QUICK = PipelineSettings(library_grasps=100, numpy_grasps=40, numpy_seconds=240.0, agreement=24)
 
 
 # ----------------------------------------------------------------------------------------
@@ -553,14 +555,21 @@ def run_numpy(problem, s: PipelineSettings, rz, ds, progress=print) -> tuple[dic
     return rec, realised
 
 
-def run_library(problem, s: PipelineSettings, progress=print) -> dict:
-    """``fsjax.synthesize`` as ``fsjax bench`` runs it: a warm-up block, then the timed calls."""
+def run_library(problem, s: PipelineSettings, warm_up: bool = True, progress=print) -> dict:
+    """``fsjax.synthesize`` as ``fsjax bench`` runs it: ``library_grasps`` accepted grasps, then as
+    many that also pass the dynamic test.  ``warm_up``: first the accepted-grasps call once
+    untimed with another key, which compiles the shapes its rounds meet."""
     settings = search.SearchSettings(max_iter=s.max_iter)
     block = evaluation.default_block(s.library_grasps)
-    t0 = time.perf_counter()
-    evaluation.synthesize_grasps(problem, jax.random.PRNGKey(99), 1, block=block, settings=settings, max_chains=1,
-                                 dynamic=s.dynamic, max_rounds=s.max_rounds)
-    rec = dict(block=block, warmup_s=time.perf_counter() - t0, requested=s.library_grasps)
+    rec = dict(block=block, requested=s.library_grasps)
+    if warm_up:
+        t0 = time.perf_counter()
+        evaluation.synthesize_grasps(problem, jax.random.PRNGKey(99), s.library_grasps, block=block,
+                                     settings=settings, dynamic=False, max_rounds=s.max_rounds)
+        if s.dynamic:  # the dynamic test's plain-MuJoCo scene (MJX: its kernel) on one grasp
+            evaluation.synthesize_grasps(problem, jax.random.PRNGKey(98), 1, block=block, settings=settings,
+                                         dynamic=True, max_chains=1, max_rounds=s.max_rounds)
+        rec["warmup_s"] = time.perf_counter() - t0
     for label, dyn in (("stable", False), ("dynamic", True)):
         if dyn and not s.dynamic:
             continue
@@ -570,17 +579,20 @@ def run_library(problem, s: PipelineSettings, progress=print) -> dict:
         times = {{"final_check": "check"}.get(k, k): v for k, v in res.times.items()}
         busy = st["seconds"] - times.get("prepare_realisation", 0.0)
         found = st["found"]
+        funnel = st["funnel"]
         part = {k: st[k] for k in ("found", "blocks", "chains_run", "seconds", "grasps_per_s", "message", "funnel")}
+        # per grasp returned (found), as grasps_per_s counts them; the last round may accept a few more
         part.update(times=times, grasps_per_s_excl_prepare=found / busy,
                     seconds_per_accepted={k: (times.get(k, 0.0) / found if found else None) for k in STAGES})
-        hyp = st["funnel"].get("hypotheses", 0)
+        hyp = funnel.get("hypotheses", 0)
         part["per_unit"] = dict(search_s_per_chain_run=times.get("search", 0.0) / max(hyp, 1),
                                 check_s_per_hypothesis=times.get("check", 0.0) / max(hyp, 1),
-                                realise_s_per_hypothesis=times.get("realise", 0.0) / max(st["funnel"].get("reachable", 0), 1))
+                                realise_s_per_hypothesis=times.get("realise", 0.0) / max(funnel.get("reachable", 0), 1))
         if dyn:
-            part["per_unit"]["dynamic_s_per_grasp"] = times.get("dynamic", 0.0) / max(st["funnel"].get("accepted", 0), 1)
+            part["per_unit"]["dynamic_s_per_grasp"] = times.get("dynamic", 0.0) / max(funnel.get("accepted", 0), 1)
         rec[label] = part
-        progress(f"library {label}: {found} in {st['seconds']:.1f} s ({part['grasps_per_s_excl_prepare']:.2f}/s)")
+        progress(f"library {label}: {found} in {st['seconds']:.1f} s ({part['grasps_per_s_excl_prepare']:.2f}/s; "
+                 + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()) + ")")
     return rec
 
 
@@ -674,9 +686,11 @@ def plot(result: dict, path: Path) -> Path:
     ax.set_xticks(x, STAGES)
     ax.set_ylabel("seconds per accepted grasp")
     r = result["ratio"]
-    dyn = f", through the dynamic test {r['dynamic']:.1f}x" if r.get("dynamic") else ""
+    r2 = result.get("ratio_after", r)
+    dyn = f", through the dynamic test {r['dynamic']:.1f}x / {r2['dynamic']:.1f}x" if r.get("dynamic") else ""
     ax.set_title(f"{result['object']} {result['radius']} on {result['device']} ({result['commit']}, {result['date']})\n"
-                 f"grasps that hold per second: library / numpy {r['stable']:.0f}x{dyn}", fontsize=8)
+                 f"grasps that hold per second, library (before / after) over numpy: {r['stable']:.1f}x / "
+                 f"{r2['stable']:.1f}x{dyn}", fontsize=8)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -727,9 +741,14 @@ def main(argv=None):
           f"stopped by {seq['stopped_by']}: {seq['stable_grasps_per_s']:.3f}/s")
     result["ratio"] = ratios(result["library"], seq)
     provenance.write_json(args.out, name + ".json", result)
+    # the library again after the sequential side: on a shared machine the pair brackets the noise
+    result["library_after"] = run_library(problem, s, warm_up=False)
+    result["ratio_after"] = ratios(result["library_after"], seq)
+    provenance.write_json(args.out, name + ".json", result)
     result["agreement"] = agreement(rz, problem.manifold, realised, s.agreement)
     provenance.write_json(args.out, name + ".json", result)
     print("ratio:", result["ratio"])
+    print("ratio, library run after:", result["ratio_after"])
     print("agreement:", {k: v for k, v in result["agreement"].items() if not isinstance(v, list)})
     print(f"wrote {plot(result, args.out / (name + '.png'))}")
 
