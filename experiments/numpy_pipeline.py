@@ -88,16 +88,17 @@ class PipelineSettings:
     mu: float = 0.5
     max_iter: int = 100  # maxIter of Alg. 1
     max_rounds: int = 10  # runs of Alg. 1 per chain before it gives up
-    library_grasps: int = 1000  # fsjax.synthesize(num_grasps=...)
+    library_grasps: int = 500  # fsjax.synthesize(num_grasps=...), twice per library run
     numpy_grasps: int = 50  # the sequential side stops after this many accepted grasps ...
-    numpy_seconds: float = 180.0  # ... or after this long, whichever comes first
+    numpy_seconds: float = 120.0  # ... or after this long, whichever comes first
     dynamic: bool = True  # also the dynamic test (plain MuJoCo on the sequential side)
     agreement: int = 32  # hypotheses both realisations realise, to compare their verdicts
+    dynamic_after: bool = False  # the library's run after the sequential side also runs the dynamic test
     theta_cache: bool = True  # the sequential θ keeps every tuple's value (the memo's counterpart)
     seed: int = 0
 
 
-QUICK = PipelineSettings(library_grasps=100, numpy_grasps=40, numpy_seconds=240.0, agreement=24)
+QUICK = PipelineSettings(library_grasps=100, numpy_grasps=40, numpy_seconds=240.0, agreement=24, dynamic_after=True)
 
 
 # ----------------------------------------------------------------------------------------
@@ -548,30 +549,34 @@ def run_numpy(problem, s: PipelineSettings, rz, ds, progress=print) -> tuple[dic
                stable_grasps_per_s=acc / busy if busy else 0.0,
                dynamic_grasps_per_s=funnel["dynamic"] / (busy + times["dynamic"]) if s.dynamic else None,
                seconds_per_accepted={k: (v / acc if acc else None) for k, v in times.items()},
-               per_unit=dict(search_s_per_chain_run=times["search"] / max(funnel["hypotheses"], 1),
+               per_unit=dict(search_s_per_hypothesis=times["search"] / max(funnel["hypotheses"], 1),
                              check_s_per_hypothesis=times["check"] / max(funnel["hypotheses"], 1),
                              realise_s_per_hypothesis=times["realise"] / max(funnel["reachable"], 1),
                              dynamic_s_per_grasp=times["dynamic"] / acc if acc and s.dynamic else None))
     return rec, realised
 
 
-def run_library(problem, s: PipelineSettings, warm_up: bool = True, progress=print) -> dict:
-    """``fsjax.synthesize`` as ``fsjax bench`` runs it: ``library_grasps`` accepted grasps, then as
-    many that also pass the dynamic test.  ``warm_up``: first the accepted-grasps call once
-    untimed with another key, which compiles the shapes its rounds meet."""
+def run_library(problem, s: PipelineSettings, warm_up: bool = True, dynamic_too: bool = True,
+                progress=print) -> dict:
+    """``fsjax.synthesize`` as ``fsjax bench`` runs it: ``library_grasps`` accepted grasps, then
+    (``dynamic_too``) as many that also pass the dynamic test.  ``warm_up``: first the
+    accepted-grasps call once untimed with another key, which compiles the shapes its rounds
+    meet, and on an accelerator the dynamic test's MJX kernel on one grasp."""
     settings = search.SearchSettings(max_iter=s.max_iter)
     block = evaluation.default_block(s.library_grasps)
     rec = dict(block=block, requested=s.library_grasps)
     if warm_up:
         t0 = time.perf_counter()
-        evaluation.synthesize_grasps(problem, jax.random.PRNGKey(99), s.library_grasps, block=block,
-                                     settings=settings, dynamic=False, max_rounds=s.max_rounds)
-        if s.dynamic:  # the dynamic test's plain-MuJoCo scene (MJX: its kernel) on one grasp
-            evaluation.synthesize_grasps(problem, jax.random.PRNGKey(98), 1, block=block, settings=settings,
-                                         dynamic=True, max_chains=1, max_rounds=s.max_rounds)
+        res = evaluation.synthesize_grasps(problem, jax.random.PRNGKey(99), s.library_grasps, block=block,
+                                           settings=settings, dynamic=False, max_rounds=s.max_rounds)
+        if s.dynamic and jax.default_backend() != "cpu" and res.batch.stats["found"]:
+            # the MJX kernel of the dynamic test (its one compiled chunk) on one grasp; on a CPU
+            # the library runs plain MuJoCo, which compiles nothing
+            ds = dynamic.DynamicScene.build(res.realiser)
+            dynamic.dynamic_test(evaluation._take(res.batch, np.arange(1)), res.realiser, ds)
         rec["warmup_s"] = time.perf_counter() - t0
     for label, dyn in (("stable", False), ("dynamic", True)):
-        if dyn and not s.dynamic:
+        if dyn and not (s.dynamic and dynamic_too):
             continue
         res = evaluation.synthesize_grasps(problem, jax.random.PRNGKey(s.seed), s.library_grasps, block=block,
                                            settings=settings, dynamic=dyn, max_rounds=s.max_rounds)
@@ -585,7 +590,12 @@ def run_library(problem, s: PipelineSettings, warm_up: bool = True, progress=pri
         part.update(times=times, grasps_per_s_excl_prepare=found / busy,
                     seconds_per_accepted={k: (times.get(k, 0.0) / found if found else None) for k in STAGES})
         hyp = funnel.get("hypotheses", 0)
-        part["per_unit"] = dict(search_s_per_chain_run=times.get("search", 0.0) / max(hyp, 1),
+        # every round searches the whole block, the chains already accepted too: per chain searched
+        # as well as per hypothesis (a pending chain's result)
+        part["chains_searched"] = block * st["rounds_run"] if st["blocks"] == 1 else None
+        part["per_unit"] = dict(search_s_per_hypothesis=times.get("search", 0.0) / max(hyp, 1),
+                                search_s_per_chain_searched=times.get("search", 0.0) / part["chains_searched"]
+                                if part["chains_searched"] else None,
                                 check_s_per_hypothesis=times.get("check", 0.0) / max(hyp, 1),
                                 realise_s_per_hypothesis=times.get("realise", 0.0) / max(funnel.get("reachable", 0), 1))
         if dyn:
@@ -676,7 +686,7 @@ def plot(result: dict, path: Path) -> Path:
 
     seq, lib = result["numpy"], result["library"]
     x = np.arange(len(STAGES))
-    fig, ax = plt.subplots(figsize=(6.0, 3.4))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
     for dx, label, per in ((-0.2, "sequential numpy / MuJoCo", seq["seconds_per_accepted"]),
                            (0.2, "fsjax.synthesize", {k: lib["dynamic" if k == "dynamic" and "dynamic" in lib
                                                               else "stable"]["seconds_per_accepted"].get(k)
@@ -687,10 +697,13 @@ def plot(result: dict, path: Path) -> Path:
     ax.set_ylabel("seconds per accepted grasp")
     r = result["ratio"]
     r2 = result.get("ratio_after", r)
-    dyn = f", through the dynamic test {r['dynamic']:.1f}x / {r2['dynamic']:.1f}x" if r.get("dynamic") else ""
+    def x(v):
+        return "-" if v is None else f"{v:.1f}x"
+
+    dyn = f"; through the dynamic test {x(r.get('dynamic'))} / {x(r2.get('dynamic'))}" if r.get("dynamic") else ""
     ax.set_title(f"{result['object']} {result['radius']} on {result['device']} ({result['commit']}, {result['date']})\n"
-                 f"grasps that hold per second, library (before / after) over numpy: {r['stable']:.1f}x / "
-                 f"{r2['stable']:.1f}x{dyn}", fontsize=8)
+                 f"held grasps / s, library (run before / after) over numpy: accepted {x(r['stable'])} / "
+                 f"{x(r2['stable'])}{dyn}\n(bars: the library's run before)", fontsize=7)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -742,7 +755,7 @@ def main(argv=None):
     result["ratio"] = ratios(result["library"], seq)
     provenance.write_json(args.out, name + ".json", result)
     # the library again after the sequential side: on a shared machine the pair brackets the noise
-    result["library_after"] = run_library(problem, s, warm_up=False)
+    result["library_after"] = run_library(problem, s, warm_up=False, dynamic_too=s.dynamic_after)
     result["ratio_after"] = ratios(result["library_after"], seq)
     provenance.write_json(args.out, name + ".json", result)
     result["agreement"] = agreement(rz, problem.manifold, realised, s.agreement)

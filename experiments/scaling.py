@@ -316,8 +316,10 @@ def plot(result: dict, path: Path) -> Path:
     axes[0].plot([r["chains"] for r in rows], [r["search_check_chains_per_s"] for r in rows], "s--",
                  label="search + final check")
     axes[0].set(xscale="log", yscale="log", xlabel="chains in one call", ylabel="chains per second")
-    for key, label in (("compiled_bytes", "compiled search (XLA)"), ("device_peak_bytes", "device peak (runtime)"),
-                       ("host_max_rss_bytes", "host max RSS")):
+    for key, label in (("compiled_bytes", "compiled search (XLA), all buffers"),
+                       ("compiled_temp_bytes", "compiled search, temporaries"),
+                       ("device_peak_bytes", "device peak (runtime, cumulative)"),
+                       ("host_max_rss_bytes", "host max RSS (cumulative)")):
         rows = [r for r in chains if r.get(key)]
         if rows:
             axes[1].plot([r["chains"] for r in rows], [r[key] / 2**20 for r in rows], "o-", label=label)
@@ -333,9 +335,9 @@ def plot(result: dict, path: Path) -> Path:
                      label=f"realisation hypotheses/s ({result['settings']['realise_hypotheses']})")
         ax2 = axes[2].twinx()
         rows = [r for r in units if r.get("compiled_bytes")]
-        ax2.plot([r["units"] for r in rows], [r["compiled_bytes"] / 2**20 for r in rows], "k:", label="compiled search MiB")
-        ax2.set_ylabel("compiled search MiB")
-        ax2.set_yscale("log")
+        ax2.plot([r["units"] for r in rows], [r["compiled_bytes"] / 2**20 for r in rows], "k:")
+        ax2.set_ylabel("compiled search MiB (dotted)")
+        ax2.set_ylim(bottom=0)
         axes[2].set(xscale="log", yscale="log", xlabel="fingertip units", ylabel="per second")
     for ax in axes:
         ax.legend(fontsize=7)
