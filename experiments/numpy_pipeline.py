@@ -702,8 +702,8 @@ def plot(result: dict, path: Path) -> Path:
 
     dyn = f"; through the dynamic test {x(r.get('dynamic'))} / {x(r2.get('dynamic'))}" if r.get("dynamic") else ""
     ax.set_title(f"{result['object']} {result['radius']} on {result['device']} ({result['commit']}, {result['date']})\n"
-                 f"held grasps / s, library (run before / after) over numpy: accepted {x(r['stable'])} / "
-                 f"{x(r2['stable'])}{dyn}\n(bars: the library's run before)", fontsize=7)
+                 f"held grasps / s, library over numpy (library run before / after):\n"
+                 f"accepted {x(r['stable'])} / {x(r2['stable'])}{dyn} (bars: the run before)", fontsize=7)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
