@@ -291,7 +291,10 @@ def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ct
 _STATE_KEYS = ("hand_pos", "hand_quat", "qpos_pregrasp", "ctrl_pregrasp", "ctrl_grasp", "ctrl_squeeze")
 
 
-def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int = 256):
+MJX_CHUNK = 256  # grasps per MJX call of the dynamic test (one compiled shape)
+
+
+def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int = MJX_CHUNK):
     """(displacement (n,6), rotation (n,6), settle (n,)) of the protocol states (named (n, ...))."""
     args = [np.asarray(states[k], np.float64) for k in _STATE_KEYS]
     n = len(args[0])
@@ -304,7 +307,7 @@ def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int 
     return tuple(np.asarray(x, np.float64) for x in chunked_calls(kernel, args, size))
 
 
-def dynamic_test(batch, rz, ds: DynamicScene, *, kernel=None, use_mjx: bool = True, chunk: int = 256):
+def dynamic_test(batch, rz, ds: DynamicScene, *, kernel=None, use_mjx: bool = True, chunk: int = MJX_CHUNK):
     """Run the dynamic test on realised grasps (``batch.realised``, from realisation).
 
     Adds to ``batch.realised``: the protocol states (``qpos_pregrasp``, ``ctrl_pregrasp``,

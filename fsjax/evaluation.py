@@ -234,11 +234,15 @@ def _dynamic_scene(rz, scene_settings, dynamic_settings):
 def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene, use_mjx: bool):
     """The dynamic test of the ``accepted`` grasps, in order, until ``need`` of them hold.
 
-    Plain MuJoCo tests one grasp at a time, so it stops at the chunk (a quarter more than still
-    needed) that reaches ``need``; MJX tests them all in its one compiled shape.  Returns the
-    batch with the tested grasps' verdicts, (n,) held, and how many were tested."""
+    Plain MuJoCo tests one grasp at a time: chunks of a quarter more than are still needed;
+    MJX, chunks of its compiled shape.  Returns the batch with the tested grasps' verdicts,
+    (n,) held, and how many were tested."""
     held = np.zeros(len(batch), bool)
-    step = accepted.size if use_mjx else max(4, int(np.ceil(1.25 * need)))
+
+    def size(missing):
+        return dynamic.MJX_CHUNK if use_mjx else max(4, int(np.ceil(1.25 * missing)))
+
+    step = size(need)
     start = 0
     while start < accepted.size and held.sum() < need:
         part = accepted[start:start + step]
@@ -246,7 +250,7 @@ def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene
         batch = _scatter(batch, part, sub.realised)
         held[part] = np.asarray(sub.realised["dynamic_stable"])
         start += part.size
-        step = max(4, int(np.ceil(1.25 * (need - held.sum()))))
+        step = size(need - held.sum())
     return batch, held, start
 
 
