@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import trimesh
 
+from fsjax import evaluation
 from fsjax.cli import main
-from fsjax.grasps import Reason
+from fsjax.grasps import GraspBatch, Reason
 from fsjax.realisation import RealisationSettings
 
 
@@ -97,3 +99,14 @@ def test_an_object_without_units_ends_with_a_saved_verdict(tmp_path, capsys):
     with np.load(tmp_path / "out" / "grasps" / "grasps.npz") as z:
         assert np.all(z["reason"] == Reason.NO_UNITS) and not z["accepted"].any()
         assert int(z["funnel_chains"]) == 4 and int(z["funnel_accepted"]) == 0
+
+
+def test_summary_shares_count_every_chain_run():
+    """``synthesize_grasps`` returns only the grasps it kept (2 here) while its funnel counts
+    every chain it ran (13 of 16 accepted, 12 of them held): the shares are the funnel's."""
+    batch = GraspBatch.unrun(2, 3, 4, Reason.ACCEPTED)
+    funnel = dict(chains=16, hypotheses=16, accepted=13, dynamic=12)
+    batch = dataclasses.replace(batch, accepted=np.ones(2, bool), stats=dict(batch.stats, funnel=funnel, message=""))
+    lines = evaluation.summary_lines(evaluation.PipelineResult(None, batch, None, {}, None))
+    assert any(line.startswith("accepted share of chains") and line.endswith(" 81.2%") for line in lines), lines
+    assert any(line.startswith("dynamic share of tested") and line.endswith(" 92.3%") for line in lines), lines
