@@ -110,6 +110,8 @@ def main(argv=None):
     parser.add_argument("--out", default="experiments/results", help="folder for the results")
     parser.add_argument("--quick", action="store_true", help="small sizes, no count table")
     parser.add_argument("--counts-only", action="store_true", help="the count table, no timings")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the clustering's synthetic units; the raw cloud's sampling: seed + 1")
     args = parser.parse_args(argv)
     if args.quick and args.counts_only:
         parser.error("--quick and --counts-only exclude each other")
@@ -122,7 +124,7 @@ def main(argv=None):
         "host": platform.processor() or platform.machine(), "cpu_count": _cpu_count(),
         "python": sys.version.split()[0], "jax": jax.__version__, "commit": git_commit(),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "quick": args.quick,
-        "load_average_1min_at_start": os.getloadavg()[0],
+        "load_average_1min_at_start": os.getloadavg()[0], "seed": args.seed,
     }
     if not args.counts_only:
         run_timings(args, out, meta, repeats)
@@ -159,7 +161,7 @@ def run_timings(args, out, meta, repeats):
 
     # 2. a raw cloud without normals (normal estimation included)
     raw_points = 20_000 if args.quick else 200_000
-    points = load_object("bunny", num_points=raw_points, seed=1).points
+    points = load_object("bunny", num_points=raw_points, seed=args.seed + 1).points
     for key in ("r1", "r2"):
         total, (stages, space, hierarchy) = timed(
             lambda: raw_cloud_pipeline(points, FINGERTIP_RADII[key]), 1)
@@ -170,7 +172,7 @@ def run_timings(args, out, meta, repeats):
 
     # 3. clustering alone at 20,000 units (memory: Ward keeps 4 U^2 bytes)
     num_units = 2_000 if args.quick else 20_000
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.seed)
     normals = rng.normal(size=(num_units, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     positions = 0.1 * normals + rng.normal(scale=0.002, size=(num_units, 3))

@@ -60,9 +60,9 @@ def git_commit() -> str:
     return provenance.commit("fsjax/quality.py")
 
 
-def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int) -> dict:
+def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int, seed: int = 0) -> dict:
     """Median wall time of the jitted kernel on a device-resident batch (compile excluded)."""
-    p, n = sphere_grasps(batch)
+    p, n = sphere_grasps(batch, seed=seed)
     p = jax.device_put(jnp.asarray(p, jnp.float32))
     n = jax.device_put(jnp.asarray(n, jnp.float32))
     center = jnp.zeros(3, jnp.float32)
@@ -93,8 +93,8 @@ def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int) -> dict:
                 xla_flops_per_eval=flops, times=times)
 
 
-def time_exact(count: int) -> dict:
-    p, n = sphere_grasps(count, seed=1)
+def time_exact(count: int, seed: int = 1) -> dict:
+    p, n = sphere_grasps(count, seed=seed)
     t0 = time.perf_counter()
     Q.l1_quality_exact(p, n, center=np.zeros(3), mu=0.5, radius=1.0, num_edges=8)
     t = time.perf_counter() - t0
@@ -111,6 +111,7 @@ def main(argv=None):
     ap.add_argument("--exact-count", type=int, default=None,
                     help="grasps for the exact reference (default 300 quick, 2000 otherwise)")
     ap.add_argument("--methods", nargs="*", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--seed", type=int, default=0, help="the kernel's grasps; the exact reference's: seed + 1")
     args = ap.parse_args(argv)
 
     batches = args.batches or ([4096] if args.quick else [1 << 16, 1 << 18, 1 << 20])
@@ -130,6 +131,7 @@ def main(argv=None):
         num_contacts=3,
         num_edges=8,
         quick=args.quick,
+        seed=args.seed,
         kernel={},
     )
     print(f"# quality benchmark on {result['platform']} ({result['device']}), commit {result['commit']}")
@@ -138,7 +140,7 @@ def main(argv=None):
         rows = []
         for b in batches:
             try:
-                r = time_kernel(SETTINGS[name], b, args.repeats)
+                r = time_kernel(SETTINGS[name], b, args.repeats, args.seed)
             except Exception as e:  # e.g. out of device memory at the largest batch
                 r = dict(batch=b, error=f"{type(e).__name__}: {str(e)[:200]}")
                 print(f"{name:<14}{b:>10}  failed: {r['error'][:60]}")
@@ -149,7 +151,7 @@ def main(argv=None):
             print(f"{name:<14}{b:>10}{r['seconds']:>12.4f}{r['evals_per_s']:>14.3e}"
                   f"{r['compile_s']:>11.1f}{(fl if fl is not None else float('nan')):>15.3e}")
         result["kernel"][name] = dict(settings=repr(SETTINGS[name]), runs=rows)
-    ex = time_exact(exact_count)
+    ex = time_exact(exact_count, args.seed + 1)
     result["exact"] = ex
     print(f"{'exact (host)':<14}{ex['count']:>10}{ex['seconds']:>12.4f}{ex['evals_per_s']:>14.3e}")
     provenance.write_json(args.out, f"quality_bench_{result['platform']}{'_quick' if args.quick else ''}.json", result)

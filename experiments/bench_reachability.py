@@ -95,6 +95,7 @@ def main(argv=None) -> dict:
                     help="comma-separated brute-force exact kernels to time (may be empty)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tag", default="", help="suffix of the result file name")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the queries")
     args = ap.parse_args(argv)
     samples = args.samples or (100_000 if args.quick else 1_000_000)
     queries = args.queries or (10_000 if args.quick else 1_000_000)
@@ -113,7 +114,7 @@ def main(argv=None) -> dict:
     t_build = time.perf_counter() - t
     print(f"manifold M = {man.size} (+ field {man.field.values.shape}) ready in {t_build:.1f} s")
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.seed)
     n_grasp = queries // 2
     codes_np = np.asarray(man.codes)
     lo = np.asarray(man.field.lo)
@@ -221,6 +222,7 @@ def main(argv=None) -> dict:
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
         "quick": args.quick,
+        "seed": args.seed,
         "samples": man.size,
         "queries": queries,
         "code_size": man.code_size,

@@ -68,6 +68,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small batches for a CPU run")
     ap.add_argument("--batch", type=int, default=None, help="realisation batch (default 8 quick, 4096)")
     ap.add_argument("--dyn-batch", type=int, default=None, help="dynamic-test batch (default 8 quick, 4096)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic grasps")
     args = ap.parse_args()
     B = args.batch or (8 if args.quick else 4096)
     BD = args.dyn_batch or (8 if args.quick else 4096)
@@ -75,7 +76,7 @@ def main():
     cloud = load_object("bunny")
     obj = object_model(cloud.points, cloud.normals, name="bunny", mu=DEFAULT_MU)
     rz = R.Realiser.build(hand, obj)
-    targets, tips, q = synthetic_grasps(hand, cloud, B)
+    targets, tips, q = synthetic_grasps(hand, cloud, B, seed=args.seed)
     T, P, Q0 = (jnp.asarray(x, jnp.float32) for x in (targets, tips, q))
     rows = {}
 

@@ -95,6 +95,8 @@ def main(argv=None):
     ap.add_argument("--profile", nargs="*", default=(),
                     help="variants to run once more under the JAX profiler (summary in the JSON, printed)")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="key of the compile run; the timed repeats use seed + 1.., the reference chains seed + 100..")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
 
@@ -130,7 +132,7 @@ def main(argv=None):
             benchmark="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
             platform=device.platform, device=str(getattr(device, "device_kind", device)), host=platform.node(),
             object=args.object, radius=args.radius, level_sizes=list(problem.level_sizes), prepare_s=t_prepare,
-            memo_tuples=args.memo_tuples, memo_shapes=memo_shapes, memo_s=t_memo,
+            memo_tuples=args.memo_tuples, memo_shapes=memo_shapes, memo_s=t_memo, seed=args.seed,
             settings=dict(max_iter=settings.max_iter, max_children=settings.max_children,
                           levels=problem.data.num_levels, chain_block=settings.chain_block),
             kernel=rows, reference_s_per_chain=t_ref,
@@ -156,7 +158,8 @@ def main(argv=None):
     n_ref = args.reference_chains or (2 if args.quick else 3)
     t0 = time.perf_counter()
     for i in range(n_ref):
-        u = ref.chain_uniforms(jax.random.PRNGKey(100 + i), problem.data.num_levels, settings, problem.num_fingers)
+        u = ref.chain_uniforms(jax.random.PRNGKey(args.seed + 100 + i), problem.data.num_levels, settings,
+                               problem.num_fingers)
         ref.alg1(problem.data, theta_fn, u, settings, problem.num_fingers, float(params.zeta))
     t_ref = (time.perf_counter() - t0) / n_ref
     print(f"numpy reference: {t_ref:.2f} s per chain ({1 / t_ref:.2f} chains/s)")
@@ -165,7 +168,7 @@ def main(argv=None):
         for c in chain_counts:
             if name != "default" and c != chain_counts[-1]:
                 continue
-            keys = jax.random.split(jax.random.PRNGKey(0), c)
+            keys = jax.random.split(jax.random.PRNGKey(args.seed), c)
             t0 = time.perf_counter()
             try:
                 jax.block_until_ready(search.run_chains(keys, problem.data, params, st, problem.num_fingers))
@@ -176,7 +179,7 @@ def main(argv=None):
             t_compile = time.perf_counter() - t0
             times = []
             for r in range(args.repeats):
-                keys = jax.random.split(jax.random.PRNGKey(r + 1), c)
+                keys = jax.random.split(jax.random.PRNGKey(args.seed + r + 1), c)
                 t0 = time.perf_counter()
                 jax.block_until_ready(search.run_chains(keys, problem.data, params, st, problem.num_fingers))
                 times.append(time.perf_counter() - t0)

@@ -60,18 +60,18 @@ def fidelity(mesh_pts, model_sdf, model_surface, mesh_tree):
     }
 
 
-def hull_model(mesh):
+def hull_model(mesh, seed: int = 3):
     hull = mesh.convex_hull
     normals, offsets = hull.face_normals, np.einsum("fi,fi->f", hull.face_normals, hull.triangles[:, 0])
 
     def sdf(q):  # exact for points inside a convex polytope, a lower bound outside
         return np.max(q @ normals.T - offsets, axis=1)
 
-    surf = surface_samples(hull, 40000, 3)
+    surf = surface_samples(hull, 40000, seed)
     return hull, sdf, surf
 
 
-def voxel_boxes(points, count):
+def voxel_boxes(points, count, seed: int = 0):
     """A shell of equal cubes over the occupied surface voxels, edge chosen to give ~count."""
     lo, hi = points.min(0), points.max(0)
     edge = (hi - lo).max() / 4
@@ -91,7 +91,7 @@ def voxel_boxes(points, count):
         return out.min(1)
 
     # box surface samples: points on faces not inside another box
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     u = rng.uniform(-1, 1, size=(len(centres), 60, 3))
     ax = rng.integers(0, 3, size=(len(centres), 60))
     np.put_along_axis(u, ax[..., None], np.sign(rng.uniform(-1, 1, size=(len(centres), 60, 1))), axis=2)
@@ -192,6 +192,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="bunny only, fewer variants, tiny MJX batch")
     ap.add_argument("--objects", nargs="*", default=None)
     ap.add_argument("--hull-mjx", action="store_true", help="also time MJX on the convex hull (slow)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the noisy partial cloud and the boxes' samples; the surface samples use seed + 1..3")
     args = ap.parse_args()
     import jax
 
@@ -203,11 +205,11 @@ def main():
     for name in objects:
         mesh = load_mesh(name)
         cloud = load_object(name)
-        mesh_pts = surface_samples(mesh, 30000, 1)
-        dense = surface_samples(mesh, 300000, 2)
+        mesh_pts = surface_samples(mesh, 30000, args.seed + 1)
+        dense = surface_samples(mesh, 300000, args.seed + 2)
         tree = cKDTree(dense)
         # convex hull
-        hull, hsdf, hsurf = hull_model(mesh)
+        hull, hsdf, hsurf = hull_model(mesh, args.seed + 3)
         r = {"object": name, "model": "convex hull", "geoms": 1, "hull_vertices": int(len(hull.vertices)),
              "fit_s": 0.0, **fidelity(mesh_pts, hsdf, hsurf, tree)}
         ol = _obj_like(name, np.zeros((1, 3)), np.ones(1) * 0.01, cloud)
@@ -236,7 +238,7 @@ def main():
             rows.append(r)
             print(r)
             if S == 192:
-                rng = np.random.default_rng(0)
+                rng = np.random.default_rng(args.seed)
                 pts, nrm = partial_noisy(cloud.points, cloud.normals, rng)
                 c2, r2 = fit_spheres(pts, nrm, ObjectSettings(num_spheres=S))
                 keep = mesh_pts[:, 0] < np.quantile(cloud.points[:, 0], 2 / 3)  # the seen part
@@ -245,7 +247,7 @@ def main():
                                 sphere_union_surface(c2, r2), tree)}
                 rows.append(r)
                 print(r)
-        centres, half, bsdf, bsurf = voxel_boxes(cloud.points, 192)
+        centres, half, bsdf, bsurf = voxel_boxes(cloud.points, 192, args.seed)
         r = {"object": name, "model": f"surface voxel boxes ({len(centres)}, edge {2 * half * 1e3:.1f} mm)",
              "geoms": int(len(centres)), **fidelity(mesh_pts, bsdf, bsurf, tree)}
         mm = model_with_geoms(hand, _obj_like(name, np.zeros((1, 3)), np.ones(1), cloud), "boxes", (centres, half))
@@ -259,7 +261,7 @@ def main():
     commit = provenance.commit()
     meta = {"platform": dev.platform, "device": str(dev.device_kind), "cpu": platform.processor() or platform.machine(),
             "commit": commit, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "mjx_batch": mjx_batch, "mjx_steps": mjx_steps, "quick": args.quick}
+            "mjx_batch": mjx_batch, "mjx_steps": mjx_steps, "quick": args.quick, "seed": args.seed}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"collision_models_{dev.platform}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

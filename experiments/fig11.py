@@ -141,9 +141,12 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
     ap.add_argument("--quick", action="store_true", help="small sizes for the CPU")
     ap.add_argument("--noise", type=float, default=None, help=f"sensor noise, m (default {full.noise:g})")
     ap.add_argument("--objects", default=None, help="comma-separated (default: bunny,plane,waschmittel)")
+    ap.add_argument("--seed", type=int, default=None, help=f"seed of the scan's noise and the search (default {full.seed})")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     s = quick if args.quick else full
+    if args.seed is not None:
+        s = dataclasses.replace(s, seed=args.seed)
     if args.noise is not None:
         s = dataclasses.replace(s, noise=args.noise)
     if args.objects:

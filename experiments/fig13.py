@@ -2,6 +2,7 @@
 
     python experiments/fig13.py --out experiments/results          # bunny r1, 8 chains
     python experiments/fig13.py --object plane --radius r2 --out /tmp/f13
+    python experiments/fig13.py --quick --out /tmp/f13            # 4 chains, maxIter 25 (CPU)
 
 A few chains of Alg. 1 run with ``SearchSettings(trace=True)``; the curves are each chain's θ,
 Q and (fast) R after every iteration, level by level from the top (the boundaries marked).
@@ -9,7 +10,8 @@ The best final hypothesis is then realised (:func:`fsjax.realisation.realise` pi
 candidate), and that candidate again, optimised, with
 :func:`fsjax.realisation.realise_traced`, whose trace
 is ρ = ||C_g+ - C_g*|| at every iterate of the contact optimisation (Sec. IV-D).  Writes
-``fig13_<platform>.png`` and ``.json`` (device, commit, date, the curves).
+``fig13_<platform>.png`` and ``.json`` (device, commit, date, the curves; ``_quick`` added with
+``--quick``).
 """
 
 from __future__ import annotations
@@ -35,13 +37,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    ap.add_argument("--quick", action="store_true", help="4 chains of maxIter 25 (unless given)")
     ap.add_argument("--object", default="bunny")
     ap.add_argument("--radius", default="r1")
-    ap.add_argument("--chains", type=int, default=8)
-    ap.add_argument("--iters", type=int, default=100, help="maxIter of Alg. 1")
+    ap.add_argument("--chains", type=int, default=None, help="chains (default 8)")
+    ap.add_argument("--iters", type=int, default=None, help="maxIter of Alg. 1 (default 100)")
     ap.add_argument("--mu", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    args.chains = args.chains or (4 if args.quick else 8)
+    args.iters = args.iters or (25 if args.quick else 100)
     fsjax.enable_compilation_cache()
     problem = fsjax.prepare(args.object, radius=args.radius, mu=args.mu)
     # the problem's friction-cone edges, as search.synthesize sets them
@@ -77,7 +82,7 @@ def main(argv=None):
                   realisation=dict(reason=reason, sample=sample, rho_mm=(1e3 * rho).tolist(),
                                    rho_best_mm=1e3 * float(outcome.rho)))
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / f"fig13_{device.platform}"
+    stem = args.out / f"fig13_{device.platform}{'_quick' if args.quick else ''}"
     stem.with_suffix(".json").write_text(json.dumps(result, indent=1))
     plot(result, theta, q, r, rho, stem.with_suffix(".png"))
     print(f"best chain {best}: θ {theta[best, -1]:.4f}, Q {q[best, -1]:.4f}, R {r[best, -1]:.4f}; "

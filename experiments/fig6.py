@@ -112,6 +112,7 @@ def main(argv=None):
     ap.add_argument("--chains", type=int, default=None)
     ap.add_argument("--dynamic-sample", type=int, default=None,
                     help="run the dynamic test on this many accepted grasps per row, spread evenly")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the search's keys (default 0)")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     s = QUICK if args.quick else Fig6Settings()
@@ -119,6 +120,8 @@ def main(argv=None):
         s = dataclasses.replace(s, chains=args.chains)
     if args.dynamic_sample:
         s = dataclasses.replace(s, dynamic_sample=args.dynamic_sample)
+    if args.seed is not None:
+        s = dataclasses.replace(s, seed=args.seed)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]

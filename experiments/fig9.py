@@ -1,7 +1,7 @@
 """The paper's Fig. 9: positioning-error tolerance of synthesised grasps (Sec. V-C).
 
     python experiments/fig9.py --out experiments/results            # 100 grasps per object
-    python experiments/fig9.py --grasps 10 --iters 20 --out /tmp/f9  # a quick CPU size
+    python experiments/fig9.py --quick --out /tmp/f9                 # 10 grasps, maxIter 20 (CPU)
 
 Per object (bunny, plane, Waschmittel; the paper's three), ``fsjax.synthesize`` returns
 ``grasps`` accepted grasps (realised, touching only at the pads, force closed, bearing the
@@ -15,7 +15,8 @@ realisation really made (Fig. 8): the share of grasps whose realised contacts al
 recorded in our experiments were smaller than two fingertip unit size" is about.
 
 Writes ``fig9.csv``, ``fig9.json`` (device, commit, date, settings, per-grasp shares) and
-``fig9.png``.  The paper gives Fig. 9 only as a bar plot, without the values in its text.
+``fig9.png`` (``fig9_quick.*`` with ``--quick``).  The paper gives Fig. 9 only as a bar
+plot, without the values in its text.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ class Fig9Settings:
     max_iter: int = 100
     mu: float = 0.5
     seed: int = 0
+
+
+QUICK = Fig9Settings(grasps=10, max_iter=20)
 
 
 def run_object(obj: str, s: Fig9Settings) -> dict:
@@ -104,34 +108,39 @@ def plot(rows: list[dict], s: Fig9Settings, path: Path) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    ap.add_argument("--quick", action="store_true", help="small sizes for the CPU")
     ap.add_argument("--grasps", type=int, default=None)
     ap.add_argument("--iters", type=int, default=None, help="maxIter of Alg. 1")
     ap.add_argument("--objects", default=None, help="comma-separated (default: bunny,plane,waschmittel)")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the search and of the nearby grasps (default 0)")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
-    s = Fig9Settings()
+    s = QUICK if args.quick else Fig9Settings()
     s = dataclasses.replace(s, **{k: v for k, v in dict(grasps=args.grasps, max_iter=args.iters).items() if v})
+    if args.seed is not None:
+        s = dataclasses.replace(s, seed=args.seed)
     if args.objects:
         s = dataclasses.replace(s, objects=tuple(args.objects.split(",")))
     device = jax.devices()[0]
     args.out.mkdir(parents=True, exist_ok=True)
+    stem = "fig9" + ("_quick" if args.quick else "")
     rows = []
     result = dict(experiment="fig9", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
                   device=str(getattr(device, "device_kind", device)), settings=dataclasses.asdict(s), rows=rows)
     for obj in s.objects:
         rows.append(run_object(obj, s))
-        (args.out / "fig9.json").write_text(json.dumps(result, indent=1, default=float))
+        (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
         print({k: v for k, v in rows[-1].items() if not k.endswith("per_grasp")}, flush=True)
     columns = ["object", "radius", "found", "requested"] + [
         f"{what}_{f:g}r_{stat}" for f in s.factors for what, stat in (("tolerance", "mean_pct"), ("tolerance", "std_pct"))
     ] + [f"realised_within_{f:g}r_pct" for f in s.factors] + ["realised_error_median_r", "mu"]
-    with open(args.out / "fig9.csv", "w", newline="") as fh:
+    with open(args.out / f"{stem}.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items() if k in columns})
-    plot(rows, s, args.out / "fig9.png")
-    print(f"wrote {args.out / 'fig9.csv'}, fig9.json, fig9.png")
+    plot(rows, s, args.out / f"{stem}.png")
+    print(f"wrote {args.out / stem}.csv, .json and .png")
 
 
 if __name__ == "__main__":

@@ -55,6 +55,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--min-log2", type=int, default=14)
     ap.add_argument("--max-log2", type=int, default=21)
     ap.add_argument("--grasps", type=int, default=2000, help="grasps per query set")
+    ap.add_argument("--seed", type=int, default=1,
+                    help="seed of the query sets; the held-out configurations use seed + 12344")
     args = ap.parse_args(argv)
     if args.quick:
         args.min_log2, args.max_log2, args.grasps = 12, 15, 300
@@ -71,7 +73,7 @@ def main(argv=None) -> dict:
     t_build = time.perf_counter() - t0
     print(f"pool of {pool.size} samples ready in {t_build:.1f} s")
 
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(args.seed)
     sets = {}
     for name, radius in (("sphere_30", 0.03), ("sphere_50", 0.05)):
         sets[name] = sphere_grasps(rng, args.grasps, radius)
@@ -79,7 +81,7 @@ def main(argv=None) -> dict:
     sets["bunny_units"] = unit_grasps(rng, args.grasps, np.asarray(space.positions),
                                       np.asarray(space.normals))
     held = fsjax.reachability.sample_manifold(
-        hand, dataclasses.replace(base, num_samples=args.grasps, seed=12345, batch=8192), mu=MU)
+        hand, dataclasses.replace(base, num_samples=args.grasps, seed=args.seed + 12344, batch=8192), mu=MU)
     sets["held_out"] = (held["positions"], held["normals"])
     codes = {k: np.asarray(pool.encode(p, n), np.float32) for k, (p, n) in sets.items()}
 

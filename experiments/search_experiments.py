@@ -45,8 +45,8 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def zeta_sweep(problem, zetas, num_chains, settings, params):
-    keys = jax.random.split(jax.random.PRNGKey(1), num_chains)
+def zeta_sweep(problem, zetas, num_chains, settings, params, seed: int = 1):
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
     p = len(zetas)
     swept = search.Params(zeta=jnp.asarray(zetas, jnp.float32), alpha=jnp.full(p, params.alpha),
                           residual_threshold=jnp.full(p, params.residual_threshold))
@@ -67,9 +67,9 @@ def zeta_sweep(problem, zetas, num_chains, settings, params):
     return dict(chains=num_chains, seconds_all_zetas=seconds, rows=rows)
 
 
-def baselines(problem, num_chains, settings, params):
+def baselines(problem, num_chains, settings, params, seed: int = 2):
     evals = search.evaluations_per_chain(settings, problem.data.num_levels)
-    keys = jax.random.split(jax.random.PRNGKey(2), num_chains)
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
     out = {}
     runs = {
         "multilevel": lambda k: search.run_chains(k, problem.data, params, settings, problem.num_fingers)[0],
@@ -83,7 +83,7 @@ def baselines(problem, num_chains, settings, params):
         n = int(np.sum(chk["reason"] == Reason.ACCEPTED))
         out[name] = dict(evaluations=num_chains * evals, accepted=n, search_s=t_search, check_s=t_check)
     # random sampling: the same number of θ evaluations, in blocks of chains
-    rkeys = jax.random.split(jax.random.PRNGKey(3), num_chains * evals)
+    rkeys = jax.random.split(jax.random.PRNGKey(seed + 1), num_chains * evals)
     block = num_chains
     fn = lambda k: search.run_random(k, problem.data, params, problem.num_fingers, settings)  # noqa: E731
     jax.block_until_ready(fn(rkeys[:block]))
@@ -114,6 +114,8 @@ def main(argv=None):
     ap.add_argument("--object", default="bunny")
     ap.add_argument("--radius", default="r2")
     ap.add_argument("--chains", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=1,
+                    help="key of the ζ sweep; the baselines use seed + 1 and seed + 2")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     problem = search.prepare(args.object, radius=args.radius)
@@ -127,9 +129,9 @@ def main(argv=None):
         experiment="search", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(), platform=device.platform,
         device=str(getattr(device, "device_kind", device)), object=args.object, radius=args.radius,
         level_sizes=list(problem.level_sizes), max_iter=settings.max_iter,
-        alpha=float(params.alpha), residual_threshold=float(params.residual_threshold),
-        zeta_sweep=zeta_sweep(problem, zetas, chains, settings, params),
-        baselines=baselines(problem, chains // 4 if not args.quick else 16, settings, params),
+        alpha=float(params.alpha), residual_threshold=float(params.residual_threshold), seed=args.seed,
+        zeta_sweep=zeta_sweep(problem, zetas, chains, settings, params, args.seed),
+        baselines=baselines(problem, chains // 4 if not args.quick else 16, settings, params, args.seed + 1),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     name = f"search_experiments_{args.object}_{args.radius}_{device.platform}{'_quick' if args.quick else ''}.json"
