@@ -418,7 +418,100 @@ def _run_bench(args) -> int:
     return 0
 
 
-SUBCOMMANDS = [_add_units, _add_demo, _add_synthesize, _add_bench]
+# The scripts of the repository's experiments/ that ``fsjax experiment`` runs: those with CPU
+# sizes behind --quick; each also takes --out and --seed.
+EXPERIMENTS = ("fig6", "fig9", "fig11", "fig12", "fig13", "search_experiments", "quality_accuracy",
+               "manifold_size", "collision_models", "bench_hierarchy", "bench_quality", "bench_reachability",
+               "bench_realisation", "bench_search")
+
+
+def _add_experiment(subparsers):
+    parser = subparsers.add_parser(
+        "experiment", help="run one of the repository's experiment scripts (experiments/NAME.py)",
+        usage="fsjax experiment [-h] [--list] [NAME] [--quick] [--out DIR] [--seed S] [ARGS ...]",
+        description="Runs experiments/NAME.py of the checkout fsjax was imported from; the arguments "
+                    "after NAME that are not --quick, --out or --seed go to the script "
+                    "(`fsjax experiment NAME --help` prints its own).")
+    parser.add_argument("name", nargs="?", metavar="NAME", help="the experiment (none: list them)")
+    parser.add_argument("--list", action="store_true", help="list the experiments with a line on each")
+    parser.add_argument("--quick", action="store_true", help="the script's small CPU sizes")
+    parser.add_argument("--out", default=None, help="folder for its results (default out/experiments/NAME)")
+    parser.add_argument("--seed", type=int, default=None, help="the script's seed (default: its own)")
+    parser.add_argument("extra", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    parser.set_defaults(func=_run_experiment)
+
+
+def _checkout_root() -> Path:
+    import fsjax
+
+    return Path(fsjax.__file__).resolve().parents[1]
+
+
+def _experiments_folder() -> Path:
+    """experiments/ beside the imported package, or a ValueError that says why there is none."""
+    root = _checkout_root()
+    folder = root / "experiments"
+    if not folder.is_dir():
+        raise ValueError(f"no experiments/ folder in {root}: the experiment scripts come with the repository, "
+                         "not with the installed package; clone it and install it editable (pip install -e .)")
+    return folder
+
+
+def _experiment_script(name: str) -> Path:
+    folder = _experiments_folder()
+    if name not in EXPERIMENTS:
+        raise ValueError(f"unknown experiment {name!r}; the experiments are: {', '.join(EXPERIMENTS)} "
+                         f"(the other scripts in {folder} run as python experiments/<script>.py)")
+    script = folder / f"{name}.py"
+    if not script.is_file():
+        raise ValueError(f"experiment {name!r} has no script {script}")
+    return script
+
+
+def _experiment_summary(script: Path) -> str:
+    """The first paragraph of the script's docstring, on one line (read, not imported)."""
+    import ast
+
+    doc = ast.get_docstring(ast.parse(script.read_text())) or ""
+    return " ".join(doc.split("\n\n")[0].split())
+
+
+def _experiment_command(args) -> list[str]:
+    """The script's command line: its path, --quick, --out and --seed, then the rest in order."""
+    own = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    own.add_argument("--quick", action="store_true")
+    own.add_argument("--out", default=None)
+    own.add_argument("--seed", type=int, default=None)
+    after, rest = own.parse_known_args(args.extra)  # given after NAME, where argparse leaves them
+    quick = args.quick or after.quick
+    out = after.out or args.out or str(Path("out") / "experiments" / args.name)
+    seed = after.seed if after.seed is not None else args.seed
+    command = [sys.executable, str(_experiment_script(args.name))] + ["--quick"] * quick + ["--out", out]
+    return command + (["--seed", str(seed)] if seed is not None else []) + rest
+
+
+def _run_experiment(args) -> int:
+    import os
+    import subprocess
+
+    if args.list or args.name is None:
+        folder = _experiments_folder()
+        width = max(map(len, EXPERIMENTS))
+        for name in EXPERIMENTS:
+            script = folder / f"{name}.py"
+            line = _experiment_summary(script) if script.is_file() else "(no script)"
+            print(f"{name:<{width}}  {line}")
+        print("\nfsjax experiment NAME [--quick] [--out DIR] [--seed S] [its own arguments]; NAME --help for them")
+        return 0
+    command = _experiment_command(args)
+    env = dict(os.environ)
+    # the script imports the fsjax of this checkout, the one that found it
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_checkout_root()), env.get("PYTHONPATH")) if p)
+    print("running " + " ".join(command[1:]), flush=True)
+    return subprocess.run(command, env=env).returncode
+
+
+SUBCOMMANDS = [_add_units, _add_demo, _add_synthesize, _add_bench, _add_experiment]
 
 
 def build_parser() -> argparse.ArgumentParser:

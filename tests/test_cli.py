@@ -8,7 +8,7 @@ import json
 import numpy as np
 import trimesh
 
-from fsjax import evaluation
+from fsjax import cli, evaluation
 from fsjax.cli import main
 from fsjax.grasps import GraspBatch, Reason
 from fsjax.realisation import RealisationSettings
@@ -110,3 +110,47 @@ def test_summary_shares_count_every_chain_run():
     lines = evaluation.summary_lines(evaluation.PipelineResult(None, batch, None, {}, None))
     assert any(line.startswith("accepted share of chains") and line.endswith(" 81.2%") for line in lines), lines
     assert any(line.startswith("dynamic share of tested") and line.endswith(" 92.3%") for line in lines), lines
+
+
+def test_experiment_lists_the_scripts_with_a_quick_size(capsys):
+    """``fsjax experiment`` (or --list) names every experiment with its docstring's summary;
+    the list is the set of scripts in experiments/ that have a --quick size."""
+    assert main(["experiment"]) == 0
+    listed = capsys.readouterr().out
+    assert main(["experiment", "--list"]) == 0 and capsys.readouterr().out == listed
+    folder = cli._experiments_folder()
+    assert set(cli.EXPERIMENTS) == {p.stem for p in folder.glob("*.py") if "--quick" in p.read_text()}
+    for name in cli.EXPERIMENTS:
+        assert any(line.split()[:1] == [name] and len(line.split()) > 3 for line in listed.splitlines()), name
+    assert "The paper's Fig. 6 on its six objects" in listed
+
+
+def test_experiment_command_passes_its_arguments_through():
+    """--quick, --out and --seed are taken before or after NAME; the rest goes to the script in order."""
+    args = cli.build_parser().parse_args(["experiment", "--seed", "3", "fig6", "--cases", "bunny:r1", "--quick",
+                                          "--mu", "0.5", "1.0"])
+    command = cli._experiment_command(args)
+    assert command[1] == str(cli._experiments_folder() / "fig6.py")
+    assert command[2:] == ["--quick", "--out", "out/experiments/fig6", "--seed", "3", "--cases", "bunny:r1",
+                           "--mu", "0.5", "1.0"]
+    args = cli.build_parser().parse_args(["experiment", "search_experiments", "--out=/tmp/x", "--chains", "8"])
+    assert cli._experiment_command(args)[2:] == ["--out", "/tmp/x", "--chains", "8"]
+
+
+def test_experiment_runs_the_script(tmp_path, capfd):
+    """The script runs in a fresh interpreter on this checkout's fsjax: here its --help, which
+    imports it (and fsjax) and exits, so the test stays fast."""
+    assert main(["experiment", "fig13", "--quick", "--out", str(tmp_path), "--help"]) == 0
+    printed = capfd.readouterr().out
+    assert "usage: fig13.py" in printed and "--chains" in printed
+
+
+def test_experiment_errors_name_the_cause(tmp_path, capsys, monkeypatch):
+    assert main(["experiment", "fig99"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown experiment 'fig99'" in err and "fig6, fig9" in err
+    monkeypatch.setattr(cli, "_checkout_root", lambda: tmp_path)  # an installed wheel: no experiments/ beside it
+    assert main(["experiment", "fig6", "--quick"]) == 2
+    assert main(["experiment", "--list"]) == 2
+    err = capsys.readouterr().err
+    assert err.count(f"no experiments/ folder in {tmp_path}") == 2 and "pip install -e ." in err
