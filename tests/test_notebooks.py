@@ -40,6 +40,18 @@ def run_cells(path: Path) -> None:
         exec(compile(source, name, "exec"), namespace)
 
 
+# The runs come first: pytest-xdist (--dist loadfile) gives a worker its next file when two
+# of its tests are left, which should then be the cheap checks below, not the runs.
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(path, tmp_path):
+    env = dict(os.environ, FSJAX_NOTEBOOK_SIZE="test", MPLBACKEND="Agg")
+    # the notebook imports this checkout's fsjax; its caches are the suite's (conftest.py)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    done = subprocess.run([sys.executable, __file__, str(path)], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, f"{path.name} failed:\n{done.stdout[-4000:]}\n{done.stderr[-6000:]}"
+
+
 def test_every_notebook_is_found():
     assert {p.stem for p in NOTEBOOKS} >= {"quickstart", "sweeps"}
 
@@ -49,16 +61,6 @@ def test_notebook_is_saved_without_outputs(path):
     cells = json.loads(path.read_text())["cells"]
     stale = [i for i, c in enumerate(cells) if c["cell_type"] == "code" and (c["outputs"] or c["execution_count"])]
     assert not stale, f"{path.name}: cells {stale} (from 0) carry outputs; clear them before committing"
-
-
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, tmp_path):
-    env = dict(os.environ, FSJAX_NOTEBOOK_SIZE="test", MPLBACKEND="Agg")
-    # the notebook imports this checkout's fsjax; its caches are the suite's (conftest.py)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    done = subprocess.run([sys.executable, __file__, str(path)], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, f"{path.name} failed:\n{done.stdout[-4000:]}\n{done.stderr[-6000:]}"
 
 
 if __name__ == "__main__":
