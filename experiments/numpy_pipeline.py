@@ -722,10 +722,12 @@ def main(argv=None):
     ap.add_argument("--numpy-seconds", type=float, default=None)
     ap.add_argument("--no-dynamic", action="store_true")
     ap.add_argument("--tag", default="", help="suffix of the result file names")
+    ap.add_argument("--seed", type=int, default=None, help="seed of both sides' random numbers (default 0)")
     args = ap.parse_args(argv)
     s = QUICK if args.quick else PipelineSettings()
     changes = {k: v for k, v in dict(object=args.object, radius=args.radius, library_grasps=args.library_grasps,
-                                     numpy_grasps=args.numpy_grasps, numpy_seconds=args.numpy_seconds).items()
+                                     numpy_grasps=args.numpy_grasps, numpy_seconds=args.numpy_seconds,
+                                     seed=args.seed).items()
                if v is not None}
     if args.no_dynamic:
         changes["dynamic"] = False

@@ -358,10 +358,12 @@ def main(argv=None):
     ap.add_argument("--spacings", type=float, nargs="+", default=None)
     ap.add_argument("--compile-workers", type=int, default=None)
     ap.add_argument("--tag", default="", help="suffix of the result file names")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the chains' keys (default 0)")
     args = ap.parse_args(argv)
     s = QUICK if args.quick else ScalingSettings()
     changes = dict(chains=tuple(args.chains) if args.chains else None,
-                   spacings=tuple(args.spacings) if args.spacings else None, compile_workers=args.compile_workers)
+                   spacings=tuple(args.spacings) if args.spacings else None, compile_workers=args.compile_workers,
+                   seed=args.seed)
     s = dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
     fsjax.enable_compilation_cache()
     device = jax.devices()[0]
