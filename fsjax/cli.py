@@ -134,7 +134,8 @@ def _add_synthesize(subparsers):
 def _search_args(parser, chains: int):
     _common_object_args(parser)
     parser.add_argument("--chains", type=int, default=chains, help="parallel chains C")
-    parser.add_argument("--rounds", type=int, default=10, help="most runs of Alg. 1 per chain")
+    parser.add_argument("--rounds", type=int, default=None,
+                        help="most runs of Alg. 1 per chain (default 10; with --grasps 1: fresh blocks replace restarts)")
     parser.add_argument("--zeta", type=float, default=None, help="ζ of Eq. (6)")
     parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR")
     parser.add_argument("--threshold", type=float, default=None, help="largest accepted residual R")
@@ -145,6 +146,10 @@ def _search_args(parser, chains: int):
     parser.add_argument("--out", default=None, help="folder to write the batch and figures to")
     parser.add_argument("--manifold-samples", type=int, default=None,
                         help="reachability manifold size (default: ReachabilitySettings)")
+
+
+def _rounds(args, default: int) -> int:
+    return default if args.rounds is None else args.rounds
 
 
 def _search_params(args):
@@ -223,7 +228,7 @@ def _run_synthesize(args) -> int:
     settings = search.SearchSettings(max_iter=args.iters)
     t0 = time.perf_counter()
     batch = search.synthesize(problem, jax.random.PRNGKey(args.key), args.chains, params, settings,
-                              max_rounds=args.rounds, progress=True)
+                              max_rounds=_rounds(args, 10), progress=True)
     _print_search_summary(problem, batch, time.perf_counter() - t0)
     if args.out:
         path = batch.save(Path(args.out))
@@ -275,10 +280,18 @@ def _grasps(args, out: Path):
         _, problem = _prepare_problem(args)
     except NoUnitsError as error:
         return _no_units(args, out, error, 0), None
+    first = {}
+
+    def on_grasps(grasps, seconds):  # printed when it happens: the time a user waits for a grasp
+        if not first:
+            first.update(synthesis=seconds, command=_since_start())
+            print(f"first grasp  holds, {seconds:.1f} s into synthesis, {first['command']:.1f} s after the "
+                  f"command started", flush=True)
+
     result = evaluation.synthesize_grasps(
         problem, jax.random.PRNGKey(args.key), args.grasps, dynamic=args.dynamic, block=args.block,
         max_chains=args.max_chains, params=_search_params(args), settings=search.SearchSettings(max_iter=args.iters),
-        max_rounds=args.rounds, progress=True,
+        max_rounds=_rounds(args, 1), progress=True, on_grasps=on_grasps,
         realisation_settings=realisation.RealisationSettings() if args.optimise else realisation.THROUGHPUT_SETTINGS)
     batch, st = result.batch, result.batch.stats
     if st["found"] and not args.dynamic:  # the returned grasps' dynamic verdicts, for the summary
@@ -291,9 +304,9 @@ def _grasps(args, out: Path):
         print(line)
     print(f"grasps       {st['found']} of {st['requested']} found, {st['chains_run']} chains in blocks of "
           f"{st['block']}, {st['seconds']:.1f} s, {st['grasps_per_s']:.2f} grasps/s")
-    if st["first_s"] is not None:
-        print(f"first grasp  after {st['first_s']:.1f} s of synthesis ({_since_start():.1f} s after the "
-              f"command started, the end of its first block)")
+    if first:
+        print(f"first grasp  after {first['synthesis']:.1f} s of synthesis, {first['command']:.1f} s after the "
+              f"command started")
     if st["message"]:
         print(f"none found   {st['message']}" if not st["found"] else f"short        {st['message']}")
     print(f"wrote        {batch.save(out / 'grasps')}")
@@ -375,7 +388,7 @@ def _run_pipeline(args, out: Path) -> int:
         return _no_units(args, out, error, args.chains)
     t0 = time.perf_counter()
     result = evaluation.run_pipeline(problem, jax.random.PRNGKey(args.key), args.chains, params=params,
-                                     settings=settings, max_rounds=args.rounds, progress=True)
+                                     settings=settings, max_rounds=_rounds(args, 10), progress=True)
     batch = result.batch
     if batch.stats.get("rounds_run"):
         _print_search_summary(problem, batch, time.perf_counter() - t0)

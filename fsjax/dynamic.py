@@ -30,7 +30,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from fsjax._batch import chunked_calls, replicate
 
@@ -162,6 +161,8 @@ def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ct
                    steps: tuple, object_body: int, object_adr: int, hand_adr: tuple, hand_body: int):
     """The MJX test of a batch of grasps in scene ``m`` (an ``mjx.Model``, an argument so that
     every scene of the same structure shares the compile); see :func:`make_dynamic_kernel`."""
+    from mujoco import mjx  # here, not at import: MJX's import costs ~0.4 s and only this kernel needs it
+
     na, ns, nh = steps
     m0 = m
     ob, oadr = object_body, object_adr
@@ -218,6 +219,8 @@ def make_dynamic_kernel(ds: DynamicScene):
     squeezing moved it (m).  The six directions fork from one closing: the simulation is
     deterministic, so this equals resetting and closing again for each.
     """
+    from mujoco import mjx
+
     m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0, jnp.float32),
                                   jnp.asarray(ds.load * DIRECTIONS, jnp.float32)))
     static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import numpy as np
@@ -133,16 +133,20 @@ def default_block(num_grasps: int) -> int:
 
 def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic: bool = False,
                       block: Optional[int] = None, max_chains: Optional[int] = None, params=None,
-                      settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 10,
+                      settings: search.SearchSettings = search.SearchSettings(), max_rounds: int = 1,
                       realisation_settings: realisation.RealisationSettings = realisation.THROUGHPUT_SETTINGS,
                       dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
-                      use_mjx: Optional[bool] = None, mesh=None, progress: bool = False) -> PipelineResult:
+                      use_mjx: Optional[bool] = None, mesh=None, progress: bool = False,
+                      on_grasps: Optional[Callable] = None) -> PipelineResult:
     """Ask for grasps, not chains: ``num_grasps`` grasps that hold, or as many as a budget allows.
 
     Runs :func:`run_pipeline` on blocks of ``block`` chains (one compiled shape; block ``i``
-    uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them;
-    a block stops restarting its chains once it has accepted as many as are still missing
-    (with ``dynamic``, 10 % more, for the grasps the dynamic test will drop).
+    uses ``fold_in(key, i)``) until ``num_grasps`` grasps hold, and returns the first of them.
+    One round per block by default: every chain of a fresh block brings a usable hypothesis,
+    where a restart round searches every chain again for the few still pending (Fig. 6's
+    rounds are :func:`run_pipeline`'s).  With ``max_rounds`` > 1 a block stops restarting its
+    chains once it has accepted as many as are still missing (with ``dynamic``, 10 % more, for
+    the grasps the dynamic test will drop).
     A grasp holds when it is accepted (the paper's verdict: realised touching only at the pads,
     force closed, bearing the load) and, with ``dynamic=True``, also passes the dynamic test,
     which then runs on a block's accepted grasps in order until enough hold
@@ -157,13 +161,16 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
             within 64..4096).
         max_chains: the budget: no block starts once this many chains have run (default 16 x
             num_grasps, at least one block).
+        on_grasps: ``on_grasps(grasps, seconds)``, called with each new batch of grasps that
+            hold as soon as they are known (a block's accepted grasps; with ``dynamic``, each
+            chunk of the dynamic test's), and the seconds since the call began.
 
     Returns:
         a :class:`PipelineResult` whose batch holds the grasps found (at most ``num_grasps``,
         all accepted; if none, the last block's chains with their reasons) with ``stats``:
         ``requested``, ``found``, ``blocks``, ``chains_run``,
         ``seconds`` (wall, realisation's preparation included), ``grasps_per_s``, ``first_s``
-        (seconds until the first block with a grasp that holds ended; None if none), the funnel
+        (seconds until the first grasp that holds was known; None if none), the funnel
         summed over every chain run, and ``message`` naming why fewer were found.
     """
     n = int(num_grasps)
@@ -181,6 +188,15 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
         use_mjx = jax.default_backend() != "cpu"
     scene = None
     found, first_s = 0, None
+
+    def deliver(b, idx):
+        nonlocal found, first_s
+        parts.append(_take(b, idx))
+        found += idx.size
+        first_s = time.perf_counter() - t0 if first_s is None else first_s
+        if on_grasps is not None:
+            on_grasps(parts[-1], time.perf_counter() - t0)
+
     while found < n and chains_run < max_chains:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
                            max_rounds=max_rounds, run_dynamic=False, progress=progress, realiser=rz,
@@ -200,16 +216,12 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
             t1 = time.perf_counter()
             if scene is None:  # (the argument ``dynamic`` hides the module here)
                 scene = _dynamic_scene(rz, scene_settings, dynamic_settings)
-            b, held, tested = _dynamic_until(b, np.flatnonzero(holds), n - found, rz, scene, use_mjx)
+            b, held, tested = _dynamic_until(b, np.flatnonzero(holds), n - found, rz, scene, use_mjx, deliver)
             funnel["dynamic"] = funnel.get("dynamic", 0) + int(held.sum())
             funnel["dynamic_tested"] = funnel.get("dynamic_tested", 0) + tested
             times["dynamic"] = times.get("dynamic", 0.0) + time.perf_counter() - t1
-            holds = held
-        idx = np.flatnonzero(holds)[: n - found]
-        if idx.size:
-            parts.append(_take(b, idx))
-            found += idx.size
-            first_s = time.perf_counter() - t0 if first_s is None else first_s
+        elif holds.any():
+            deliver(b, np.flatnonzero(holds)[: n - found])
         if progress:
             print(f"block {blocks}: {found}/{n} grasps hold after {chains_run} chains, "
                   f"{time.perf_counter() - t0:.1f} s", flush=True)
@@ -231,26 +243,27 @@ def _dynamic_scene(rz, scene_settings, dynamic_settings):
     return dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
 
 
-def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene, use_mjx: bool):
-    """The dynamic test of the ``accepted`` grasps, in order, until ``need`` of them hold.
+def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene, use_mjx: bool, deliver):
+    """The dynamic test of the ``accepted`` grasps, in order, until ``need`` of them hold;
+    ``deliver(batch, rows)`` gets each chunk's grasps that held (``need`` in all).
 
-    Plain MuJoCo tests one grasp at a time: chunks of a quarter more than are still needed;
-    MJX, chunks of its compiled shape.  Returns the batch with the tested grasps' verdicts,
-    (n,) held, and how many were tested."""
+    Plain MuJoCo tests one grasp at a time: a first chunk of 4 (the first grasps come early),
+    then a quarter more than are still needed; MJX, chunks of its compiled shape.  Returns
+    the batch with the tested grasps' verdicts, (n,) held, and how many were tested."""
     held = np.zeros(len(batch), bool)
-
-    def size(missing):
-        return dynamic.MJX_CHUNK if use_mjx else max(4, int(np.ceil(1.25 * missing)))
-
-    step = size(need)
-    start = 0
-    while start < accepted.size and held.sum() < need:
+    start = given = 0
+    step = dynamic.MJX_CHUNK if use_mjx else 4
+    while start < accepted.size and given < need:
         part = accepted[start:start + step]
         sub = dynamic.dynamic_test(_take(batch, part), rz, scene, use_mjx=use_mjx)
         batch = _scatter(batch, part, sub.realised)
         held[part] = np.asarray(sub.realised["dynamic_stable"])
+        new = part[held[part]][: need - given]
+        if new.size:
+            deliver(batch, new)
+            given += new.size
         start += part.size
-        step = size(need - held.sum())
+        step = dynamic.MJX_CHUNK if use_mjx else max(4, int(np.ceil(1.25 * (need - given))))
     return batch, held, start
 
 

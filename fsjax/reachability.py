@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fsjax._cache import cache_dir, cache_key
+from fsjax._cache import cache_dir, cache_key, code_digest
 from fsjax.hand import Hand
 
 __all__ = [
@@ -618,8 +618,8 @@ def build_partition(codes: np.ndarray, leaf_size: int = LEAF_SIZE) -> dict[str, 
             "split_axis": split_axis, "split_value": split_value}
 
 
-def _partition_to_device(codes: np.ndarray, leaf_size: int = LEAF_SIZE) -> LeafPartition:
-    pdata = build_partition(codes, leaf_size)
+def _partition_to_device(codes: np.ndarray, leaf_size: int = LEAF_SIZE, pdata: dict | None = None) -> LeafPartition:
+    pdata = build_partition(codes, leaf_size) if pdata is None else pdata
     return LeafPartition(**{k: jnp.asarray(v) for k, v in pdata.items()},
                          num_samples=int(len(codes)))
 
@@ -644,7 +644,7 @@ def build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySett
     return _to_device(data, fdata, hand, settings, field, _manifold_key(hand, settings, mu), mu)
 
 
-def _to_device(data, fdata, hand, settings, field_settings, key, mu) -> ReachabilityManifold:
+def _to_device(data, fdata, hand, settings, field_settings, key, mu, pdata=None) -> ReachabilityManifold:
     codes = np.asarray(data["codes"])
     if codes.ndim != 2 or len(codes) == 0:
         raise ValueError(f"an empty manifold for hand {hand.name!r}: codes {codes.shape}")
@@ -665,7 +665,7 @@ def _to_device(data, fdata, hand, settings, field_settings, key, mu) -> Reachabi
         positions=jnp.asarray(data["positions"], jnp.float32),
         normals=jnp.asarray(data["normals"], jnp.float32),
         field=f, settings=settings, hand_name=hand.name, num_fingers=hand.num_fingers, key=key,
-        partition=_partition_to_device(codes), mu=float(mu))
+        partition=_partition_to_device(codes, pdata=pdata), mu=float(mu))
 
 
 def load_or_build_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySettings(),
@@ -722,7 +722,15 @@ def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> Rea
                 print(f"building distance field {fpath.name}", flush=True)
             fdata = build_distance_field(data["codes"], field)
             _atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
-    return _to_device(data, fdata, hand, settings, field, key, mu)
+    # the exact query's k-d partition, built once (about 1 s on a CPU for 2^20 samples)
+    ppath = folder / f"{hand.name}_{key}_partition_{LEAF_SIZE}_{code_digest('reachability')}.npz"
+    if ppath.exists():
+        with np.load(ppath) as z:
+            pdata = {k: z[k] for k in z.files}
+    else:
+        pdata = build_partition(np.asarray(data["codes"], np.float32), LEAF_SIZE)
+        _atomic_savez(ppath, **pdata)
+    return _to_device(data, fdata, hand, settings, field, key, mu, pdata)
 
 
 # --------------------------------------------------------------------------------------------
