@@ -408,16 +408,20 @@ def test_cache_roundtrip(tmp_path, monkeypatch):
     fs = FieldSettings(bins=8)
     a = load_or_build_manifold(hand, s, fs, mu=MU)
     files = sorted(p.name for p in (tmp_path / "reachability").iterdir() if p.suffix != ".lock")
-    assert len(files) == 2 and all(f.endswith(".npz") for f in files)
+    # the samples, the distance field and the exact query's partition
+    assert len(files) == 3 and all(f.endswith(".npz") for f in files)
 
     def no_build(*args, **kwargs):
         raise AssertionError("rebuilt although cached")
 
     monkeypatch.setattr(reach, "sample_manifold", no_build)
     monkeypatch.setattr(reach, "build_distance_field", no_build)
+    monkeypatch.setattr(reach, "build_partition", no_build)
     b = load_or_build_manifold(hand, s, fs, mu=MU)
     for f in ("codes", "joints", "positions", "normals"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    for f in ("codes", "index", "lo", "hi", "split_axis", "split_value"):  # the partition, from disk
+        np.testing.assert_array_equal(np.asarray(getattr(a.partition, f)), np.asarray(getattr(b.partition, f)))
     np.testing.assert_array_equal(np.asarray(a.field.values), np.asarray(b.field.values))
     assert a.key == b.key
     with pytest.raises(AssertionError, match="rebuilt"):  # other settings: another key
