@@ -11,25 +11,28 @@ The grasp holds if in every direction the object's centre of mass stays within
 ``max_rotation_deg`` (the squeeze itself may settle the object by a few millimetres; that
 shift is reported as ``settle_shift``).
 
-The simulation is deterministic, so the six runs share their first two phases exactly: the
-MJX kernel closes the hand once and forks the squeezed state into the six loaded holds (one
-``vmap``), while :func:`dynamic_test_mujoco`, the plain-MuJoCo reference and the replay of a
-saved batch, resets and replays every direction literally.
+The simulation is deterministic, so the six runs share their first two phases exactly: both
+implementations close the hand once and fork the squeezed state into the six loaded holds, the
+MJX kernel in one ``vmap``, :func:`dynamic_test_mujoco` (plain MuJoCo, float64, also the replay
+of a saved batch) in ``mujoco.rollout`` calls from the squeezed state and its solver warmstart.
 
 Shapes: C grasps, J hand joints, U actuators.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import io
+import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import rollout
 
 from fsjax._batch import chunked_calls, replicate
 
@@ -253,41 +256,97 @@ def squeeze_mujoco(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos
     return start
 
 
-def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
-                        ctrl_squeeze):
-    """The same test in plain MuJoCo, every direction reset and replayed (host, float64).
+# Worker threads of the plain-MuJoCo test, one MjData each; the results do not depend on it.
+MUJOCO_THREADS = os.cpu_count() or 1
 
-    Returns (displacement (C,6), rotation (C,6), settle (C,)) like :func:`make_dynamic_kernel`;
-    a direction whose object has clearly left (10 x the displacement limit) stops early.
-    """
+# What each rollout step sets: the position targets, the load and the hand's base pose.
+_CONTROL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
+                    | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+_FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+
+
+def _object_com(ds: DynamicScene, qpos: np.ndarray) -> np.ndarray:
+    """(..., 3) object centre of mass of scene ``qpos (..., nq)``, as ``mj_kinematics`` places it."""
+    m, a = ds.model, ds.object_qpos_adr
+    q = qpos[..., a + 3:a + 7] / np.linalg.norm(qpos[..., a + 3:a + 7], axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    rot = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                    np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                    np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    return qpos[..., a:a + 3] + rot @ m.body_ipos[ds.object_body]
+
+
+def _pack(ds: DynamicScene, d: mujoco.MjData, spec: int) -> np.ndarray:
+    """The ``spec`` state of ``d`` as one vector."""
+    out = np.empty(mujoco.mj_stateSize(ds.model, spec))
+    mujoco.mj_getState(ds.model, d, out, spec)
+    return out
+
+
+def _one_grasp(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+               ctrl_squeeze):
+    """(displacement (6,), rotation (6,), settle) of one grasp: one squeeze rollout, then the six
+    loaded holds forked from its final state (warmstart included, so each equals a re-squeeze)."""
     m = ds.model
-    s = ds.settings
-    _, _, nh = s.steps(m.opt.timestep)
-    C = len(hand_pos)
+    ob, oadr, nq = ds.object_body, ds.object_qpos_adr, m.nq
+    _, _, nh = ds.settings.steps(m.opt.timestep)
+    mujoco.mj_resetData(m, d)
+    d.qpos[ds.hand_qpos_adr] = qpos_pregrasp
+    d.mocap_pos[0], d.mocap_quat[0] = hand_pos, hand_quat
+    start = _pack(ds, d, _FULL)
+    schedule = ds.control_schedule(ctrl_pregrasp, ctrl_grasp, ctrl_squeeze)
+    controls = []
+    for u in schedule:
+        d.ctrl[:] = u
+        controls.append(_pack(ds, d, _CONTROL_SPEC))
+    squeeze, _ = rollout.rollout(m, d, start, np.stack(controls)[None], control_spec=_CONTROL_SPEC)
+    warmstart = d.qacc_warmstart.copy()  # the data is left at the rollout's last step
+    squeezed = squeeze[0, -1]
+    loads = []
+    for direction in DIRECTIONS:
+        d.xfrc_applied[ob, :3] = ds.load * direction
+        loads.append(_pack(ds, d, _CONTROL_SPEC))
+    hold, _ = rollout.rollout(m, d, squeezed, np.stack(loads)[:, None], control_spec=_CONTROL_SPEC, nstep=nh,
+                              initial_warmstart=warmstart)
+    qpos = hold[..., 1:1 + nq]  # (6, nh, nq): the FULLPHYSICS state is time, qpos, qvel, act...
+    # After each step, d.xipos is the pose that step started from: the squeezed one, then the hold's.
+    measured = np.concatenate([np.broadcast_to(squeezed[1:1 + nq], (len(DIRECTIONS), 1, nq)), qpos[:, :-1]], 1)
+    com0 = _object_com(ds, squeeze[0, -2, 1:1 + nq])  # the approach and squeeze take two steps or more
+    quat0 = squeezed[1 + oadr + 3:1 + oadr + 7]
+    disp = np.linalg.norm(_object_com(ds, measured) - com0, axis=-1)
+    q = qpos[..., oadr + 3:oadr + 7]
+    dot = np.abs(q @ quat0) / (np.linalg.norm(q, axis=-1) * np.linalg.norm(quat0))
+    rot = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    bad = ~(np.isfinite(disp) & np.isfinite(rot)).all(axis=1)
+    disp, rot = disp.max(axis=1), rot.max(axis=1)
+    disp[bad] = rot[bad] = np.inf
+    return disp, rot, float(np.linalg.norm(com0 - _object_com(ds, start[1:1 + nq])))
+
+
+def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+                        ctrl_squeeze, *, threads: int = MUJOCO_THREADS):
+    """The same test in plain MuJoCo (host, float64), ``mujoco.rollout`` on ``threads`` threads.
+
+    Returns (displacement (C,6), rotation (C,6), settle (C,)) like :func:`make_dynamic_kernel`.
+    """
+    args = [np.asarray(a, np.float64) for a in (hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+                                                 ctrl_squeeze)]
+    C = len(args[0])
     disp = np.zeros((C, len(DIRECTIONS)))
     rot = np.zeros((C, len(DIRECTIONS)))
     settle = np.zeros(C)
-    d = mujoco.MjData(m)
-    ob, oadr = ds.object_body, ds.object_qpos_adr
-    for c in range(C):
-        schedule = ds.control_schedule(ctrl_pregrasp[c], ctrl_grasp[c], ctrl_squeeze[c])
-        for k, direction in enumerate(DIRECTIONS):
-            start = squeeze_mujoco(ds, d, hand_pos[c], hand_quat[c], qpos_pregrasp[c], ctrl_pregrasp[c], schedule)
-            com0 = d.xipos[ob].copy()
-            quat0 = d.qpos[oadr + 3:oadr + 7].copy()
-            settle[c] = np.linalg.norm(com0 - start)
-            d.xfrc_applied[ob, :3] = ds.load * direction
-            dmax = rmax = 0.0
-            for _ in range(nh):
-                mujoco.mj_step(m, d)
-                q = d.qpos[oadr + 3:oadr + 7]
-                dot = abs(float(q @ quat0)) / (np.linalg.norm(q) * np.linalg.norm(quat0))
-                dmax = max(dmax, float(np.linalg.norm(d.xipos[ob] - com0)))
-                rmax = max(rmax, 2.0 * float(np.arccos(np.clip(dot, 0.0, 1.0))))
-                if not np.isfinite(dmax) or dmax > 10 * s.max_displacement:
-                    dmax = dmax if np.isfinite(dmax) else np.inf
-                    break  # clearly lost: nothing later brings it back under the limit
-            disp[c, k], rot[c, k] = dmax, rmax
+    n = max(1, min(int(threads), C))
+
+    def work(t):
+        d = mujoco.MjData(ds.model)
+        for c in range(t, C, n):
+            disp[c], rot[c], settle[c] = _one_grasp(ds, d, *(a[c] for a in args))
+
+    if n == 1:
+        work(0)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(n) as pool:
+            list(pool.map(work, range(n)))  # list(): a worker's exception is raised here
     return disp, rot, settle
 
 
