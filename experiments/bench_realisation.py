@@ -169,7 +169,7 @@ def main():
     rows["dynamic_mjx_steps_per_s"] = BD * steps / dd
     nm = min(BD, 4)
     t = time.perf_counter()
-    mj = D.dynamic_test_mujoco(ds, *[x[:nm] for x in states])
+    mj = D.dynamic_test_mujoco(ds, *[x[:nm] for x in states], threads=1)
     rows["dynamic_mujoco_per_s_1thread"] = nm / (time.perf_counter() - t)
     same = D._verdict(ds.settings, np.asarray(dout[0])[:nm], np.asarray(dout[1])[:nm]) == D._verdict(ds.settings, mj[0], mj[1])
     rows["dynamic_mjx_vs_mujoco_agree"] = int(same.sum())

@@ -247,7 +247,7 @@ def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene
     """The dynamic test of the ``accepted`` grasps, in order, until ``need`` of them hold;
     ``deliver(batch, rows)`` gets each chunk's grasps that held (``need`` in all).
 
-    Plain MuJoCo tests one grasp at a time: a first chunk of 4 (the first grasps come early),
+    Plain MuJoCo tests one grasp per thread: a first chunk of 4 (the first grasps come early),
     then a quarter more than are still needed; MJX, chunks of its compiled shape.  Returns
     the batch with the tested grasps' verdicts, (n,) held, and how many were tested."""
     held = np.zeros(len(batch), bool)
