@@ -453,8 +453,9 @@ def load_saved(folder) -> tuple[DynamicScene, dict]:
 
 def _replay_part(args):
     """One process's share of :func:`replay`: plain MuJoCo on the saved scene."""
-    folder, states = args
-    return _run(load_saved(folder)[0], states, False)
+    folder, states, threads = args
+    return dynamic_test_mujoco(load_saved(folder)[0], *[np.asarray(states[k], np.float64) for k in _STATE_KEYS],
+                               threads=threads)
 
 
 def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
@@ -478,7 +479,9 @@ def replay(folder, *, use_mjx: bool = False, rows=None, processes: int = 1):
             d_, r_, _ = _run(ds, states, True)
         else:
             parts = np.array_split(np.arange(idx.size), max(1, min(int(processes), idx.size)))
-            jobs = [(str(folder), {k: v[p] for k, v in states.items()}) for p in parts]
+            # the processes share the cores: each runs its share of the threads
+            threads = max(1, MUJOCO_THREADS // len(parts))
+            jobs = [(str(folder), {k: v[p] for k, v in states.items()}, threads) for p in parts]
             if len(jobs) == 1:
                 outs = [_run(ds, states, False)]
             else:
