@@ -13,46 +13,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import jax
-import mujoco
 import numpy as np
 
 import fsjax
 from fsjax import dynamic as D
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import dynamic_reference  # noqa: E402  (the tests' per-step loop)
 
-def baseline_mujoco(ds, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp, ctrl_squeeze):
+
+def baseline_mujoco(ds, *states):
     """The replaced implementation: one grasp, one direction, one ``mj_step`` at a time."""
-    m, s = ds.model, ds.settings
-    _, _, nh = s.steps(m.opt.timestep)
-    C = len(hand_pos)
-    disp = np.zeros((C, len(D.DIRECTIONS)))
-    rot = np.zeros((C, len(D.DIRECTIONS)))
-    settle = np.zeros(C)
-    d = mujoco.MjData(m)
-    ob, oadr = ds.object_body, ds.object_qpos_adr
-    for c in range(C):
-        schedule = ds.control_schedule(ctrl_pregrasp[c], ctrl_grasp[c], ctrl_squeeze[c])
-        for k, direction in enumerate(D.DIRECTIONS):
-            start = D.squeeze_mujoco(ds, d, hand_pos[c], hand_quat[c], qpos_pregrasp[c], ctrl_pregrasp[c], schedule)
-            com0 = d.xipos[ob].copy()
-            quat0 = d.qpos[oadr + 3:oadr + 7].copy()
-            settle[c] = np.linalg.norm(com0 - start)
-            d.xfrc_applied[ob, :3] = ds.load * direction
-            dmax = rmax = 0.0
-            for _ in range(nh):
-                mujoco.mj_step(m, d)
-                q = d.qpos[oadr + 3:oadr + 7]
-                dot = abs(float(q @ quat0)) / (np.linalg.norm(q) * np.linalg.norm(quat0))
-                dmax = max(dmax, float(np.linalg.norm(d.xipos[ob] - com0)))
-                rmax = max(rmax, 2.0 * float(np.arccos(np.clip(dot, 0.0, 1.0))))
-                if not np.isfinite(dmax) or dmax > 10 * s.max_displacement:
-                    dmax = dmax if np.isfinite(dmax) else np.inf
-                    break
-            disp[c, k], rot[c, k] = dmax, rmax
-    return disp, rot, settle
+    return dynamic_reference.reference_mujoco(ds, *states, early_stop=True)
 
 
 def main():

@@ -10,38 +10,9 @@ from fsjax import dynamic as D
 from fsjax.hand import barrett
 
 from cases import make_dynamic_case
+from dynamic_reference import reference_mujoco
 
 TOL = 1e-9  # float64 on both sides; only the centre of mass is computed differently
-
-
-def reference_mujoco(ds, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp, ctrl_squeeze):
-    """The protocol literally: every direction reset and squeezed again, one ``mj_step`` at a
-    time, every hold run to its end (so a dropped object's largest travel is comparable too)."""
-    m = ds.model
-    _, _, nh = ds.settings.steps(m.opt.timestep)
-    C = len(hand_pos)
-    disp = np.zeros((C, len(D.DIRECTIONS)))
-    rot = np.zeros((C, len(D.DIRECTIONS)))
-    settle = np.zeros(C)
-    d = mujoco.MjData(m)
-    ob, oadr = ds.object_body, ds.object_qpos_adr
-    for c in range(C):
-        schedule = ds.control_schedule(ctrl_pregrasp[c], ctrl_grasp[c], ctrl_squeeze[c])
-        for k, direction in enumerate(D.DIRECTIONS):
-            start = D.squeeze_mujoco(ds, d, hand_pos[c], hand_quat[c], qpos_pregrasp[c], ctrl_pregrasp[c], schedule)
-            com0 = d.xipos[ob].copy()
-            quat0 = d.qpos[oadr + 3:oadr + 7].copy()
-            settle[c] = np.linalg.norm(com0 - start)
-            d.xfrc_applied[ob, :3] = ds.load * direction
-            dmax = rmax = 0.0
-            for _ in range(nh):
-                mujoco.mj_step(m, d)
-                q = d.qpos[oadr + 3:oadr + 7]
-                dot = abs(float(q @ quat0)) / (np.linalg.norm(q) * np.linalg.norm(quat0))
-                dmax = max(dmax, float(np.linalg.norm(d.xipos[ob] - com0)))
-                rmax = max(rmax, 2.0 * float(np.arccos(np.clip(dot, 0.0, 1.0))))
-            disp[c, k], rot[c, k] = dmax, rmax
-    return disp, rot, settle
 
 
 @pytest.fixture(scope="module")
