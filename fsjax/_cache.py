@@ -46,6 +46,13 @@ def code_digest(*modules: str) -> str:
     return h.hexdigest()[:16]
 
 
+def atomic_savez(path: Path, **arrays) -> None:
+    """``np.savez`` to ``path`` through a temporary file: parallel processes never read a partial one."""
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 def array_digest(*arrays) -> str:
     """A short hash of arrays' shapes, dtypes and bytes."""
     h = hashlib.sha256()

@@ -252,8 +252,8 @@ def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene
     the batch with the tested grasps' verdicts, (n,) held, and how many were tested."""
     held = np.zeros(len(batch), bool)
     start = given = 0
-    step = dynamic.MJX_CHUNK if use_mjx else 4
     while start < accepted.size and given < need:
+        step = dynamic.MJX_CHUNK if use_mjx else (4 if start == 0 else max(4, int(np.ceil(1.25 * (need - given)))))
         part = accepted[start:start + step]
         sub = dynamic.dynamic_test(_take(batch, part), rz, scene, use_mjx=use_mjx)
         batch = _scatter(batch, part, sub.realised)
@@ -263,7 +263,6 @@ def _dynamic_until(batch: GraspBatch, accepted: np.ndarray, need: int, rz, scene
             deliver(batch, new)
             given += new.size
         start += part.size
-        step = dynamic.MJX_CHUNK if use_mjx else max(4, int(np.ceil(1.25 * (need - given))))
     return batch, held, start
 
 

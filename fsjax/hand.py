@@ -338,9 +338,14 @@ class Hand:
         object.__setattr__(self, "symmetries", perms)
 
     @cached_property
+    def mjcf_digest(self) -> str:
+        """A short hash of the hand's MJCF file."""
+        return hashlib.sha256(Path(self.mjcf_path).read_bytes()).hexdigest()[:16]
+
+    @cached_property
     def digest(self) -> str:
         """A short hash of everything that defines the hand: its MJCF file, coupling and ranges."""
-        return cache_key(name=self.name, mjcf=hashlib.sha256(Path(self.mjcf_path).read_bytes()).hexdigest(),
+        return cache_key(name=self.name, mjcf=self.mjcf_digest,
                          arrays=array_digest(self.lower, self.upper, self.coupling, self.coupling_offset,
                                              self.actuator_coupling, self.grasp_lower, self.grasp_upper),
                          names=[self.actuated, self.joint_names, self.actuator_names, self.site_names],

@@ -27,18 +27,15 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
-import hashlib
-import os
 import time
 from functools import partial
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fsjax._cache import cache_dir, cache_key, code_digest
+from fsjax._cache import atomic_savez, cache_dir, cache_key, code_digest
 from fsjax.hand import Hand
 
 __all__ = [
@@ -418,21 +415,11 @@ def sample_manifold(hand: Hand, settings: ReachabilitySettings = ReachabilitySet
     }
 
 
-def _mjcf_digest(hand: Hand) -> str:
-    return hashlib.sha256(Path(hand.mjcf_path).read_bytes()).hexdigest()[:16]
-
-
 def _manifold_key(hand: Hand, settings: ReachabilitySettings, mu: float) -> str:
     s = dataclasses.asdict(settings)  # batch included: it sets the order of the draws
-    return cache_key(hand=hand.name, mjcf=_mjcf_digest(hand), coupling=hand.coupling.tolist(),
+    return cache_key(hand=hand.name, mjcf=hand.mjcf_digest, coupling=hand.coupling.tolist(),
                      lower=hand.grasp_lower.tolist(), upper=hand.grasp_upper.tolist(), settings=s,
                      mu=float(mu), version=MANIFOLD_VERSION)
-
-
-def _atomic_savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def _field_grid(codes: np.ndarray, settings: FieldSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -706,7 +693,7 @@ def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> Rea
         if verbose:
             print(f"building reachability manifold {path.name}", flush=True)
         data = sample_manifold(hand, settings, mu=mu, verbose=verbose)
-        _atomic_savez(path, **{k: (v.astype(np.float32) if k != "joints" and v.ndim else v)
+        atomic_savez(path, **{k: (v.astype(np.float32) if k != "joints" and v.ndim else v)
                                for k, v in data.items()})
     fdata = None
     if field is not None:
@@ -721,7 +708,7 @@ def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> Rea
             if verbose:
                 print(f"building distance field {fpath.name}", flush=True)
             fdata = build_distance_field(data["codes"], field)
-            _atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
+            atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
     # the exact query's k-d partition, built once (about 1 s on a CPU for 2^20 samples)
     ppath = folder / f"{hand.name}_{key}_partition_{LEAF_SIZE}_{code_digest('reachability')}.npz"
     if ppath.exists():
@@ -729,7 +716,7 @@ def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> Rea
             pdata = {k: z[k] for k in z.files}
     else:
         pdata = build_partition(np.asarray(data["codes"], np.float32), LEAF_SIZE)
-        _atomic_savez(ppath, **pdata)
+        atomic_savez(ppath, **pdata)
     return _to_device(data, fdata, hand, settings, field, key, mu, pdata)
 
 

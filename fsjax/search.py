@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -55,7 +54,7 @@ import numpy as np
 
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_multiple, to_host
-from fsjax._cache import persistent_jit
+from fsjax._cache import array_digest, atomic_savez, cache_dir, cache_key, code_digest, persistent_jit
 from fsjax import reachability as _reach
 from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
 
@@ -640,8 +639,6 @@ def load_or_build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
     """:func:`build_memo`, cached on disk (``cache_dir("memo")``): keyed by the hierarchy, the
     object's centre, scale and μ, the manifold's key, the settings, the backend (float32 sums
     round differently there) and the source of the modules that compute Q and R."""
-    from fsjax._cache import array_digest, cache_dir, cache_key, code_digest
-
     memo_tuples = _check_memo_tuples(memo_tuples)
     arrays = array_digest(data.positions, data.normals, data.size, data.child_start, data.child_count,
                           data.nbr_start, data.nbr_count, data.center, data.mu, data.torque_scale)
@@ -658,9 +655,7 @@ def load_or_build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
     data = build_memo(data, num_fingers, memo_tuples, settings)
     tables = {f"{name}_{i}": np.asarray(getattr(m, name)) for i, m in enumerate(data.memo)
               for name in ("quality", "residual")}
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, levels=len(data.memo), **tables)
-    os.replace(tmp, path)  # atomic: parallel processes never read a partial file
+    atomic_savez(path, levels=len(data.memo), **tables)
     return data
 
 
