@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -115,6 +116,11 @@ class PersistentJit:
     def lower(self, *args, **kwargs):
         return self._jit.lower(*args, **kwargs)
 
+    def programs(self) -> int:
+        """How many programs this function holds: signatures exported or loaded, and those
+        the plain jit traced."""
+        return sum(call is not None for call, _ in self._loaded.values()) + self._jit._cache_size()
+
     def __call__(self, *args, **kwargs):
         import warnings
 
@@ -129,8 +135,11 @@ class PersistentJit:
             return self._jit(*args, **kwargs)
         avals = [(tuple(np.shape(x)), str(x.dtype if hasattr(x, "dtype") else np.result_type(x)),
                   bool(getattr(x, "weak_type", False))) for x in leaves]
+        tree = _tree_key(in_tree)
+        if tree is None:  # static data whose content the key cannot name
+            return self._jit(*args, **kwargs)
         key = cache_key(name=self._name, code=all_code_digest(), identity=self._identity,
-                        static=repr(sorted(static.items())), tree=str(in_tree), avals=avals,
+                        static=repr(sorted(static.items())), tree=tree, avals=avals,
                         backend=jax.default_backend(), jax=jax.__version__)
         if key not in self._loaded:
             self._loaded[key] = self._load_or_export(key, static, in_tree, leaves)
@@ -176,6 +185,34 @@ class PersistentJit:
         tmp.write_bytes(pickle.dumps((bytes(blob), box["tree"])))
         tmp.replace(path)  # atomic: a concurrent process reads the old file or the new one
         return jax.jit(exported.call), box["tree"]
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def _tree_key(treedef) -> str | None:
+    """A key of a pytree's structure that is the same in every process: its text, with the
+    NumPy arrays held as static data (MJX's models keep some) named by their bytes rather than
+    their address.  None when other static objects print only their address."""
+    arrays, unknown = [], [0]
+
+    def walk(node):
+        data = node.node_data()
+        if data is not None:
+            for x in (data[1] if isinstance(data[1], (tuple, list)) else (data[1],)):
+                a = x if isinstance(x, np.ndarray) else getattr(x, "array", None)
+                if isinstance(a, np.ndarray):
+                    arrays.append(a)
+                elif _ADDRESS.search(repr(x)):
+                    unknown[0] += 1
+        for child in node.children():
+            walk(child)
+
+    walk(treedef)
+    text = str(treedef)
+    if unknown[0] or len(_ADDRESS.findall(text)) != len(arrays):
+        return None
+    return _ADDRESS.sub("", text) + array_digest(*arrays)
 
 
 def _exportable(leaves) -> bool:

@@ -86,3 +86,50 @@ def test_export_switched_off_and_a_corrupt_file_is_replaced(tmp_path):
     path.write_bytes(b"not a pickle")
     again = _run(tmp_path)  # warns, exports again, same result
     assert again["total"] == first["total"] and path.read_bytes() != b"not a pickle"
+
+
+class _Wrapped:
+    """A NumPy array held as a pytree's static data, as MJX's models hold some."""
+
+    def __init__(self, array):
+        self.array = np.asarray(array)
+
+    def __hash__(self):
+        return hash(self.array.tobytes())
+
+    def __eq__(self, other):
+        return isinstance(other, _Wrapped) and np.array_equal(self.array, other.array)
+
+
+class _Model(NamedTuple):
+    x: object
+    table: _Wrapped
+
+
+def _register_model():
+    import jax
+
+    jax.tree_util.register_pytree_node(_Model, lambda m: ((m.x,), (m.table,)), lambda aux, ch: _Model(ch[0], aux[0]))
+
+
+_register_model()
+
+
+def test_tree_key_names_static_arrays_by_content_not_address():
+    import jax
+
+    from fsjax import _cache
+
+    key = lambda table: _cache._tree_key(jax.tree_util.tree_structure(_Model(np.zeros(2), _Wrapped(table))))
+    a, b, c = key([1, 2, 3]), key([1, 2, 3]), key([1, 2, 4])
+    assert a is not None and "0x" not in a
+    assert a == b and a != c  # two objects of one content share a key; another content does not
+
+    class Opaque:  # static data that prints only its address: no key, the plain jit serves it
+        def __hash__(self):
+            return 0
+
+        def __eq__(self, other):
+            return isinstance(other, Opaque)
+
+    assert _cache._tree_key(jax.tree_util.tree_structure(_Model(np.zeros(2), Opaque()))) is None

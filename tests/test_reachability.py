@@ -30,7 +30,8 @@ def manifolds():
     """Small manifolds (built once per module) of every test hand, with a small field."""
     out = {}
     for name, make in HANDS.items():
-        settings = ReachabilitySettings(num_samples=6000 if name == "barrett" else 3000,
+        # synthetic_4's force closure (the K >= 4 walk) costs most: one round of candidates
+        settings = ReachabilitySettings(num_samples={"barrett": 6000, "synthetic_2": 3000}.get(name, 1000),
                                         batch=8192)
         out[name] = build_manifold(make(), settings, FieldSettings(bins=6), mu=MU)
     return out

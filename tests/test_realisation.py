@@ -375,14 +375,14 @@ def test_dynamic_kernel_is_shared_by_scenes_of_one_structure(dynamic_case, hand)
     rz, ds, _ = dynamic_case
     other = R.Realiser.build(hand, _block(zc=0.14, spheres=24), rz.settings)
     ds2 = D.DynamicScene.build(other, SceneSettings(), ds.settings)
-    before = D._dynamic_batch._cache_size()
+    before = D._dynamic_batch.programs()
     # the shapes of the test above, whose compile this reuses
     C = DYNAMIC_ROWS
     args = [np.zeros((C, 3)), np.tile([1.0, 0, 0, 0], (C, 1)), np.zeros((C, 8)), np.zeros((C, 7)), np.zeros((C, 7)),
             np.zeros((C, 7))]
     for scene in (ds, ds2):
         D.make_dynamic_kernel(scene)(*[jnp.asarray(a, jnp.float32) for a in args])
-    assert D._dynamic_batch._cache_size() - before <= 1
+    assert D._dynamic_batch.programs() - before <= 1
 
 
 def test_implicit_gradient_matches_central_differences(ball_rz, consistent):
