@@ -13,18 +13,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
+import dynamic_reference  # the tests' per-step loop
+
 import fsjax
 from fsjax import dynamic as D
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import dynamic_reference  # noqa: E402  (the tests' per-step loop)
 
 
 def baseline_mujoco(ds, *states):

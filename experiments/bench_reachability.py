@@ -132,7 +132,7 @@ def main(argv=None) -> dict:
         fn = lambda: jax.block_until_ready(  # noqa: E731
             reach.query_exact(man, q, method="brute", mode=mode))
         sec, (r, i) = timed(fn, args.repeats)
-        qb, mb = reach._blocks(queries, man.size, reach.DEFAULT_BLOCK_BYTES, mode)
+        qb, mb = reach._blocks(queries, man.size, reach.DEFAULT_BLOCK_BYTES)
         result["exact"][mode] = {"seconds": sec, "pairs_per_second": brute_pairs / sec,
                                  "q_block": qb, "m_block": mb, "pairs_evaluated": brute_pairs}
         print(f"exact [{mode:6s}] {queries} x {man.size}: {sec:.3f} s "

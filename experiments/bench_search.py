@@ -5,7 +5,7 @@
 
 Times :func:`fsjax.search.run_chains` (4 levels x 100 iterations per chain, the paper's
 settings) on the bunny at r1 after a warm-up compile, and the sequential numpy reference of
-Alg. 1 (tests/search_reference.py) on a few chains in the same run, as a ratio.
+Alg. 1 (experiments/search_reference.py) on a few chains in the same run, as a ratio.
 """
 
 from __future__ import annotations
@@ -14,21 +14,19 @@ import argparse
 import dataclasses
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-import provenance  # noqa: E402  (experiments/provenance.py)
+import provenance  # experiments/provenance.py
+
+import fsjax
+from fsjax import search
+from fsjax.quality import BARRIERS, QualitySettings
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-import fsjax  # noqa: E402
-from fsjax import search  # noqa: E402
-from fsjax.quality import BARRIERS, QualitySettings  # noqa: E402
 
 
 def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:

@@ -9,7 +9,7 @@ reachability manifold) in the same process.
 The sequential side takes one chain and one grasp at a time, in plain numpy / scipy and plain
 MuJoCo (the host counterpart of the library's kernels):
 
-* Alg. 1 is the reference of the tests (``tests/search_reference.py``), fed numpy uniforms and
+* Alg. 1 is the reference of the tests (``experiments/search_reference.py``), fed numpy uniforms and
   a θ oracle: qhull's exact Q (``fsjax.quality.l1_quality_exact``) minus α times the fast
   residual, read from the manifold's distance field by a numpy simplex lookup (the search's own
   θ, in float64).  Each tuple's θ is kept in a dict, the host counterpart of the search's memo
@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -66,15 +65,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import provenance  # experiments/provenance.py
+import search_reference  # the numpy Alg. 1 of the tests
+
+import fsjax
+from fsjax import dynamic, evaluation, quality, realisation, reachability, search
+from fsjax.grasps import Reason
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-import search_reference  # noqa: E402  (the numpy Alg. 1 of the tests)
-
-import fsjax  # noqa: E402
-from fsjax import dynamic, evaluation, quality, realisation, reachability, search  # noqa: E402
-from fsjax.grasps import Reason  # noqa: E402
 
 STAGES = ("search", "check", "realise", "dynamic")
 

@@ -162,10 +162,8 @@ class QualitySettings:
             fusing recomputes only per-axis terms) and "values" (the 896 candidate values
             before their min).  Fused: fewer bytes moved, more flops; the values are the
             same up to rounding (bit-identical on the CPU).  () fuses everything; None (the
-            default) picks by backend: () on the CPU, where it measured 2.5x faster than
-            all three (the Q bound of 4,096 bunny triples, 0daa207), all three elsewhere,
-            the fastest on the H100 (the search of 1e5 chains: 1.647 s, against 1.66-1.86 s
-            for fusing some or all; experiments/results/gpu/README.md, session 6).
+            default) picks by backend: () on the CPU and all three elsewhere, the faster on
+            each (experiments/results/design_notes.md).
         seed: seed of the fixed directions (a trace-time constant, not a PRNG key).
     """
 
@@ -523,11 +521,6 @@ def _cone_directions(num_edges: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     v1 = np.stack([np.zeros(E), -np.sin(a), np.cos(a)], -1)
     v2 = np.stack([-np.ones(E), np.cos(a), np.sin(a)], -1)
     return d, v1, v2
-
-
-def _mv(M: jax.Array, v: jax.Array) -> jax.Array:
-    """M v for a small matrix, as multiply-and-sum (fused; never a batched GEMV)."""
-    return jnp.sum(M * v[..., None, :], axis=-1)
 
 
 def _inv3(F: jax.Array) -> jax.Array:
@@ -1168,7 +1161,7 @@ def _min_norm_steps(settings: QualitySettings, warm: bool) -> int:
     return steps
 
 
-def _finish_one(b: QualityBound, need, settings: QualitySettings, num_edges: int) -> jax.Array:
+def _finish_one(b: QualityBound, need, settings: QualitySettings) -> jax.Array:
     """Q from its :class:`QualityBound`: the gated min-norm part where ``need`` and undecided.
 
     Where ``need`` is False an undecided grasp keeps its bound (>= Q); a caller that passes
@@ -1194,7 +1187,7 @@ def _hull_quality_one(
     per-contact part.
     """
     b = _hull_bound_one(W, num_edges, dirs, settings, levers, tables)
-    return _finish_one(b, True, settings, num_edges)
+    return _finish_one(b, True, settings)
 
 
 # Under vmap the gated min-norm part solves the grasps that need it in chunks of a fraction of
@@ -1376,7 +1369,7 @@ def quality_finish(bound: QualityBound, need=True, num_edges: int = 8,
     need = jnp.broadcast_to(jnp.asarray(need, bool), batch)
     flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[len(batch):]), bound)
     with jax.default_matmul_precision("highest"):
-        q = jax.vmap(lambda b, n: _finish_one(b, n, settings, num_edges))(flat, need.reshape(-1))
+        q = jax.vmap(lambda b, n: _finish_one(b, n, settings))(flat, need.reshape(-1))
     return q.reshape(batch)
 
 

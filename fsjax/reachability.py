@@ -446,7 +446,7 @@ def _field_exact(codes: np.ndarray, lo, step, bins: int) -> np.ndarray:
         stop = min(start + chunk, total)
         nodes = jnp.asarray(_grid_nodes(lo, step, bins, start, stop), jnp.float32)
         mode = _default_mode()
-        qb, mb = _blocks(stop - start, len(codes), DEFAULT_BLOCK_BYTES, mode)
+        qb, mb = _blocks(stop - start, len(codes), DEFAULT_BLOCK_BYTES)
         out[start:stop] = np.asarray(_nearest_kernel(samples, nodes, qb, mb, mode)[0])
     return out
 
@@ -729,15 +729,13 @@ def _default_mode() -> str:
     return "dot" if jax.default_backend() == "cpu" else "fused"
 
 
-def _blocks(num_queries: int, num_samples: int, budget_bytes: int,
-            mode: str | None = None) -> tuple[int, int]:
+def _blocks(num_queries: int, num_samples: int, budget_bytes: int) -> tuple[int, int]:
     """Tile sizes (queries, samples) with q_block * m_block * 4 bytes <= budget.
 
     On CPU tiles stay small (at most 256 x 2048: a tile that fits the caches is several times
     faster there); elsewhere they are as large as the budget allows (up to 2^16 x 16384),
-    for parallelism.  ``mode`` is accepted for symmetry; the sizes depend on the backend.
+    for parallelism.
     """
-    del mode
     if budget_bytes < 4 * SUB_BLOCK:
         raise ValueError(f"block budget {budget_bytes} bytes is below one sub-block")
     cpu = jax.default_backend() == "cpu"
@@ -1069,7 +1067,7 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
     mode = mode or _default_mode()
     if mode not in ("fused", "dot"):
         raise ValueError(f"unknown exact-query mode {mode!r} (fused, dot)")
-    qb, mb = _blocks(flat.shape[0], manifold.size, block_bytes, mode)
+    qb, mb = _blocks(flat.shape[0], manifold.size, block_bytes)
     residual, index = _nearest_kernel(manifold.codes, flat, qb, mb, mode)
     return residual.reshape(lead), index.reshape(lead)
 

@@ -438,9 +438,8 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
         state, info = refine(state, level, k_steps)
         traces.append(info)
     # The other levels: one scan, the level a traced (unbatched) index, so the lax.cond stays
-    # a conditional under vmap and the top level skips the extension.  (Without memo tables,
-    # taking the top level out of the scan instead compiled another copy of the step: 23-32 s
-    # against 20 s, and ran 20 % slower, on the 2-core CPU at 64 chains.)
+    # a conditional under vmap and the top level skips the extension (taking the top level out
+    # of the scan compiles a second copy of the step: experiments/results/design_notes.md).
     order = list(range(top - static, -1, -1))
     if order:
         xs = (jnp.asarray(order, jnp.int32), jnp.stack([per_level[lv][0] for lv in order]),
