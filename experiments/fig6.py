@@ -3,6 +3,7 @@
     python experiments/fig6.py --out experiments/results                 # the full sizes (GPU)
     python experiments/fig6.py --quick --out /tmp/fig6                   # small sizes (CPU)
     python experiments/fig6.py --mu 1.0 --cases bunny:r1,cup:r2          # some rows, another μ
+    python experiments/fig6.py --table experiments/results/fig6.json     # the README's table
 
 For every (object, radius, μ) :func:`fsjax.evaluation.run_pipeline` runs C chains of Alg. 1
 with up to ``max_rounds`` restarts, realisation in the final check (so an accepted grasp is a
@@ -103,6 +104,39 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
     return row
 
 
+def table(result: dict, mu: float) -> str:
+    """The README's table of a fig6 JSON at one μ: ours beside the paper's, each of the issue's
+    targets (accepted >= 95 % of chains, Stable >= 95 %, Dynamic >= 90 %, rounds at or below the
+    paper's) marked where missed."""
+    lines = ["| object | r | units (paper) | accepted / chains | Stable % (paper) | Dynamic % (tested) | "
+             "Rounds (paper) | s / round: batch, per chain (paper, one run) | missed |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    order = {(o, r): i for i, (o, r) in enumerate(PAPER)}
+    rows = sorted((r for r in result["rows"] if abs(r["mu"] - mu) < 1e-9),
+                  key=lambda r: order.get((r["object"], r["radius"]), 99))
+    for r in rows:
+        units, stable, rounds, seconds = PAPER.get((r["object"], r["radius"]), (None,) * 4)
+        acc, chains = r.get("accepted", 0), r["chains"]
+        missed = []
+        if acc < 0.95 * chains:
+            missed.append("accepted")
+        if not acc:
+            lines.append(f"| {r['object']} | {r['radius']} | {r.get('units', 0)} ({units}) | 0 / {chains} | – ({stable}) "
+                         f"| – | – ({rounds}) | – ({seconds}) | {r.get('note') or 'accepted'} |")
+            continue
+        if r["stable_pct"] < 95:
+            missed.append("stable")
+        if not r["dynamic_pct"] >= 90:
+            missed.append("dynamic")
+        if rounds is not None and r["rounds"] > rounds:
+            missed.append("rounds")
+        lines.append(f"| {r['object']} | {r['radius']} | {r['units']} ({units}) | {acc} / {chains} | "
+                     f"{r['stable_pct']:.0f} ({stable}) | {r['dynamic_pct']:.1f} ({r.get('dynamic_tested', acc)}) | "
+                     f"{r['rounds']:.2f} ({rounds}) | {r['time_per_round_s']:.1f}, {r['time_per_round_s'] / chains:.3f} ({seconds}) | "
+                     f"{', '.join(missed) or '–'} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
@@ -113,7 +147,12 @@ def main(argv=None):
     ap.add_argument("--dynamic-sample", type=int, default=None,
                     help="run the dynamic test on this many accepted grasps per row, spread evenly")
     ap.add_argument("--seed", type=int, default=None, help="seed of the search's keys (default 0)")
+    ap.add_argument("--table", type=Path, default=None,
+                    help="print the markdown table of this fig6 JSON at the first --mu, run nothing")
     args = ap.parse_args(argv)
+    if args.table:
+        print(table(json.loads(args.table.read_text()), float(args.mu[0])))
+        return
     fsjax.enable_compilation_cache()
     s = QUICK if args.quick else Fig6Settings()
     if args.chains:
