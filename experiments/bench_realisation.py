@@ -127,7 +127,7 @@ def main():
     h = 0.1
 
     def grads(t, p_, q_):
-        prob = R.Problem(t, p_, q_)
+        prob = R.Candidate(t, p_, q_)
         st = R.align(rz, prob)
         z = jnp.zeros(n, jnp.float32)
         c = R._closure_at(rz, prob, st, z)[1]

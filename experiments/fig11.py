@@ -91,7 +91,7 @@ def scan_row(obj: str, view: str, cloud: pointcloud.PointCloud, s: ScanSettings)
     except NoUnitsError as error:
         return dict(row, units=0, accepted=0, note=str(error), wall_s=time.perf_counter() - t0)
     row["units"] = len(problem.space)
-    planner = realisation.prepare(problem, object_settings=ObjectSettings(denoise=s.denoise if s.noise > 0 else 0))
+    planner = realisation.for_problem(problem, object_settings=ObjectSettings(denoise=s.denoise if s.noise > 0 else 0))
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains,
                                   settings=search.SearchSettings(max_iter=s.max_iter), max_rounds=s.max_rounds,
                                   run_dynamic=False, realiser=planner)
@@ -100,7 +100,7 @@ def scan_row(obj: str, view: str, cloud: pointcloud.PointCloud, s: ScanSettings)
                funnel=fig["funnel"], note=res.batch.stats.get("message", ""))
     acc = np.flatnonzero(res.batch.accepted)
     if acc.size:
-        rz_true = realisation.prepare(true_problem)
+        rz_true = realisation.for_problem(true_problem)
         executed = realisation.realise_batch(evaluation._take(res.batch, acc), rz_true, problem.manifold)
         r = executed.realised
         row["stable_pct"] = 100.0 * float(np.mean(r["force_closed"]))

@@ -62,10 +62,10 @@ def main(argv=None):
 
     # Realise the best chain's hypothesis (realise picks its candidate), then replay that
     # candidate with the trace of its optimisation.
-    rz = realisation.prepare(problem)
+    rz = realisation.for_problem(problem)
     chosen = realisation.realise(rz, problem.manifold, pos, nrm)
     sample, perm = int(chosen["sample"][0]), chosen["perm"][0]
-    traced = jax.jit(lambda a, b, c: realisation.realise_traced(rz, realisation.Problem(a, b, c)))
+    traced = jax.jit(lambda a, b, c: realisation.realise_traced(rz, realisation.Candidate(a, b, c)))
     outcome, rho = traced(jnp.asarray(pos[0][perm], jnp.float32),
                           jnp.asarray(np.asarray(problem.manifold.positions)[sample], jnp.float32),
                           jnp.asarray(np.asarray(problem.manifold.joints)[sample], jnp.float32))

@@ -738,7 +738,7 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     problem = search.prepare(s.object, radius=s.radius, mu=s.mu)
-    rz = realisation.prepare(problem, settings=realisation.THROUGHPUT_SETTINGS)
+    rz = realisation.for_problem(problem, settings=realisation.THROUGHPUT_SETTINGS)
     ds = dynamic.DynamicScene.build(rz)
     result.update(prepare_s=time.perf_counter() - t0, units=len(problem.space), level_sizes=list(problem.level_sizes),
                   manifold_samples=problem.manifold.size)

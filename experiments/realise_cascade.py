@@ -30,7 +30,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     problem = fsjax.prepare(args.object, radius=args.radius)
-    rz = realisation.prepare(problem)
+    rz = realisation.for_problem(problem)
     batch = search.synthesize(problem, jax.random.PRNGKey(0), args.chains, None, search.SearchSettings(max_iter=20),
                               max_rounds=1)
     pos, nrm = np.asarray(batch.positions), np.asarray(batch.normals)

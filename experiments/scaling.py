@@ -460,7 +460,7 @@ def main(argv=None):
         rec.update(extra)
         if sweep == "units" and checked is not None:
             if rz is None:
-                rz = realisation.prepare(base, settings=realisation.THROUGHPUT_SETTINGS)  # the same object throughout
+                rz = realisation.for_problem(base, settings=realisation.THROUGHPUT_SETTINGS)  # the same object throughout
                 kernels = realisation.Kernels.build(rz)
             rec.update(realise_record(job.problem, rz, kernels, checked, s, warm))
             warm = False

@@ -29,7 +29,7 @@ def main(argv=None):
     s = fig11.QUICK
     kw = dict(radius=s.radius, mu=s.mu, pad_units=s.pad_units, memo_tuples=s.memo_tuples)
     mesh = pointcloud.load_mesh(args.object)
-    rz_true = realisation.prepare(search.prepare(args.object, **kw))
+    rz_true = realisation.for_problem(search.prepare(args.object, **kw))
     for noise in (0.001, 0.0):
         cloud = pointcloud.virtual_scan(mesh, fig11.cameras(mesh, fig11.AXES, s.distance), noise=noise,
                                         pixels=s.pixels)
@@ -37,7 +37,7 @@ def main(argv=None):
         batch = search.synthesize(problem, jax.random.PRNGKey(0), s.chains, None,
                                   search.SearchSettings(max_iter=s.max_iter), max_rounds=1)
         ok = batch.reason == Reason.ACCEPTED
-        for name, rz in (("scan model", realisation.prepare(problem)), ("true model", rz_true)):
+        for name, rz in (("scan model", realisation.for_problem(problem)), ("true model", rz_true)):
             out = realisation.realise(rz, problem.manifold, batch.positions[ok], batch.normals[ok])
             codes, counts = np.unique(out["reason"], return_counts=True)
             print(f"{args.object}, noise {1e3 * noise:g} mm, {name}: {int(ok.sum())} hypotheses,",

@@ -122,7 +122,7 @@ def holds(problem, found: dict, *, max_realise: int = 2048, seed: int = 0) -> di
     held per second of the whole path (search, check, realisation, dynamic test) and the
     distinct held grasps (unit sets).
     """
-    rz = realisation.prepare(problem, settings=realisation.THROUGHPUT_SETTINGS)
+    rz = realisation.for_problem(problem, settings=realisation.THROUGHPUT_SETTINGS)
     kernels = realisation.Kernels.build(rz)
     ds = dynamic.DynamicScene.build(rz, None, dynamic.DynamicSettings())
     use_mjx = jax.default_backend() != "cpu"

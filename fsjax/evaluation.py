@@ -71,7 +71,7 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     accelerator, plain MuJoCo on the CPU, where it is faster; both give the same verdicts).
     An object the hand cannot grasp at all (``realisation.size_problem``) is not searched: every
     chain gets ``Reason.SIZE`` and the batch says why.  ``realiser``: one prepared for this
-    problem (:func:`fsjax.realisation.prepare`) to reuse; ``realisation_settings`` and ``mesh``
+    problem (:func:`fsjax.realisation.for_problem`) to reuse; ``realisation_settings`` and ``mesh``
     are then not read.  ``enough``: stop restarting once this many chains are accepted
     (:func:`fsjax.search.synthesize`).  ``dynamic_sample``: run the dynamic test on at most this
     many accepted grasps, spread evenly over them (``funnel["dynamic_tested"]`` says how many;
@@ -79,7 +79,7 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     """
     times = {}
     t0 = time.perf_counter()
-    rz = realiser or realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
+    rz = realiser or realisation.for_problem(problem, settings=realisation_settings, mesh=mesh)
     kernels = realisation.Kernels.build(rz)
     times["prepare_realisation"] = time.perf_counter() - t0
     problem_text = realisation.size_problem(rz)
@@ -181,7 +181,7 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     if block < 1 or max_chains < 1:
         raise ValueError(f"block and max_chains must be >= 1, got {block}, {max_chains}")
     t0 = time.perf_counter()
-    rz = realisation.prepare(problem, settings=realisation_settings, mesh=mesh)
+    rz = realisation.for_problem(problem, settings=realisation_settings, mesh=mesh)
     parts, funnel, chains_run, blocks, message = [], {}, 0, 0, ""
     times = {"prepare_realisation": time.perf_counter() - t0}
     if use_mjx is None:

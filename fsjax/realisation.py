@@ -506,7 +506,7 @@ def _contacts(rz: Realiser, c: Closure, centres_h: jax.Array) -> Contacts:
     return Contacts(jnp.stack(positions), jnp.stack(normals), on_pad, touching, non_pad)
 
 
-class Problem(NamedTuple):
+class Candidate(NamedTuple):
     """One grasp to realise (object frame unless said)."""
 
     targets: jax.Array  # (K, 3) planned contacts C_g*
@@ -514,7 +514,7 @@ class Problem(NamedTuple):
     q0: jax.Array  # (A,) the sample's actuated coordinates Joint_g^
 
 
-class State(NamedTuple):
+class Placement(NamedTuple):
     """The realisation of one grasp as it moves through the stages."""
 
     rot: jax.Array  # (3, 3) hand base orientation in the object frame (Pose_g), aligned
@@ -526,17 +526,17 @@ class State(NamedTuple):
     rho: jax.Array  # () rho at z
 
 
-def align(rz: Realiser, p: Problem) -> State:
+def align(rz: Realiser, p: Candidate) -> Placement:
     """Stage 1: Kabsch alignment of the sample's fingertips onto C_g* (Fig. 4)."""
     r, t, rms, cond = kabsch(p.tips, p.targets)
     ok = (rms <= rz.settings.align_tol) & (cond > 1e-4) & jnp.all(jnp.isfinite(r))
     r = jnp.where(ok, r, jnp.eye(3, dtype=r.dtype))
     t = jnp.where(ok, t, jnp.zeros(3, t.dtype))
     zero = jnp.zeros((), p.targets.dtype)
-    return State(r, t, rms, ok, jnp.zeros(_num_vars(rz), p.targets.dtype), zero, zero)
+    return Placement(r, t, rms, ok, jnp.zeros(_num_vars(rz), p.targets.dtype), zero, zero)
 
 
-def _perturbed(rz: Realiser, p: Problem, st: State, z: jax.Array):
+def _perturbed(rz: Realiser, p: Candidate, st: Placement, z: jax.Array):
     """Hand pose (R, t) and actuated coordinates q for scaled variables z."""
     r, t = _pose_apply(st.rot, st.trans, p.targets.mean(axis=0), z, rz)
     q = p.q0
@@ -548,7 +548,7 @@ def _perturbed(rz: Realiser, p: Problem, st: State, z: jax.Array):
     return r, t, q
 
 
-def _closure_at(rz: Realiser, p: Problem, st: State, z: jax.Array):
+def _closure_at(rz: Realiser, p: Candidate, st: Placement, z: jax.Array):
     """Open-and-close at the pose/joints given by z: rho^2 and the pieces (hand frame)."""
     r, t, q = _perturbed(rz, p, st, z)
     centres_h = (rz.centres - t) @ r  # R^T (c - t), row form
@@ -559,7 +559,7 @@ def _closure_at(rz: Realiser, p: Problem, st: State, z: jax.Array):
     return rho2, c, ct
 
 
-def _rho2_implicit(rz: Realiser, p: Problem, st: State, z: jax.Array, c: Closure) -> jax.Array:
+def _rho2_implicit(rz: Realiser, p: Candidate, st: Placement, z: jax.Array, c: Closure) -> jax.Array:
     """rho^2 at z, differentiable: the closure's first-contact joints by the implicit function.
 
     ``c`` is the closure computed at (a stop-gradient copy of) z.  Where finger k stopped at a
@@ -625,7 +625,7 @@ def _penalty(c: Closure, ct: Contacts) -> jax.Array:
     return bad.astype(jnp.float32)
 
 
-def optimise(rz: Realiser, p: Problem, st: State) -> tuple[State, Closure, Contacts, jax.Array]:
+def optimise(rz: Realiser, p: Candidate, st: Placement) -> tuple[Placement, Closure, Contacts, jax.Array]:
     """Stages 2-3: open-and-close, then minimise rho = ||C_g+ - C_g*|| (Sec. IV-D).
 
     Variables: the pose (rotation about the contacts' centroid, translation) and the
@@ -700,7 +700,7 @@ class Outcome(NamedTuple):
     breakaway: jax.Array  # (K,)
 
 
-def verdict(rz: Realiser, p: Problem, st: State, c: Closure, ct: Contacts) -> Outcome:
+def verdict(rz: Realiser, p: Candidate, st: Placement, c: Closure, ct: Contacts) -> Outcome:
     """Stage 4: the geometric verdict of Sec. V-A at the optimised configuration."""
     r, t, q = _perturbed(rz, p, st, st.z)
     sd = jnp.min(jnp.linalg.norm(p.targets[:, None] - rz.centres[None], axis=-1) - rz.radii[None], axis=1)
@@ -715,12 +715,12 @@ def verdict(rz: Realiser, p: Problem, st: State, c: Closure, ct: Contacts) -> Ou
         surface_dist=jnp.abs(sd), reason=reason.astype(jnp.int32), breakaway=c.breakaway)
 
 
-def realise_one(rz: Realiser, p: Problem) -> Outcome:
+def realise_one(rz: Realiser, p: Candidate) -> Outcome:
     """The whole realisation of one grasp: ``align -> optimise (open, close) -> verdict``."""
     return realise_traced(rz, p)[0]
 
 
-def realise_traced(rz: Realiser, p: Problem) -> tuple[Outcome, jax.Array]:
+def realise_traced(rz: Realiser, p: Candidate) -> tuple[Outcome, jax.Array]:
     """:func:`realise_one` and rho at every evaluated iterate of the optimisation
     ``(opt_steps + 1,)`` (the realisation curve of Fig. 13)."""
     st = align(rz, p)
@@ -730,7 +730,7 @@ def realise_traced(rz: Realiser, p: Problem) -> tuple[Outcome, jax.Array]:
 
 def make_realise_kernel(rz: Realiser):
     """A jitted, vmapped ``(targets (C,K,3), tips (C,K,3), q0 (C,A)) -> Outcome`` (leading C)."""
-    return jax.jit(jax.vmap(lambda a, b, c: realise_one(rz, Problem(a, b, c))))
+    return jax.jit(jax.vmap(lambda a, b, c: realise_one(rz, Candidate(a, b, c))))
 
 
 def make_collision_check(rz: Realiser):
@@ -873,7 +873,7 @@ def _shared_kernels(rz: Realiser):
 
         def vmapped(settings):
             def one(c, r, a, b, q):
-                return realise_one(dataclasses.replace(bound(c, r), settings=settings), Problem(a, b, q))
+                return realise_one(dataclasses.replace(bound(c, r), settings=settings), Candidate(a, b, q))
             return persistent_jit(jax.vmap(one, in_axes=(None, None, 0, 0, 0)), name="realisation.realise",
                                   identity=_kernel_identity(rz, settings))
 
@@ -933,7 +933,7 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     force resistance, else the one that got furthest.
 
     Args:
-        rz: the prepared hand + object (:func:`prepare`).
+        rz: the prepared hand + object (:func:`for_problem`).
         manifold: the problem's reachability manifold.
         positions, normals: (n, K, 3) planned contacts C_g* and inward normals (object frame).
         kernels: compiled :class:`Kernels` to reuse (built if None).
@@ -1161,7 +1161,7 @@ def positioning_tolerance(positions, cloud_points, cloud_normals, unit_radius, *
 # ----------------------------------------------------------------------------------------
 
 
-def prepare(problem, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
+def for_problem(problem, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
             mesh=None) -> Realiser:
     """The hand and object of a prepared synthesis problem, ready for realisation.
 

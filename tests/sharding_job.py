@@ -31,7 +31,7 @@ BUNNY_SPHERES = ObjectSettings(num_spheres=24, max_radius=0.05)
 def run() -> dict:
     problem = search.prepare("bunny", radius="r2",
                              manifold_settings=reachability.ReachabilitySettings(num_samples=20_000))
-    rz = realisation.prepare(problem, object_settings=BUNNY_SPHERES, settings=BALL_SETTINGS)
+    rz = realisation.for_problem(problem, object_settings=BUNNY_SPHERES, settings=BALL_SETTINGS)
     kernels = realisation.Kernels.build(rz)
     params = search.Params.default(zeta=0.01, residual_threshold=0.2)
 

@@ -291,7 +291,7 @@ def test_colliding_candidates_are_not_realised(ball_rz, ball_realised, consisten
 
 def test_realise_traced_reports_rho_at_every_iterate(ball_rz, consistent):
     targets, _, tips, _, qa = consistent
-    out, trace = jax.jit(lambda a, b, c: R.realise_traced(ball_rz, R.Problem(a, b, c)))(
+    out, trace = jax.jit(lambda a, b, c: R.realise_traced(ball_rz, R.Candidate(a, b, c)))(
         jnp.asarray(targets, jnp.float32), jnp.asarray(tips, jnp.float32), jnp.asarray(qa, jnp.float32))
     trace = np.asarray(trace)
     assert trace.shape == (ball_rz.settings.opt_steps + 1,) and np.all(np.isfinite(trace))
@@ -388,7 +388,7 @@ def test_dynamic_kernel_is_shared_by_scenes_of_one_structure(dynamic_case, hand)
 def test_implicit_gradient_matches_central_differences(ball_rz, consistent):
     targets, _, tips, _, qa = consistent
     rng = np.random.default_rng(5)
-    prob = R.Problem(jnp.asarray(targets + rng.normal(scale=0.003, size=(3, 3)), jnp.float32),
+    prob = R.Candidate(jnp.asarray(targets + rng.normal(scale=0.003, size=(3, 3)), jnp.float32),
                      jnp.asarray(tips, jnp.float32), jnp.asarray(qa, jnp.float32))
     st = R.align(ball_rz, prob)
     n = R._num_vars(ball_rz)
