@@ -134,6 +134,16 @@ def table(result: dict, mu: float) -> str:
                      f"{r['stable_pct']:.0f} ({stable}) | {r['dynamic_pct']:.1f} ({r.get('dynamic_tested', acc)}) | "
                      f"{r['rounds']:.2f} ({rounds}) | {r['time_per_round_s']:.1f}, {r['time_per_round_s'] / chains:.3f} ({seconds}) | "
                      f"{', '.join(missed) or '–'} |")
+    lines += ["", "| object | r | hypotheses (all rounds) | force closed | reachable | aligned hand free | realised, pads "
+              "only | realised force closed | bears the load = accepted | held |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        f = r.get("funnel")
+        if not f:
+            continue
+        stages = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed",
+                  "load_bearing")
+        lines.append(f"| {r['object']} | {r['radius']} | " + " | ".join(str(f.get(k, "–")) for k in stages)
+                     + f" | {f.get('dynamic', '–')} of {r.get('dynamic_tested', '–')} |")
     return "\n".join(lines)
 
 
