@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
+from timing import timed  # experiments/timing.py
 from tqdm import tqdm
 
 from fsjax.fingertip import FINGERTIP_RADII, FingertipSettings, fingertip_space
@@ -40,18 +41,6 @@ PAPER_COUNTS = {  # Fig. 6 of the paper: units at r1 / r2
     "bunny": (3276, 293), "plane": (579, 96), "waschmittel": (4236, 644),
     "cup": (3068, 730), "spoon": (91, 49), "milk_box": (3936, 842),
 }
-
-
-def timed(fn, repeats):
-    """Best wall time of ``repeats`` calls and the result of that call."""
-    best, result = np.inf, None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        value = fn()
-        elapsed = time.perf_counter() - t
-        if elapsed < best:
-            best, result = elapsed, value
-    return best, result
 
 
 def bunny_pipeline(num_points, radius):
@@ -143,16 +132,16 @@ def run_timings(args, out, meta, repeats):
             previous = os.environ.get("FSJAX_CACHE_DIR")
             os.environ["FSJAX_CACHE_DIR"] = empty
             cold, (cold_stages, *_) = timed(
-                lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), 1)
+                lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), 1, warmup=False)
             if previous is None:
                 del os.environ["FSJAX_CACHE_DIR"]
             else:
                 os.environ["FSJAX_CACHE_DIR"] = previous
         bunny_pipeline(num_points, FINGERTIP_RADII[key])  # fills the user cache
         total, (stages, space, hierarchy, packed) = timed(
-            lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), repeats)
+            lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), repeats, warmup=False)
         jax.block_until_ready(packed.to_jax())  # warm-up
-        transfer, _ = timed(lambda: jax.block_until_ready(packed.to_jax()), repeats)
+        transfer, _ = timed(lambda: jax.block_until_ready(packed.to_jax()), repeats, warmup=False)
         results["cases"].append({
             "case": f"bunny mesh -> packed, {key}", "points": num_points,
             "candidates": len(space.cloud), "units": len(space),
@@ -164,7 +153,7 @@ def run_timings(args, out, meta, repeats):
     points = load_object("bunny", num_points=raw_points, seed=args.seed + 1).points
     for key in ("r1", "r2"):
         total, (stages, space, hierarchy) = timed(
-            lambda: raw_cloud_pipeline(points, FINGERTIP_RADII[key]), 1)
+            lambda: raw_cloud_pipeline(points, FINGERTIP_RADII[key]), 1, warmup=False)
         results["cases"].append({
             "case": f"raw bunny cloud (no normals) -> packed, {key}", "points": raw_points,
             "candidates": len(space.cloud), "units": len(space),
@@ -177,7 +166,7 @@ def run_timings(args, out, meta, repeats):
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     positions = 0.1 * normals + rng.normal(scale=0.002, size=(num_units, 3))
     rss_before = _max_rss_gb()
-    total, hierarchy = timed(lambda: hierarchy_from_units(positions, normals), 1)
+    total, hierarchy = timed(lambda: hierarchy_from_units(positions, normals), 1, warmup=False)
     hierarchy.packed()
     results["cases"].append({
         "case": "hierarchy_from_units (Ward) + packed", "units": num_units,

@@ -33,17 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
-
-
-def timed(fn, repeats: int) -> tuple[float, object]:
-    """Median wall time of fn() after one warm-up (compile) call; fn blocks until ready."""
-    out = fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)), out
+from timing import timed  # experiments/timing.py
 
 
 def grasp_codes(manifold, rng, n: int) -> np.ndarray:

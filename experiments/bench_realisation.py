@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
+from timing import timed  # experiments/timing.py
 from scipy.spatial import cKDTree
 
 from fsjax import quality as Q
@@ -50,16 +51,6 @@ def synthetic_grasps(hand, cloud, n, seed=0):
     moved = tips - tips.mean(axis=1, keepdims=True) + anchors[:, None]
     _, idx = tree.query(moved)
     return cloud.points[idx], tips, q
-
-
-def timed(fn, repeats):
-    out = fn()
-    jax.block_until_ready(out)
-    t = time.perf_counter()
-    for _ in range(repeats):
-        out = fn()
-        jax.block_until_ready(out)
-    return (time.perf_counter() - t) / repeats, out
 
 
 def main():

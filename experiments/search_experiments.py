@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
+from timing import timed  # experiments/timing.py
 
 import fsjax
 from fsjax import dynamic, realisation, search
@@ -38,21 +39,13 @@ from fsjax.grasps import GraspBatch, Reason
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _timed(fn, *args):
-    jax.block_until_ready(fn(*args))  # compile
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - t0
-
-
 def zeta_sweep(problem, zetas, num_chains, settings, params, seed: int = 1):
     keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
     p = len(zetas)
     swept = search.Params(zeta=jnp.asarray(zetas, jnp.float32), alpha=jnp.full(p, params.alpha),
                           residual_threshold=jnp.full(p, params.residual_threshold))
     traced = dataclasses.replace(settings, trace=True)
-    (state, info), seconds = _timed(
-        lambda k: search.sweep(k, problem.data, swept, traced, problem.num_fingers), keys)
+    seconds, (state, info) = timed(lambda: search.sweep(keys, problem.data, swept, traced, problem.num_fingers), 1)
     rows = []
     for i, z in enumerate(zetas):
         units = np.asarray(state.units[i])
@@ -76,7 +69,7 @@ def baselines(problem, num_chains, settings, params, seed: int = 2):
         "flat": lambda k: search.run_flat(k, problem.data, params, evals - 1, problem.num_fingers, settings),
     }
     for name, fn in runs.items():
-        state, t_search = _timed(fn, keys)
+        t_search, state = timed(lambda: fn(keys), 1)
         t0 = time.perf_counter()
         chk = search.final_check(problem, np.asarray(state.units), params, np.asarray(state.quality))
         t_check = time.perf_counter() - t0
