@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import provenance  # noqa: E402  (experiments/provenance.py)
+import provenance  # experiments/provenance.py
+from grasp_samples import sphere_grasps
 
 from fsjax import quality as Q
 
@@ -49,20 +50,13 @@ SETTINGS = {
 }
 
 
-def sphere_grasps(batch: int, num_contacts: int = 3, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    d = rng.standard_normal((batch, num_contacts, 3))
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    return d, -d
-
-
 def git_commit() -> str:
     return provenance.commit("fsjax/quality.py")
 
 
 def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int, seed: int = 0) -> dict:
     """Median wall time of the jitted kernel on a device-resident batch (compile excluded)."""
-    p, n = sphere_grasps(batch, seed=seed)
+    p, n = sphere_grasps(np.random.default_rng(seed), batch)
     p = jax.device_put(jnp.asarray(p, jnp.float32))
     n = jax.device_put(jnp.asarray(n, jnp.float32))
     center = jnp.zeros(3, jnp.float32)
@@ -94,7 +88,7 @@ def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int, seed: int
 
 
 def time_exact(count: int, seed: int = 1) -> dict:
-    p, n = sphere_grasps(count, seed=seed)
+    p, n = sphere_grasps(np.random.default_rng(seed), count)
     t0 = time.perf_counter()
     Q.l1_quality_exact(p, n, center=np.zeros(3), mu=0.5, radius=1.0, num_edges=8)
     t = time.perf_counter() - t0

@@ -28,13 +28,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import provenance  # noqa: E402  (experiments/provenance.py)
-
-
-def sphere_grasps(rng: np.random.Generator, n: int, radius: float, k: int = 3):
-    u = rng.normal(size=(n, k, 3))
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
-    return radius * u, -u  # positions about the centre, inward normals
+import provenance  # experiments/provenance.py
+from grasp_samples import sphere_grasps
 
 
 def unit_grasps(rng: np.random.Generator, n: int, positions, outward, k: int = 3):
@@ -76,7 +71,7 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(args.seed)
     sets = {}
     for name, radius in (("sphere_30", 0.03), ("sphere_50", 0.05)):
-        sets[name] = sphere_grasps(rng, args.grasps, radius)
+        sets[name] = sphere_grasps(rng, args.grasps, radius=radius)
     space = fsjax.fingertip_space(fsjax.load_object("bunny"), "r1")
     sets["bunny_units"] = unit_grasps(rng, args.grasps, np.asarray(space.positions),
                                       np.asarray(space.normals))

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from grasp_samples import sphere_grasps  # experiments/grasp_samples.py
 
 from fsjax import quality as Q
 
@@ -22,12 +23,6 @@ ATOL = 2e-5  # float32 kernel vs the reference (measured worst ~1e-6)
 RTOL = 1e-3  # relative, where Q > 0.01 (the issue asks 2%)
 VERDICT_MARGIN = 1e-4  # verdicts must agree where |Q| exceeds this
 SIGN_ATOL = 1e-10  # the exact reference vs an independent min-norm solve, near the boundary
-
-
-def sphere_grasps(rng, batch, num_contacts=3):
-    d = rng.standard_normal((batch, num_contacts, 3))
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    return d, -d  # points on the unit sphere, inward normals
 
 
 @pytest.fixture(scope="module")
