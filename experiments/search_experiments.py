@@ -103,7 +103,7 @@ def baselines(problem, num_chains, settings, params, seed: int = 2):
     return out
 
 
-def holds(problem, found: dict, *, max_realise: int = 2048, seed: int = 0) -> dict:
+def holds(problem, found: dict, *, max_realise: int = 2048) -> dict:
     """The baselines' accepted hypotheses counted in grasps that hold: realised as
     :func:`fsjax.synthesize` realises them (``THROUGHPUT_SETTINGS``: pads only, force closed,
     bearing the load) and then the dynamic test (MJX on an accelerator, MuJoCo on a CPU).
@@ -182,7 +182,7 @@ def ablation(objects, radius: str, num_chains: int, settings, params, seed: int)
             continue
         t0 = time.perf_counter()
         found = baselines(problem, num_chains, settings, params, seed)
-        rows[obj] = dict(units=len(problem.space), holds=holds(problem, found, seed=seed),
+        rows[obj] = dict(units=len(problem.space), holds=holds(problem, found),
                          wall_s=time.perf_counter() - t0)
     return rows
 

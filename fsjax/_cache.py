@@ -194,7 +194,7 @@ def _tree_key(treedef) -> str | None:
     """A key of a pytree's structure that is the same in every process: its text, with the
     NumPy arrays held as static data (MJX's models keep some) named by their bytes rather than
     their address.  None when other static objects print only their address."""
-    arrays, unknown = [], [0]
+    arrays, opaque = [], []
 
     def walk(node):
         data = node.node_data()
@@ -204,13 +204,13 @@ def _tree_key(treedef) -> str | None:
                 if isinstance(a, np.ndarray):
                     arrays.append(a)
                 elif _ADDRESS.search(repr(x)):
-                    unknown[0] += 1
+                    opaque.append(x)
         for child in node.children():
             walk(child)
 
     walk(treedef)
     text = str(treedef)
-    if unknown[0] or len(_ADDRESS.findall(text)) != len(arrays):
+    if opaque or len(_ADDRESS.findall(text)) != len(arrays):
         return None
     return _ADDRESS.sub("", text) + array_digest(*arrays)
 

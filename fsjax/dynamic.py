@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import functools
 import io
 import os
 from pathlib import Path
@@ -160,7 +159,8 @@ def _quat_angle(q, q0):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
-@persistent_jit(name="dynamic.mjx", identity=f"mujoco {mujoco.__version__}", static_argnames=("steps", "object_body", "object_adr", "hand_adr", "hand_body"))
+@persistent_jit(name="dynamic.mjx", identity=f"mujoco {mujoco.__version__}",
+                static_argnames=("steps", "object_body", "object_adr", "hand_adr", "hand_body"))
 def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
                    steps: tuple, object_body: int, object_adr: int, hand_adr: tuple, hand_body: int):
     """The MJX test of a batch of grasps in scene ``m`` (an ``mjx.Model``, an argument so that
