@@ -81,7 +81,7 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
     b = res.batch
     row.update(units=units, accepted=fig["accepted"], stable_pct=fig["stable_pct"], dynamic_pct=fig["dynamic_pct"],
                rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"], funnel=fig["funnel"],
-               times=fig["times"], note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
+               times=fig["times"], paper_check=fig.get("paper_check"), note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
     row["dynamic_tested"] = fig["dynamic_tested"]
     acc = np.flatnonzero(b.accepted)
     tested = acc[np.isfinite(b.realised["displacement"][acc])] if "displacement" in (b.realised or {}) else acc[:0]
@@ -144,6 +144,15 @@ def table(result: dict, mu: float) -> str:
                   "load_bearing")
         lines.append(f"| {r['object']} | {r['radius']} | " + " | ".join(str(f.get(k, "–")) for k in stages)
                      + f" | {f.get('dynamic', '–')} of {r.get('dynamic_tested', '–')} |")
+    checked = [r for r in rows if r.get("paper_check")]
+    if checked:
+        lines += ["", "| object | r | passed (a)-(c) / chains | Stable % of them (paper) | Rounds to (a)-(c) (paper) |",
+                  "|---|---|---|---|---|"]
+        for r in checked:
+            p = r["paper_check"]
+            _, stable, rounds, _ = PAPER.get((r["object"], r["radius"]), (None,) * 4)
+            lines.append(f"| {r['object']} | {r['radius']} | {p['chains']} / {r['chains']} | {p['stable_pct']:.1f} "
+                         f"({stable}) | {p['rounds']:.2f} ({rounds}) |")
     return "\n".join(lines)
 
 

@@ -320,7 +320,10 @@ def fig6_row(result: PipelineResult) -> dict:
     hypotheses it rejected is in the funnel.  ``dynamic_pct``: of the accepted grasps, the
     share that holds in the dynamic test.  ``rounds``: mean runs of Alg. 1 per accepted grasp.
     ``time_per_round``: the wall time of one round of the whole batch (all chains in
-    parallel, search, final check and realisation) and that time per chain.
+    parallel, search, final check and realisation) and that time per chain.  ``paper_check``:
+    the same run under the paper's protocol, whose final check (a)-(c) does not realise: the
+    chains that passed it, their mean rounds to it and the share of those first hypotheses
+    that realised force closed (:func:`fsjax.search.synthesize`).
     """
     b = result.batch
     acc = b.accepted
@@ -342,6 +345,10 @@ def fig6_row(result: PipelineResult) -> dict:
         time_per_round_batch_s=round_time, time_per_round_per_chain_s=round_time / len(b),
         funnel=dict(b.stats["funnel"]), times=result.times,
     )
+    paper = b.stats.get("paper_check")
+    if paper:
+        row["paper_check"] = dict({k: paper[k] for k in ("chains", "stable", "rounds")},
+                                  stable_pct=100.0 * paper["stable"] / paper["chains"] if paper["chains"] else float("nan"))
     if result.tolerance is not None:
         for factor, share in result.tolerance.items():
             row[f"tolerance_{factor:g}r_pct"] = 100.0 * float(np.mean(share)) if len(share) else float("nan")
@@ -378,5 +385,9 @@ def summary_lines(result: PipelineResult) -> list[str]:
             lines.append(f"  accepted, {REASONS[Reason.DROPPED]:<36} {dropped}")
     if acc.any():
         lines.append(f"rounds per accepted grasp   {b.rounds[acc].mean():.2f}")
+    paper = b.stats.get("paper_check")
+    if paper and paper["chains"] and b.realised is not None:
+        lines.append(f"the paper's final check (a)-(c) alone: {paper['chains']} chains in {paper['rounds']:.2f} rounds, "
+                     f"{100.0 * paper['stable'] / paper['chains']:.1f}% of those realised force closed")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.times.items()))
     return lines

@@ -761,6 +761,10 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     result = None
     realised = None
     rounds = np.zeros(num_chains, np.int32)
+    # Sec. V-A's final check alone, (a)-(c) without the realisation after it: the round its first
+    # hypothesis passed (0: none did) and whether that hypothesis realised force closed.
+    paper_round = np.zeros(num_chains, np.int32)
+    paper_stable = np.zeros(num_chains, bool)
     pending = np.arange(num_chains)
     times = {"search": 0.0, "check": 0.0, "realise": 0.0}
     funnel = dict.fromkeys(FUNNEL, 0)
@@ -790,7 +794,11 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
             times["realise"] += time.perf_counter() - t2
             funnel["collision_free"] += int(np.sum(r["any_free"]))
             funnel["realised"] += int(np.sum(r["any_clean"]))
-            funnel["realised_force_closed"] += int(np.sum(r.pop("any_force_closed")))
+            any_fc = r.pop("any_force_closed")
+            funnel["realised_force_closed"] += int(np.sum(any_fc))
+            first = r["any_free"] & (paper_round[pending[passed]] == 0)
+            paper_round[pending[passed[first]]] = round_index + 1
+            paper_stable[pending[passed[first]]] = any_fc[first]
             funnel["load_bearing"] += int(np.sum(r["ok"]))
             checked["reason"][passed] = np.where(r["ok"], Reason.ACCEPTED, r["reason"])
             perm = r.pop("perm")
@@ -803,6 +811,9 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
                 realised = {k: _empty_like(v, num_chains) for k, v in r.items()}
             for k, v in r.items():
                 realised[k][pending[passed]] = v
+        elif passed.size:
+            paper_round[pending[passed]] = round_index + 1
+            paper_stable[pending[passed]] = True
         if result is None:
             result = {k: np.zeros((num_chains,) + v.shape[1:], v.dtype) for k, v in checked.items()}
             result["reason"][:] = Reason.NOT_RUN
@@ -828,8 +839,19 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
         rounds=rounds, reason=result["reason"], object_name=getattr(problem.cloud, "name", ""),
         mu=problem.mu, realised=realised,
         stats=dict(time_search=times["search"], time_check=times["check"], time_realise=times["realise"],
-                   rounds_run=round_index + 1, evaluations_per_run=evals, funnel=funnel),
+                   rounds_run=round_index + 1, evaluations_per_run=evals, funnel=funnel,
+                   paper_check=_paper_check(paper_round, paper_stable)),
     )
+
+
+def _paper_check(first_round: np.ndarray, stable: np.ndarray) -> dict:
+    """Fig. 6 under the paper's protocol: chains whose hypothesis passed Sec. V-A's final check
+    (a)-(c), their mean rounds to it, and how many of those first hypotheses realised force
+    closed (its "Stable"), and per chain (C,) that round (0: never passed) and verdict."""
+    passed = first_round > 0
+    return dict(chains=int(passed.sum()), stable=int(stable[passed].sum()),
+                rounds=float(first_round[passed].mean()) if passed.any() else float("nan"),
+                first_round=first_round, first_stable=stable)
 
 
 def _realise_until(realise, checked: dict, passed: np.ndarray, group: Optional[int], need: Optional[int]):

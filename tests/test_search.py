@@ -253,6 +253,10 @@ def test_synthesize_final_check_and_restarts(problem, loose):
     f = batch.stats["funnel"]
     assert f["hypotheses"] == int(batch.rounds.sum()) >= f["force_closed"] >= f["reachable"] >= f["accepted"]
     assert f["accepted"] == int(acc.sum()) and batch.mu == problem.mu
+    # without realisation the paper's final check (a)-(c) is the acceptance itself
+    p = batch.stats["paper_check"]
+    np.testing.assert_array_equal(p["first_round"], np.where(acc, batch.rounds, 0))
+    assert p["chains"] == p["stable"] == int(acc.sum()) and p["rounds"] == pytest.approx(batch.rounds[acc].mean())
     # rejected chains used all rounds and carry a reason
     assert np.all(batch.rounds[~acc] == 3) and np.all(batch.reason[~acc] > 0)
     # contacts are the level-0 units, normals inward unit vectors
@@ -306,6 +310,40 @@ def test_synthesize_realises_in_the_final_check(problem, loose):
                               realise=realise, enough=1)
     assert first.stats["rounds_run"] == 1 < batch.stats["rounds_run"] and first.accepted.any()
     assert np.all(first.rounds == 1)
+    # the paper's check passes at a chain's first reachable, collision-free hypothesis, so before
+    # (or with) its acceptance; here every reachable one is free
+    first = batch.stats["paper_check"]["first_round"]
+    assert np.all((first[acc] >= 1) & (first[acc] <= batch.rounds[acc]))
+
+
+def test_synthesize_counts_the_papers_final_check(problem, loose):
+    """Rounds to Sec. V-A's check (a)-(c): the first round whose hypothesis' aligned hand is
+    collision free, whatever realisation then makes of it."""
+    calls = []
+
+    def realise(positions, normals):
+        n, free = len(positions), len(calls) > 0  # every aligned hand collides in the first call
+        calls.append(n)
+        ok = np.full(n, free) & (np.arange(n) % 2 == 0)  # of the free ones, every other realises
+        reason = np.where(ok, Reason.ACCEPTED, Reason.NON_PAD if free else Reason.COLLIDING)
+        return dict(ok=ok, reason=reason.astype(np.int8), perm=np.tile([0, 1, 2], (n, 1)),
+                    sample=np.zeros(n, np.int32), joints=np.zeros((n, 4)), residual=np.zeros(n),
+                    any_free=np.full(n, free), any_clean=ok, any_force_closed=ok, quality=np.where(ok, 0.1, np.nan))
+
+    batch = search.synthesize(problem, jax.random.PRNGKey(0), CHAINS, loose, SETTINGS, max_rounds=4,
+                              realise=realise)
+    p, f, acc = batch.stats["paper_check"], batch.stats["funnel"], batch.accepted
+    first, stable = p["first_round"], p["first_stable"]
+    assert len(calls) >= 2 and f["collision_free"] == f["reachable"] - calls[0]
+    # no chain passes in round 1; of those that pass, some first hypotheses realise, some do not
+    assert np.all(first != 1) and p["chains"] == int(np.sum(first > 0)) and acc.any()
+    assert p["rounds"] == pytest.approx(first[first > 0].mean()) and p["stable"] == int(stable.sum())
+    assert 0 < p["stable"] < p["chains"] and not np.any(stable & (first == 0))
+    # a chain accepted in a round passed the check then or earlier; one whose first free
+    # hypothesis realised was accepted in that very round
+    assert np.all((first[acc] >= 2) & (first[acc] <= batch.rounds[acc]))
+    np.testing.assert_array_equal(batch.rounds[stable], first[stable])
+    assert np.all(acc[stable])
 
 
 def test_bad_input(problem, params):
