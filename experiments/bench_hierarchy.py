@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -33,7 +34,8 @@ from tqdm import tqdm
 
 from fsjax.fingertip import FINGERTIP_RADII, FingertipSettings, fingertip_space
 from fsjax.hierarchy import build_hierarchy, hierarchy_from_units
-from fsjax.pointcloud import OBJECT_SCALES, OBJECTS, PointCloud, estimate_normals, load_object
+from fsjax._cache import cache_dir
+from fsjax.pointcloud import OBJECT_SCALES, OBJECTS, PointCloud, estimate_normals, load_object, object_path
 
 MIN_UNITS = 20  # rows with fewer units at a radius are flagged in the table
 
@@ -43,10 +45,10 @@ PAPER_COUNTS = {  # Fig. 6 of the paper: units at r1 / r2
 }
 
 
-def bunny_pipeline(num_points, radius):
+def bunny_pipeline(num_points, radius, source="bunny"):
     stages = {}
     t = time.perf_counter()
-    cloud = load_object("bunny", num_points=num_points)
+    cloud = load_object(source, num_points=num_points)
     stages["load_object"] = time.perf_counter() - t
     t = time.perf_counter()
     space = fingertip_space(cloud, radius)
@@ -128,15 +130,13 @@ def run_timings(args, out, meta, repeats):
     # 1. bunny, mesh to packed hierarchy, at r1 and r2
     num_points = 20_000 if args.quick else 100_000
     for key in ("r1", "r2"):
-        with tempfile.TemporaryDirectory() as empty:  # first call: no parsed-mesh cache
-            previous = os.environ.get("FSJAX_CACHE_DIR")
-            os.environ["FSJAX_CACHE_DIR"] = empty
+        with tempfile.TemporaryDirectory() as folder:  # first call: a copy no cache has seen
+            copy = Path(folder) / f"bunny-cold-{os.getpid()}-{key}.ply"
+            shutil.copyfile(object_path("bunny"), copy)
             cold, (cold_stages, *_) = timed(
-                lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), 1, warmup=False)
-            if previous is None:
-                del os.environ["FSJAX_CACHE_DIR"]
-            else:
-                os.environ["FSJAX_CACHE_DIR"] = previous
+                lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key], copy), 1, warmup=False)
+            for entry in cache_dir("meshes").glob(f"{copy.stem}-*.npz"):
+                entry.unlink()
         bunny_pipeline(num_points, FINGERTIP_RADII[key])  # fills the user cache
         total, (stages, space, hierarchy, packed) = timed(
             lambda: bunny_pipeline(num_points, FINGERTIP_RADII[key]), repeats, warmup=False)
