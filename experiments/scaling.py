@@ -58,6 +58,7 @@ import jax
 import numpy as np
 
 import provenance  # experiments/provenance.py
+from timing import timed_calls  # experiments/timing.py
 
 import fsjax
 from fsjax import pointcloud, realisation, search
@@ -89,7 +90,7 @@ class ScalingSettings:
     # are small enough, which would change with the size)
     units_memo_tuples: int = 20 ** 3
     realise_hypotheses: int = 1024  # hypotheses realised per fingertip space
-    repeats: int = 3  # timed calls per record at most (the best is kept) ...
+    repeats: int = 3  # timed calls per record at most (the median is kept) ...
     min_seconds: float = 1.0  # ... and no more once this much was timed
     compile_workers: int = 8  # kernels compiled at once, before the timed calls (1: each just before its own)
     seed: int = 0
@@ -123,16 +124,11 @@ def compiled_memory(compiled) -> dict:
 
 
 def timed(fn, s: ScalingSettings) -> tuple[float, list]:
-    """Best of up to ``repeats`` calls of ``fn(i)`` (each blocked until done), stopping once
-    ``min_seconds`` were timed; returns (best, all)."""
-    times = []
-    for i in range(s.repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(i))
-        times.append(time.perf_counter() - t0)
-        if sum(times) >= s.min_seconds:
-            break
-    return min(times), times
+    """The median of up to ``repeats`` calls of ``fn(i)`` (``i`` counts the calls; none once
+    ``min_seconds`` were timed; the caller compiled first) and every call's seconds."""
+    calls = iter(range(s.repeats))
+    seconds, times, _ = timed_calls(lambda: fn(next(calls)), s.repeats, warmup=False, budget_s=s.min_seconds)
+    return seconds, times
 
 
 def _error(e: BaseException) -> str:
@@ -206,9 +202,9 @@ def search_record(job: Job, s: ScalingSettings, check: bool = True) -> tuple[dic
             out["state"] = compiled(job.keys(i), problem.data, job.params)[0]
             return out["state"].units
 
-        best, times = timed(run, s)
-        rec.update(search_s=best, search_times=times, chains_per_s=chains / best,
-                   theta_evals_per_s=chains * search.evaluations_per_chain(job.settings, problem.data.num_levels) / best)
+        median, times = timed(run, s)
+        rec.update(search_s=median, search_times=times, chains_per_s=chains / median,
+                   theta_evals_per_s=chains * search.evaluations_per_chain(job.settings, problem.data.num_levels) / median)
         rec.update(memory_now())
         if check and chains <= s.check_up_to:
             state = out.pop("state")
@@ -223,11 +219,11 @@ def search_record(job: Job, s: ScalingSettings, check: bool = True) -> tuple[dic
                 result["c"] = search.final_check(problem, units, job.params, q)
                 return 0
 
-            best_c, times_c = timed(check_once, s)
+            median_c, times_c = timed(check_once, s)
             checked = result["c"]
             passed = int(np.sum(checked["reason"] == Reason.ACCEPTED))
-            rec.update(check_s=best_c, check_times=times_c, passed=passed,
-                       search_check_chains_per_s=chains / (best + best_c))
+            rec.update(check_s=median_c, check_times=times_c, passed=passed,
+                       search_check_chains_per_s=chains / (median + median_c))
         rec["ok"] = True
     except Exception as e:  # out of memory, above all: recorded, the sweep goes on
         rec["error"] = _error(e)
@@ -258,8 +254,8 @@ def realise_record(problem, rz, kernels, checked: dict, s: ScalingSettings, warm
             result["r"] = realisation.realise(rz, problem.manifold, pos, nrm, kernels=kernels)
             return 0
 
-        best, times = timed(run, s)
-        rec.update(realise_s=best, realise_times=times, hypotheses_per_s=s.realise_hypotheses / best,
+        median, times = timed(run, s)
+        rec.update(realise_s=median, realise_times=times, hypotheses_per_s=s.realise_hypotheses / median,
                    realise_accepted=int(np.sum(result["r"]["ok"])))
     except Exception as e:
         rec["realise_error"] = _error(e)
