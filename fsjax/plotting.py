@@ -1,6 +1,7 @@
 """Figures of the fingertip space and its hierarchy, like the paper's Fig. 3 and Fig. 5.
 
-matplotlib with the Agg backend (no display needed); host-side only.
+matplotlib with the Agg backend (no display needed) for the PNGs; :func:`interactive_view`
+needs the optional ``plotly`` (``pip install fsjax[view]``).  Host-side only.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_fingertip_space"]
+__all__ = ["interactive_view", "plot_fingertip_space", "plot_grasps"]
 
 # The bundled meshes' up axes: the Stanford bunny is y-up, the others z-up.
 UP_AXIS = {"bunny": 1}
@@ -156,3 +157,84 @@ def plot_grasps(cloud, rz, grasps, path, *, titles=None, max_points: int = 6000,
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+# The 12 triangles of a box whose 8 corners are ordered as fsjax.realisation.hand_boxes gives them.
+_BOX_TRIANGLES = np.array([q[[0, 1, 2]] for q in _QUADS] + [q[[0, 2, 3]] for q in _QUADS])
+
+
+def _cell_labels(hierarchy, level: int, num_units: int) -> np.ndarray:
+    """(U,) the cell of ``level`` each fingertip unit lies in."""
+    label = np.empty(num_units, np.int64)
+    for j in range(hierarchy.level_sizes[level]):
+        label[hierarchy.members(level, j)] = j
+    return label
+
+
+def interactive_view(space, hierarchy=None, *, rz=None, grasp=None, max_points: int = 20000,
+                     title: str | None = None):
+    """An interactive 3-D view (plotly) of an object, its fingertip space, every level of its
+    hierarchy and one grasp with the hand: each is a legend entry that shows or hides it.
+
+    Args:
+      space: a :class:`~fsjax.fingertip.FingertipSpace`; its candidates are drawn as units
+        (blue) and rejected points (red, hidden at first).
+      hierarchy: its :class:`~fsjax.hierarchy.FingertipHierarchy` (optional): per level the
+        units coloured by cell and the cells' representatives; the top level shown at first.
+      rz: the :class:`fsjax.realisation.Realiser` whose hand is drawn (with ``grasp``).
+      grasp: a dict like :func:`plot_grasps`' (``hand_rot``, ``hand_pos``, ``hand_qpos``,
+        ``planned (K, 3)``, optionally ``realised (K, 3)``); without ``rz`` only the contacts.
+      max_points: the cloud shows at most this many points (evenly strided).
+
+    Returns:
+      a ``plotly.graph_objects.Figure`` (``fig.show()`` in a notebook, ``fig.write_html(path)``).
+    """
+    try:
+        import plotly.graph_objects as go
+    except ImportError as error:
+        raise ImportError("interactive_view needs plotly: pip install 'fsjax[view]' (or plotly)") from error
+
+    def points(xyz, name, colour, size, visible=True, **marker):
+        xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+        return go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="markers", name=name,
+                            visible=True if visible else "legendonly",
+                            marker=dict(size=size, color=colour, **marker))
+
+    cloud = space.cloud
+    traces = [points(cloud.points[:: max(1, len(cloud) // max_points)], f"cloud ({len(cloud)} points)",
+                     "rgb(150,150,150)", 1.5, opacity=0.5)]
+    traces.append(points(cloud.points[~space.accepted], f"rejected ({int((~space.accepted).sum())})",
+                         "rgb(214,39,40)", 2, visible=False))
+    traces.append(points(space.positions, f"units ({len(space)})", "rgb(31,119,180)", 2.5))
+    if hierarchy is not None:
+        for level in range(hierarchy.num_levels):
+            top = level == hierarchy.num_levels - 1
+            label = _cell_labels(hierarchy, level, len(space))
+            traces.append(points(space.positions, f"level {level}: {hierarchy.level_sizes[level]} cells",
+                                 label, 3, visible=top, colorscale="Turbo"))
+            traces.append(points(hierarchy.positions[level], f"level {level} representatives",
+                                 np.arange(hierarchy.level_sizes[level]), 6, visible=top, colorscale="Turbo",
+                                 line=dict(color="black", width=1)))
+    if grasp is not None:
+        if rz is not None:
+            from fsjax.realisation import hand_boxes
+
+            corners = hand_boxes(rz, grasp["hand_rot"], grasp["hand_pos"], grasp["hand_qpos"])  # (G, 8, 3)
+            pads = np.isin(np.arange(len(corners)), np.asarray(rz.pad_geom))
+            for is_pad, name, colour in ((False, "hand", "rgb(31,119,180)"), (True, "fingertip pads", "rgb(255,127,14)")):
+                boxes = corners[pads == is_pad]
+                if not len(boxes):
+                    continue
+                faces = (_BOX_TRIANGLES[None] + 8 * np.arange(len(boxes))[:, None, None]).reshape(-1, 3)
+                xyz = boxes.reshape(-1, 3)
+                traces.append(go.Mesh3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], i=faces[:, 0], j=faces[:, 1],
+                                        k=faces[:, 2], name=name, color=colour, opacity=0.9 if is_pad else 0.35,
+                                        showlegend=True, flatshading=True))
+        traces.append(points(grasp["planned"], "planned contacts C_g*", "red", 7, symbol="circle"))
+        if grasp.get("realised") is not None:
+            traces.append(points(grasp["realised"], "realised contacts C_g+", "lime", 7, symbol="diamond"))
+    fig = go.Figure(traces)
+    fig.update_layout(title=title or f"{cloud.name}: fingertip space (r = {1e3 * space.radius:.1f} mm)",
+                      scene=dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)", zaxis_title="z (m)"),
+                      legend=dict(itemsizing="constant"), margin=dict(l=0, r=0, t=40, b=0))
+    return fig
