@@ -38,12 +38,14 @@ def enable_compilation_cache() -> Path:
 
 
 def code_digest(*modules: str) -> str:
-    """A short hash of the source of fsjax modules (names like "quality"): cached results that
-    those modules compute are keyed by it, so that a change to the code rebuilds them."""
+    """A short hash of the source of fsjax modules or packages (names like "quality"): cached
+    results that those modules compute are keyed by it, so that a change to the code rebuilds them."""
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
     for name in modules:
-        h.update((here / f"{name}.py").read_bytes())
+        module = here / f"{name}.py"
+        for path in [module] if module.exists() else sorted((here / name).glob("*.py")):
+            h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -69,7 +71,8 @@ def all_code_digest() -> str:
     global _ALL_CODE
     if _ALL_CODE is None:
         here = Path(__file__).resolve().parent
-        _ALL_CODE = code_digest(*sorted(p.stem for p in here.glob("*.py")))
+        _ALL_CODE = code_digest(*sorted(p.stem for p in here.glob("*.py")),
+                                *sorted(p.parent.name for p in here.glob("*/__init__.py")))
     return _ALL_CODE
 
 
