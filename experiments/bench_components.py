@@ -5,10 +5,12 @@
 On the bunny at r1 (the search benchmark's problem), B random level-0 unit triples: the
 objective θ = Q - αR (:func:`fsjax.search.objective` on positions and normals, and
 :func:`fsjax.search.objective_units` on the units' precomputed tables, as a chain does), Q alone (default, and without its
-min-norm part), the K = 3 enumeration alone (with and without its per-grasp tables), the
-fast residual R alone, and one refinement step of the search kernel (proposal, θ, Eq. (6))
-vmapped over B chains.  Also the number of device kernels (XLA fusions and custom calls) of
-each compiled function, since one search step is launched 400 times per run.  Writes
+min-norm part), the K = 3 enumeration alone (with and without its per-grasp tables, and with
+its intermediates fused or materialised otherwise than the backend's default), the min-norm
+part alone in each loop layout of experiments/quality_variants.py, the fast residual R alone,
+and one refinement step of the search kernel (proposal, θ, Eq. (6)) vmapped over B chains.
+Also the number of device kernels (XLA fusions and custom calls) of each compiled function,
+since one search step is launched 400 times per run.  Writes
 ``DIR/components_<platform>.json`` and prints a table.
 """
 
@@ -26,11 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
+from quality_variants import MIN_NORM_LOOPS, warm_starts  # experiments/quality_variants.py
 
 import fsjax
 from fsjax import quality as Q
 from fsjax import reachability as R
 from fsjax import search
+from fsjax.quality.enumeration import BARRIERS, _enumerated_quality, _reduced_tables
 
 
 def kernels(compiled) -> int | None:
@@ -100,36 +104,32 @@ def main(argv=None):
         W = Q.cone_wrenches(pos, nrm, d.center, d.mu, d.torque_scale, 8)
         state = jax.vmap(lambda u: search.State(u, *search.objective_units(d, params, 0, u, settings)))(units)
         keys = jax.random.split(jax.random.PRNGKey(1), B)
+        rows, use = warm_starts(W)
         parts = {
             "objective": (jax.vmap(lambda p, n: search.objective(d, params, p, n, 8)), (pos, nrm)),
             "objective (tables)": (jax.vmap(lambda u: search.objective_units(d, params, 0, u, settings)), (units,)),
             "Q default": (lambda p, n: Q.l1_quality_unchecked(p, n, **qkw), (pos, nrm)),
-            "Q loop_packed": (lambda p, n: Q.l1_quality_unchecked(
-                p, n, **qkw, settings=Q.QualitySettings(min_norm_loop="packed")), (pos, nrm)),
             "Q no_min_norm": (lambda p, n: Q.l1_quality_unchecked(
                 p, n, **qkw, settings=Q.QualitySettings(min_norm_steps=0)), (pos, nrm)),
-            "enumeration": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True)), (W,)),
-            "tables": (jax.vmap(lambda w: jax.tree_util.tree_leaves(Q._reduced_tables(w, 8))), (W,)),
-            "enumeration fused": (jax.vmap(lambda w: Q._enumerated_quality(w, 8, True, barriers=())), (W,)),
+            "enumeration": (jax.vmap(lambda w: _enumerated_quality(w, 8)), (W,)),
+            "tables": (jax.vmap(lambda w: jax.tree_util.tree_leaves(_reduced_tables(w, 8))), (W,)),
             "Q bound (tables)": (lambda u: Q.quality_bound_from_tables(
-                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(enumeration_barriers=Q.BARRIERS)).bound, (units,)),
-            "Q bound fused (tables)": (lambda u: Q.quality_bound_from_tables(
-                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(enumeration_barriers=())).bound, (units,)),
-            "Q bound values-only (tables)": (lambda u: Q.quality_bound_from_tables(
-                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(enumeration_barriers=("values",))).bound, (units,)),
-            "Q bound edge+values (tables)": (lambda u: Q.quality_bound_from_tables(
-                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8,
-                Q.QualitySettings(enumeration_barriers=("edge_factors", "values"))).bound, (units,)),
+                jax.tree_util.tree_map(lambda a: a[0][u], d.tables), 8).bound, (units,)),
             "R fast": (jax.vmap(lambda p, n: R.query_fast(d.reach, d.reach.encode(p, n))), (pos, nrm)),
             "search step": (jax.vmap(lambda k, s: search.step(k, s, d, params, level=0, settings=settings)[0]),
                             (keys, state)),
         }
-        exact = dataclasses.replace(settings, bound_gate=False, quality=Q.QualitySettings(enumeration_barriers=Q.BARRIERS))
-        fused = dataclasses.replace(settings, quality=Q.QualitySettings(enumeration_barriers=(), min_norm_chunk=4096))
-        for name, st in (("search step exact", exact), ("search step fused chunk4096", fused)):
+        # the enumeration with other intermediates materialised than the backend's default
+        for name, barriers in (("fused", ()), ("materialised", BARRIERS), ("values-only", ("values",)),
+                               ("edge+values", ("edge_factors", "values"))):
+            parts[f"enumeration {name}"] = (jax.vmap(lambda w, b=barriers: _enumerated_quality(w, 8, barriers=b)), (W,))
+        # the min-norm part alone on every grasp, warm-started as in the kernel
+        for loop, direction in MIN_NORM_LOOPS.items():
+            parts[f"min-norm {loop}"] = (jax.vmap(lambda w, r, u, f=direction: jnp.max(jnp.sum(
+                w * f(w, Q.MIN_NORM_STEPS_WARM, (r, u)), axis=1))), (W, rows, use))
+        exact = dataclasses.replace(settings, bound_gate=False)
+        chunked = dataclasses.replace(settings, quality=Q.QualitySettings(min_norm_chunk=4096))
+        for name, st in (("search step exact", exact), ("search step chunk4096", chunked)):
             parts[name] = (jax.vmap(lambda k, s, st=st: search.step(k, s, d, params, level=0, settings=st)[0]),
                            (keys, state))
         if args.parts:

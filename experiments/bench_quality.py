@@ -5,8 +5,9 @@ the unit sphere, about half of them force closed.  The default kernel's cost dep
 share: its min-norm part runs only for the grasps the facet enumeration leaves undecided
 (the others' loops all have fixed lengths).
 Timed: the jit-internal entry ``l1_quality_unchecked`` on device-resident arrays (the search's
-use) for a few settings, after a warm-up compile, with ``block_until_ready``; and the exact
-numpy/scipy reference ``l1_quality_exact`` on the host, in the same run.
+use) for a few settings, and the baselines of experiments/quality_variants.py, after a warm-up
+compile, with ``block_until_ready``; and the exact numpy/scipy reference ``l1_quality_exact``
+on the host, in the same run.
 
     .venv/bin/python experiments/bench_quality.py --out experiments/results --quick
     .venv/bin/python experiments/bench_quality.py --out DIR            # the GPU run
@@ -29,42 +30,44 @@ import numpy as np
 
 import provenance  # experiments/provenance.py
 from grasp_samples import sphere_grasps
+from quality_variants import quality_kernel  # experiments/quality_variants.py
 
 from fsjax import quality as Q
 
-SETTINGS = {
+# name: (baseline of quality_variants.VARIANTS, or None for the library's kernel; settings)
+KERNELS = {
     # the default: exact facet enumeration (K = 3) + Wolfe min-norm point (exact outside)
-    "default": Q.QualitySettings(),
+    "default": (None, Q.QualitySettings()),
     # enumeration only: exact inside and exact verdict, outside value an upper bound
-    "no_min_norm": Q.QualitySettings(min_norm_steps=0),
+    "no_min_norm": (None, Q.QualitySettings(min_norm_steps=0)),
     # the reduced solves with every pattern scored by h (an upper bound whatever the rounding),
     # min-norm part not warm-started
-    "enumerate_bound": Q.QualitySettings(method="enumerate_bound"),
+    "enumerate_bound": ("enumerate_bound", Q.QualitySettings()),
     # the same candidates by direct pivoted 6 x 6 solves (the reduced 3 x 3 form's reference)
-    "enumerate6": Q.QualitySettings(method="enumerate6"),
-    "enumerate6_no_min_norm": Q.QualitySettings(method="enumerate6", min_norm_steps=0),
+    "enumerate6": ("enumerate6", Q.QualitySettings()),
+    "enumerate6_no_min_norm": ("enumerate6", Q.QualitySettings(min_norm_steps=0)),
     # the generic-K vertex walk (8 starts), for comparison
-    "walk": Q.QualitySettings(method="walk"),
+    "walk": ("walk", Q.QualitySettings()),
     # the naive baseline: 1024 sampled directions
-    "sample_1024": Q.QualitySettings(method="sample", num_directions=1024),
+    "sample_1024": ("sample", Q.QualitySettings(num_directions=1024)),
 }
 
 
 def git_commit() -> str:
-    return provenance.commit("fsjax/quality.py")
+    return provenance.commit("fsjax/quality", "experiments/quality_variants.py")
 
 
-def time_kernel(settings: Q.QualitySettings, batch: int, repeats: int, seed: int = 0) -> dict:
+def time_kernel(name: str, batch: int, repeats: int, seed: int = 0) -> dict:
     """Median wall time of the jitted kernel on a device-resident batch (compile excluded)."""
     p, n = sphere_grasps(np.random.default_rng(seed), batch)
     p = jax.device_put(jnp.asarray(p, jnp.float32))
     n = jax.device_put(jnp.asarray(n, jnp.float32))
     center = jnp.zeros(3, jnp.float32)
+    quality = quality_kernel(*KERNELS[name])
 
     @jax.jit
     def kernel(p, n):
-        return Q.l1_quality_unchecked(p, n, center=center, mu=0.5, radius=1.0, num_edges=8,
-                                      settings=settings)
+        return quality(p, n, center=center, mu=0.5, radius=1.0, num_edges=8)
 
     t0 = time.perf_counter()
     compiled = kernel.lower(p, n).compile()
@@ -104,7 +107,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--exact-count", type=int, default=None,
                     help="grasps for the exact reference (default 300 quick, 2000 otherwise)")
-    ap.add_argument("--methods", nargs="*", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--methods", nargs="*", default=list(KERNELS), choices=list(KERNELS))
     ap.add_argument("--seed", type=int, default=0, help="the kernel's grasps; the exact reference's: seed + 1")
     args = ap.parse_args(argv)
 
@@ -134,7 +137,7 @@ def main(argv=None):
         rows = []
         for b in batches:
             try:
-                r = time_kernel(SETTINGS[name], b, args.repeats, args.seed)
+                r = time_kernel(name, b, args.repeats, args.seed)
             except Exception as e:  # e.g. out of device memory at the largest batch
                 r = dict(batch=b, error=f"{type(e).__name__}: {str(e)[:200]}")
                 print(f"{name:<14}{b:>10}  failed: {r['error'][:60]}")
@@ -144,7 +147,8 @@ def main(argv=None):
             fl = r["xla_flops_per_eval"]
             print(f"{name:<14}{b:>10}{r['seconds']:>12.4f}{r['evals_per_s']:>14.3e}"
                   f"{r['compile_s']:>11.1f}{(fl if fl is not None else float('nan')):>15.3e}")
-        result["kernel"][name] = dict(settings=repr(SETTINGS[name]), runs=rows)
+        variant, settings = KERNELS[name]
+        result["kernel"][name] = dict(variant=variant or "library", settings=repr(settings), runs=rows)
     ex = time_exact(exact_count, args.seed + 1)
     result["exact"] = ex
     print(f"{'exact (host)':<14}{ex['count']:>10}{ex['seconds']:>12.4f}{ex['evals_per_s']:>14.3e}")

@@ -24,7 +24,6 @@ import provenance  # experiments/provenance.py
 
 import fsjax
 from fsjax import search
-from fsjax.quality import BARRIERS, QualitySettings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,14 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:
     """SearchSettings of a named variant: "default", or "+"-joined changes to ``base``.
 
-    exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
-    enumeration's intermediates all materialised or all fused, matXYZ those of the letters
-    e (edge factors), g (gon factors), v (values) materialised
-    (QualitySettings.enumeration_barriers); chunkN:
-    min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a
-    quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; levels_scan /
-    levels_unrolled: SearchSettings.level_loop; memo / no_memo: SearchSettings.memo (the
-    problem's tabulated top levels, --memo-tuples); no_min_norm; edges4.
+    exact: every θ exact (no bound gate); gate: the bound gate on; chunkN: min-norm chunks of
+    N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a quarter of the batch;
+    levels_scan / levels_unrolled: SearchSettings.level_loop; memo / no_memo:
+    SearchSettings.memo (the problem's tabulated top levels, --memo-tuples); no_min_norm;
+    edges4.  (The enumeration's barriers and the min-norm loop layouts are timed on their own
+    by bench_components.py.)
     """
     st, q = base, base.quality
     if name == "default":
@@ -49,19 +46,12 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
             st = dataclasses.replace(st, bound_gate=False)
         elif part == "gate":
             st = dataclasses.replace(st, bound_gate=True)
-        elif part in ("fused", "materialised"):
-            q = dataclasses.replace(q, enumeration_barriers=() if part == "fused" else BARRIERS)
-        elif part.startswith("mat") and set(part[3:]) <= set("egv"):
-            names = {"e": "edge_factors", "g": "gon_factors", "v": "values"}
-            q = dataclasses.replace(q, enumeration_barriers=tuple(names[c] for c in part[3:]))
         elif part.startswith("chunk"):
             q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
         elif part.startswith("split"):
             q = dataclasses.replace(q, min_norm_chunk=None, min_norm_chunks=int(part[5:]))
         elif part == "quarter":
             q = dataclasses.replace(q, min_norm_chunk=None)
-        elif part in ("scalars", "packed", "unrolled"):
-            q = dataclasses.replace(q, min_norm_loop=part)
         elif part == "no_min_norm":
             q = dataclasses.replace(q, min_norm_steps=0)
         elif part in ("memo", "no_memo"):
@@ -113,7 +103,7 @@ def main(argv=None):
     # Q inside the search: the default, the kernel without its min-norm part (cheaper,
     # batch-dependent where not force closed), and a 4-edge cone (cheaper, coarser).  Any
     # other name is a "+"-joined list of changes to the default (variant_settings), e.g.
-    # exact (every θ exact, no bound gate), fused, chunk4096, packed, unrolled.
+    # exact (every θ exact, no bound gate), chunk4096, split32+no_memo.
     variants = {name: variant_settings(base, name) for name in ("default", "no_min_norm", "edges4")}
     if args.quick:
         variants = {"default": base}

@@ -9,7 +9,8 @@ Reported per setting and set: force-closure verdict disagreements where |Q_exact
 relative error where Q_exact > 0.01 (median, 99th percentile, worst, count above 2%), the
 absolute error everywhere, and the CPU cost per evaluation of the jitted kernel (batch 4096,
 median of 3, compile excluded).  The curve: the naive direction sampling (M directions), the
-polar vertex walk (S starts) and the facet enumeration (the K = 3 default).
+polar vertex walk (S starts) and the facet enumeration (the K = 3 default), the first two and
+the enumeration's other forms being the baselines of experiments/quality_variants.py.
 
     .venv/bin/python experiments/quality_accuracy.py --out experiments/results
     .venv/bin/python experiments/quality_accuracy.py --out /tmp/q --quick
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import provenance  # noqa: E402  (experiments/provenance.py)
+from quality_variants import quality_kernel  # experiments/quality_variants.py
 
 from fsjax import quality as Q
 
@@ -39,16 +41,17 @@ REL_FLOOR = 0.01
 REL_LIMIT = 0.02
 
 
-def curve_settings() -> dict[str, Q.QualitySettings]:
+def curve_settings() -> dict[str, tuple]:
+    """name: (baseline of quality_variants.VARIANTS, or None for the library's kernel; settings)."""
     s = {}
     for m in (64, 256, 1024, 4096, 16384):
-        s[f"sample_M{m}"] = Q.QualitySettings(method="sample", num_directions=m)
+        s[f"sample_M{m}"] = ("sample", Q.QualitySettings(num_directions=m))
     for k in (1, 2, 4, 8, 16):
-        s[f"walk_S{k}"] = Q.QualitySettings(method="walk", num_starts=k, num_directions=max(64, 8 * k))
-    s["enumerate_no_min_norm"] = Q.QualitySettings(method="enumerate", min_norm_steps=0)
-    s["enumerate6"] = Q.QualitySettings(method="enumerate6")  # direct 6 x 6 solves
-    s["enumerate_bound"] = Q.QualitySettings(method="enumerate_bound")  # every pattern bounded
-    s["enumerate"] = Q.QualitySettings(method="enumerate")  # the K = 3 default
+        s[f"walk_S{k}"] = ("walk", Q.QualitySettings(num_starts=k, num_directions=max(64, 8 * k)))
+    s["enumerate_no_min_norm"] = (None, Q.QualitySettings(min_norm_steps=0))
+    s["enumerate6"] = ("enumerate6", Q.QualitySettings())  # direct 6 x 6 solves
+    s["enumerate_bound"] = ("enumerate_bound", Q.QualitySettings())  # every pattern bounded
+    s["enumerate"] = (None, Q.QualitySettings())  # the K = 3 default
     return s
 
 
@@ -73,21 +76,23 @@ def bunny_set(num: int, seed: int):
                 num_units=int(len(space.positions)))
 
 
-def evaluate(settings, data, mu, chunk=4096):
+def evaluate(kernel, data, mu, chunk=4096):
     out = []
     P, N = data["positions"], data["normals"]
+    quality = jax.jit(quality_kernel(*kernel))
+    center = jnp.asarray(data["center"], jnp.float32)
     for i in range(0, len(P), chunk):
-        out.append(np.asarray(Q.l1_quality(P[i:i + chunk], N[i:i + chunk], center=data["center"], mu=mu,
-                                           radius=data["radius"], settings=settings), np.float64))
+        p, n = (jnp.asarray(a[i:i + chunk], jnp.float32) for a in (P, N))
+        out.append(np.asarray(quality(p, n, center=center, mu=mu, radius=data["radius"]), np.float64))
     return np.concatenate(out)
 
 
-def cost_per_eval(settings, mu, batch=4096, repeats=3):
+def cost_per_eval(kernel, mu, batch=4096, repeats=3):
     d = sphere_set(batch, 99)
     p = jnp.asarray(d["positions"], jnp.float32)
     n = jnp.asarray(d["normals"], jnp.float32)
-    f = jax.jit(lambda p, n: Q.l1_quality_unchecked(p, n, center=jnp.zeros(3), mu=mu, radius=1.0,
-                                                    settings=settings))
+    quality = quality_kernel(*kernel)
+    f = jax.jit(lambda p, n: quality(p, n, center=jnp.zeros(3), mu=mu, radius=1.0))
     f(p, n).block_until_ready()
     times = []
     for _ in range(repeats):
@@ -118,7 +123,7 @@ def metrics(qa, qe):
 
 
 def git_commit() -> str:
-    return provenance.commit("fsjax/quality.py")
+    return provenance.commit("fsjax/quality", "experiments/quality_variants.py")
 
 
 def plot(result, path):
@@ -201,7 +206,7 @@ def main(argv=None):
     chosen = {k: v for k, v in curve_settings().items() if args.settings is None or k in args.settings}
     for name, st in chosen.items():
         us = cost_per_eval(st, args.mu) * 1e6
-        row = dict(settings=repr(st), us_per_eval_cpu=us, metrics={})
+        row = dict(variant=st[0] or "library", settings=repr(st[1]), us_per_eval_cpu=us, metrics={})
         line = f"{name:<24}{us:>9.1f}  "
         for ds, d in sets.items():
             m = metrics(evaluate(st, d, args.mu), exact[ds])

@@ -1,7 +1,8 @@
 """Grasp quality Q_μ (fsjax.quality): the batched JAX kernel against the exact numpy/scipy one.
 
 The exact reference is itself checked against closed forms (cross-polytopes), a brute-force
-facet enumeration over all 6-subsets, and the sampled upper bound h(u) >= Q.
+facet enumeration over all 6-subsets, and the sampled upper bound h(u) >= Q; the baselines of
+experiments/quality_variants.py against the kernel and the reference.
 """
 
 from __future__ import annotations
@@ -14,8 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from grasp_samples import sphere_grasps  # experiments/grasp_samples.py
+from quality_variants import MIN_NORM_LOOPS, l1_quality_variant, warm_starts  # experiments/quality_variants.py
 
 from fsjax import quality as Q
+from fsjax.quality.enumeration import _enumerated_quality, _pattern_wrenches
+from fsjax.quality.exact import _min_norm_point_np
+from fsjax.quality.min_norm import _gated_min_norm, _min_norm_value
+from fsjax.quality.wrenches import _tangent_frame_np
 
 # Tolerances, set once for the file.
 ATOL_EXACT = 1e-9  # float64 reference vs closed forms / brute force
@@ -77,7 +83,7 @@ def unit(v):
 
 def cone_polygon(n, num_edges=8, half_step=False):
     """The E-gon's vertex (or, with half_step, edge-normal) directions at normal n (E, 3)."""
-    t1, t2 = Q._tangent_frame_np(n)
+    t1, t2 = _tangent_frame_np(n)
     a = 2 * np.pi * (np.arange(num_edges) + (0.5 if half_step else 0.0)) / num_edges
     return np.cos(a)[:, None] * t1 + np.sin(a)[:, None] * t2
 
@@ -176,7 +182,7 @@ def test_exact_outside_is_min_norm_point():
     rng = np.random.default_rng(1)
     for _ in range(10):
         W = rng.standard_normal((24, 6)) + 3.0 * rng.standard_normal(6)
-        x = Q._min_norm_point_np(W)
+        x = _min_norm_point_np(W)
         # KKT: x in the hull's supporting hyperplane in direction -x
         assert np.min(W @ x) >= x @ x - 1e-9
         assert Q.hull_quality_exact(W) == pytest.approx(-np.linalg.norm(x), abs=ATOL_EXACT)
@@ -190,7 +196,7 @@ def test_min_norm_point_matches_nnls_on_near_flat_hulls():
             for _ in range(3):
                 p, n, mu = pinch_and_press_grasp(rng, delta, kappa)
                 W = Q.cone_wrenches_np(p, n, 0.3 * rng.standard_normal(3), mu, rng.uniform(0.5, 2.0))
-                x = Q._min_norm_point_np(W)
+                x = _min_norm_point_np(W)
                 assert np.linalg.norm(x) == pytest.approx(nnls_distance(W), abs=SIGN_ATOL)
 
 
@@ -363,31 +369,6 @@ def test_other_edge_counts_match_exact(num_edges):
     assert_close_to_exact(Q.l1_quality(p, n, **args), Q.l1_quality_exact(p, n, **args))
 
 
-@pytest.mark.parametrize("num_edges", [5])  # 8 (the default) is checked against exact elsewhere
-def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
-    """The 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q.
-
-    Where force closed the enumerations alone agree (facets only, every pattern bounded, the
-    6 x 6 reference); with the min-norm part (warm-started or not) they agree everywhere.
-    """
-    rng = np.random.default_rng(12)
-    p, n = sphere_grasps(rng, 200)
-    pos, nrm, c, rho = bunny_units
-    units = rng.choice(len(pos), size=(200, 3))
-    for pp, nn, args in ((p, n, dict(center=np.zeros(3), mu=0.5, radius=1.0)),
-                         (pos[units], nrm[units], dict(center=c, mu=0.5, radius=rho))):
-        def q(method, steps):
-            return np.asarray(Q.l1_quality(pp, nn, **args, num_edges=num_edges, settings=Q.QualitySettings(
-                method=method, min_norm_steps=steps)))
-        ref = q("enumerate6", None)
-        inside = ref > 1e-4
-        assert inside.sum() > 10
-        # the default K = 3 path; the search's bound-and-finish split of it is checked in
-        # test_contact_tables_path_equals_direct
-        np.testing.assert_allclose(q("enumerate", None), ref, atol=2e-6, rtol=1e-4)
-        np.testing.assert_allclose(q("enumerate", 0)[inside], ref[inside], rtol=1e-4)
-
-
 def test_contact_tables_path_equals_direct(bunny_units):
     """Q from per-contact precomputed tables (the search's path) equals Q from the contacts."""
     pos, nrm, c, rho = bunny_units
@@ -429,15 +410,15 @@ def test_gated_min_norm_equals_ungated():
     p, n = sphere_grasps(rng, N)
     W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
     # the kernel's own warm starts: the farthest separating facet, where there is one
-    q_enum, best = jax.vmap(lambda w: Q._enumerated_quality(w, 8, True))(W)
-    rows = jnp.asarray(Q._pattern_wrenches(8))[best]
+    q_enum, best = jax.vmap(lambda w: _enumerated_quality(w, 8))(W)
+    rows = jnp.asarray(_pattern_wrenches(8))[best]
     use = q_enum < 0
     need = ~((q_enum > 0) & jnp.isfinite(q_enum))
     assert 0.3 < float(jnp.mean(need)) < 0.8
     steps = Q.MIN_NORM_STEPS_WARM
-    want = np.asarray(jax.vmap(lambda w, r, u: Q._min_norm_value(w, r, u, steps))(W, rows, use))
+    want = np.asarray(jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W, rows, use))
     want = np.where(np.asarray(need), want, np.inf)
-    gated = Q._gated_min_norm(steps)
+    gated = _gated_min_norm(steps)
     got = np.asarray(jax.jit(jax.vmap(gated))(W, rows, use, need))
     # the same per-grasp solve; only XLA's rounding may differ with the batch's shape
     np.testing.assert_array_equal(np.isinf(got), ~np.asarray(need))
@@ -484,16 +465,6 @@ def test_frictionless_and_coincident_contacts_are_degenerate():
     qe2 = Q.l1_quality_exact(p2, n2, mu=0.5, **args)
     assert np.all(qe2 <= 1e-12)
     assert_close_to_exact(Q.l1_quality(p2, n2, mu=0.5, **args), qe2)
-
-
-def test_sampling_baseline_is_a_loose_upper_bound():
-    rng = np.random.default_rng(9)
-    p, n = sphere_grasps(rng, 100)
-    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
-    qe = Q.l1_quality_exact(p, n, **args)
-    qs = np.asarray(Q.l1_quality(p, n, **args, settings=Q.QualitySettings(method="sample")))
-    assert np.all(qs >= qe - 1e-6)
-    assert np.median(qs - qe) > 0.05  # why the method exists
 
 
 # ---------------------------------------------------------------------------------------
@@ -557,11 +528,76 @@ def test_bad_input_raises():
             fn(p, n, **{**ok, "center": np.zeros(2)})
         with pytest.raises(ValueError, match="num_edges"):
             fn(p, n, **ok, num_edges=2)
-    with pytest.raises(ValueError, match="method"):
-        Q.QualitySettings(method="qhull")
-    with pytest.raises(ValueError, match="K = 3"):
-        Q.l1_quality(np.zeros((4, 3)) + np.eye(4, 3), np.tile([0, 0, 1.0], (4, 1)), **ok,
-                     settings=Q.QualitySettings(method="enumerate"))
+    with pytest.raises(ValueError, match="starts"):
+        Q.QualitySettings(num_starts=0)
+
+
+# ---------------------------------------------------------------------------------------
+# The baselines of experiments/quality_variants.py
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("num_edges", [5])  # 8 (the default) is checked against exact elsewhere
+def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
+    """The library's 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q.
+
+    Where force closed the enumerations alone agree (facets only, the 6 x 6 reference); with
+    the min-norm part (warm-started in the library, cold in the baselines) they agree
+    everywhere, and so does the reduced enumeration with every pattern bounded by h.
+    """
+    rng = np.random.default_rng(12)
+    p, n = sphere_grasps(rng, 200)
+    pos, nrm, c, rho = bunny_units
+    units = rng.choice(len(pos), size=(200, 3))
+    variant = jax.jit(l1_quality_variant, static_argnames=("variant", "num_edges"))
+    for pp, nn, args in ((p, n, dict(center=np.zeros(3), mu=0.5, radius=1.0)),
+                         (pos[units], nrm[units], dict(center=c, mu=0.5, radius=rho))):
+        def q(steps=None):
+            return np.asarray(Q.l1_quality(pp, nn, **args, num_edges=num_edges,
+                                           settings=Q.QualitySettings(min_norm_steps=steps)))
+        f32 = dict(center=jnp.asarray(args["center"], jnp.float32), mu=args["mu"], radius=args["radius"])
+        ref = np.asarray(variant("enumerate6", pp, nn, **f32, num_edges=num_edges))
+        inside = ref > 1e-4
+        assert inside.sum() > 10
+        # the default K = 3 path; the search's bound-and-finish split of it is checked in
+        # test_contact_tables_path_equals_direct
+        np.testing.assert_allclose(q(), ref, atol=2e-6, rtol=1e-4)
+        np.testing.assert_allclose(q(0)[inside], ref[inside], rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(variant("enumerate_bound", pp, nn, **f32, num_edges=num_edges)), ref,
+                                   atol=2e-6, rtol=1e-4)
+
+
+def test_sampling_and_walk_baselines_are_upper_bounds():
+    """K = 3 by direction sampling (loose: why the enumeration exists) and by the vertex walk."""
+    rng = np.random.default_rng(9)
+    p, n = sphere_grasps(rng, 100)
+    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
+    qe = Q.l1_quality_exact(p, n, **args)
+    variant = jax.jit(l1_quality_variant, static_argnames="variant")
+    qs = np.asarray(variant("sample", p, n, **args))
+    assert np.all(qs >= qe - 1e-6)
+    assert np.median(qs - qe) > 0.05
+    qw = np.asarray(variant("walk", p, n, **args))
+    assert np.all(qw >= qe - 1e-6)
+    assert np.median(np.abs(qw - qe)[qe > 0.01] / qe[qe > 0.01]) < 1e-4
+
+
+def test_min_norm_loop_layouts_agree():
+    """The packed and the unrolled Wolfe loops give the library's h(u) of the min-norm
+    direction u where the origin is outside the hull (inside, u is rounding noise)."""
+    rng = np.random.default_rng(23)
+    p, n = sphere_grasps(rng, 64)
+    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
+    rows, use = warm_starts(W)
+    assert 0.2 < float(jnp.mean(use)) < 0.8
+    for loop, steps in (("packed", Q.MIN_NORM_STEPS_WARM), ("unrolled", 4)):  # unrolled: a long compile
+        def h(name):
+            return np.asarray(jax.jit(jax.vmap(lambda w, r, u: jnp.max(w @ MIN_NORM_LOOPS[name](w, steps, (r, u)))))(
+                W, rows, use))
+        want = h("scalars")
+        outside = want < -1e-4
+        assert outside.mean() > 0.2
+        np.testing.assert_allclose(h(loop)[outside], want[outside], atol=1e-6, rtol=0)
 
 
 # ---------------------------------------------------------------------------------------

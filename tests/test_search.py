@@ -126,7 +126,7 @@ def test_memo_tables_are_the_kernels_values(problem, params):
     other = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
     assert search._memo_levels(data, other, top) == 0
     layout = dataclasses.replace(SETTINGS, quality=dataclasses.replace(  # rounding only: still served
-        SETTINGS.quality, enumeration_barriers=(), min_norm_loop="packed", min_norm_chunk=512))
+        SETTINGS.quality, min_norm_chunks=2, min_norm_chunk=512))
     assert search._memo_levels(data, layout, top) == 2
     assert search.build_memo(data, 3, 0).memo == ()
     for bad in (-1, 1.5, True):
