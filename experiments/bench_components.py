@@ -127,11 +127,9 @@ def main(argv=None):
         for loop, direction in MIN_NORM_LOOPS.items():
             parts[f"min-norm {loop}"] = (jax.vmap(lambda w, r, u, f=direction: jnp.max(jnp.sum(
                 w * f(w, Q.MIN_NORM_STEPS_WARM, (r, u)), axis=1))), (W, rows, use))
-        exact = dataclasses.replace(settings, bound_gate=False)
         chunked = dataclasses.replace(settings, quality=Q.QualitySettings(min_norm_chunk=4096))
-        for name, st in (("search step exact", exact), ("search step chunk4096", chunked)):
-            parts[name] = (jax.vmap(lambda k, s, st=st: search.step(k, s, d, params, level=0, settings=st)[0]),
-                           (keys, state))
+        parts["search step chunk4096"] = (jax.vmap(
+            lambda k, s: search.step(k, s, d, params, level=0, settings=chunked)[0]), (keys, state))
         if args.parts:
             parts = {k: v for k, v in parts.items() if k in args.parts or k.replace(" ", "_") in args.parts}
         for name, (fn, a) in parts.items():

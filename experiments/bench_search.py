@@ -31,22 +31,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:
     """SearchSettings of a named variant: "default", or "+"-joined changes to ``base``.
 
-    exact: every θ exact (no bound gate); gate: the bound gate on; chunkN: min-norm chunks of
-    N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a quarter of the batch;
-    levels_scan / levels_unrolled: SearchSettings.level_loop; memo / no_memo:
-    SearchSettings.memo (the problem's tabulated top levels, --memo-tuples); no_min_norm;
-    edges4.  (The enumeration's barriers and the min-norm loop layouts are timed on their own
-    by bench_components.py.)
+    chunkN: min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks
+    of a quarter of the batch; memo / no_memo: SearchSettings.memo (the problem's tabulated
+    top levels, --memo-tuples); no_min_norm; edges4.  (The enumeration's barriers and the
+    min-norm loop layouts are timed on their own by bench_components.py.)
     """
     st, q = base, base.quality
     if name == "default":
         return st
     for part in name.split("+"):
-        if part == "exact":
-            st = dataclasses.replace(st, bound_gate=False)
-        elif part == "gate":
-            st = dataclasses.replace(st, bound_gate=True)
-        elif part.startswith("chunk"):
+        if part.startswith("chunk"):
             q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
         elif part.startswith("split"):
             q = dataclasses.replace(q, min_norm_chunk=None, min_norm_chunks=int(part[5:]))
@@ -56,8 +50,6 @@ def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSet
             q = dataclasses.replace(q, min_norm_steps=0)
         elif part in ("memo", "no_memo"):
             st = dataclasses.replace(st, memo=part == "memo")
-        elif part in ("levels_scan", "levels_unrolled"):
-            st = dataclasses.replace(st, level_loop=part[7:])
         elif part == "edges4":
             st = dataclasses.replace(st, num_edges=4)
         else:
@@ -103,7 +95,7 @@ def main(argv=None):
     # Q inside the search: the default, the kernel without its min-norm part (cheaper,
     # batch-dependent where not force closed), and a 4-edge cone (cheaper, coarser).  Any
     # other name is a "+"-joined list of changes to the default (variant_settings), e.g.
-    # exact (every θ exact, no bound gate), chunk4096, split32+no_memo.
+    # chunk4096, split32+no_memo.
     variants = {name: variant_settings(base, name) for name in ("default", "no_min_norm", "edges4")}
     if args.quick:
         variants = {"default": base}
@@ -174,8 +166,7 @@ def main(argv=None):
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
             rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
-                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate,
-                             level_loop=st.level_loop, memo=st.memo,
+                             first_call_s=t_compile, num_edges=st.num_edges, memo=st.memo,
                              quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")

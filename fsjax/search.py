@@ -29,8 +29,7 @@ One chain runs Alg. 1:
 
 The kernel is written for one chain in the house style (``init`` / ``step`` / ``extend``),
 vmapped over chains once in :func:`run_chains`; the levels are a ``lax.scan`` with the level
-a traced index (or, with ``SearchSettings.level_loop="unrolled"``, unrolled at trace time),
-and the iterations of a level are a ``lax.scan``.  The top levels are small (20 cells per
+a traced index, and the iterations of a level are a ``lax.scan``.  The top levels are small (20 cells per
 finger: 20^3 grasps), so :func:`prepare` tabulates θ's Q and R for every K-tuple of those with
 few enough (``memo_tuples``; :class:`MemoLevel`) and a chain there reads them: the same exact
 θ for a lookup.  Randomness is drawn only through
@@ -85,18 +84,7 @@ class SearchSettings:
     # plane, a bound of -dist(0, W) rather than the value: the default keeps θ exact.  The
     # final check uses the exact reference (qhull) where the kernel's Q does not settle it.
     quality: _quality.QualitySettings = _quality.QualitySettings()
-    # Solve Q's min-norm part (grasps outside force closure) only where its value can matter:
-    # for a proposal whose bound θ' >= θ(Q) already fails Eq. (6)'s test, or a child below
-    # the best combination's θ, the exact Q would not change the outcome.  The trajectories
-    # are identical either way; False evaluates every θ exactly (for timing the saving).
-    bound_gate: bool = True
     extend_chunk: int = 8  # child combinations evaluated at once (memory: chunk x chains)
-    # How run_chain walks the levels: "scan", one lax.scan over the levels whose body is the
-    # extension (a lax.cond, skipped on the top level) and the level's steps, with the level
-    # a traced index, so the Q kernel is compiled once for the steps and once for the
-    # extension; or "unrolled", a Python loop at trace time, one copy per level.  Both give
-    # the same trajectories; "scan" compiles several times faster.
-    level_loop: str = "scan"
     # Read θ's Q and R from the problem's memo tables on the levels that have them (the top
     # levels, whose every K-tuple prepare() evaluated once: SearchData.memo).  Used only when
     # the memo was built with this setting's cone and QualitySettings (layout fields aside:
@@ -364,10 +352,10 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
         units, ok = block
         bound, b, r = jax.vmap(lambda u: _bound_stage(data, params, level, u, settings))(units)
         # A child whose θ bound is below the best exact θ so far (the decided children's θ
-        # is exact) cannot be the argmax: its min-norm part is skipped (settings.bound_gate).
+        # is exact) cannot be the argmax: its min-norm part is skipped.
         decided = ok if b is None else ok & ~b.undecided
         best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
-        need = ok & (bound >= best_exact) if settings.bound_gate else jnp.ones_like(ok)
+        need = ok & (bound >= best_exact)
         theta, q, r = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
             bound, b, r, need)
         theta = jnp.where(ok, theta, -jnp.inf)
@@ -396,9 +384,9 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     units = state.units.at[finger].set(candidate)
     # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.  A
     # proposal whose θ bound fails the test fails it with its exact θ <= bound too: only
-    # the others need Q's min-norm part (settings.bound_gate).
+    # the others need Q's min-norm part.
     bound, b, r = _bound_stage(data, params, level, units, settings)
-    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2] if settings.bound_gate else True
+    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
     theta, q, r = _finish_stage(params, bound, b, r, need, settings)
     prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
     accept = prob >= u[2]
@@ -417,8 +405,6 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
     top = num_levels - 1
     k_init, per_level = _level_keys(key, num_levels, settings.max_iter)
     state = init(k_init, data, params, level=top, num_fingers=num_fingers, settings=settings)
-    if settings.level_loop not in ("scan", "unrolled"):
-        raise ValueError(f"SearchSettings.level_loop must be 'scan' or 'unrolled', not {settings.level_loop!r}")
 
     def refine(state, level, k_steps):
         def body(s, k):
@@ -428,9 +414,8 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
         return jax.lax.scan(body, state, k_steps)
 
     traces = []
-    # The tabulated top levels (memo) and, with level_loop="unrolled", all levels: a Python
-    # loop at trace time with the level static.
-    static = num_levels if settings.level_loop == "unrolled" else _memo_levels(data, settings, top)
+    # The tabulated top levels (memo): a Python loop at trace time with the level static.
+    static = _memo_levels(data, settings, top)
     for level in range(top, top - static, -1):
         k_ext, k_steps = per_level[level]
         if level != top:

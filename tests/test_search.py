@@ -52,8 +52,7 @@ def _theta_oracle(problem, params):
 
 def test_kernel_matches_sequential_reference(problem, params):
     """Same random numbers, same θ: the jitted vmapped kernel (on the memo tables where it has
-    them) and plain Alg. 1 (every θ computed) agree step by step; the level loop as a scan
-    and unrolled agree bit for bit."""
+    them) and plain Alg. 1 (every θ computed) agree step by step."""
     settings = SETTINGS
     keys = jax.random.split(jax.random.PRNGKey(3), CHAINS)
     state, info = search.run_chains(keys, problem.data, params, settings, problem.num_fingers)
@@ -65,9 +64,6 @@ def test_kernel_matches_sequential_reference(problem, params):
         np.testing.assert_array_equal(np.asarray(state.units[c]), units)
         # batched and single evaluations of Q round differently in float32
         np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
-    with pytest.raises(ValueError, match="level_loop"):
-        search.run_chains(keys, problem.data, params, dataclasses.replace(settings, level_loop="loop"),
-                          problem.num_fingers)
 
 
 def test_extension_is_true_argmax(problem, params):
