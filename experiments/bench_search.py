@@ -24,7 +24,6 @@ import provenance  # experiments/provenance.py
 
 import fsjax
 from fsjax import search
-from fsjax.quality import BARRIERS, QualitySettings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,42 +31,25 @@ ROOT = Path(__file__).resolve().parents[1]
 def variant_settings(base: search.SearchSettings, name: str) -> search.SearchSettings:
     """SearchSettings of a named variant: "default", or "+"-joined changes to ``base``.
 
-    exact: every θ exact (no bound gate); gate: the bound gate on; materialised / fused: the
-    enumeration's intermediates all materialised or all fused, matXYZ those of the letters
-    e (edge factors), g (gon factors), v (values) materialised
-    (QualitySettings.enumeration_barriers); chunkN:
-    min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks of a
-    quarter of the batch; scalars, packed, unrolled: the min-norm loop layout; levels_scan /
-    levels_unrolled: SearchSettings.level_loop; memo / no_memo: SearchSettings.memo (the
-    problem's tabulated top levels, --memo-tuples); no_min_norm; edges4.
+    chunkN: min-norm chunks of N grasps; splitN: chunks of 1/N of the batch; quarter: chunks
+    of a quarter of the batch; memo / no_memo: SearchSettings.memo (the problem's tabulated
+    top levels, --memo-tuples); no_min_norm; edges4.  (The enumeration's barriers and the
+    min-norm loop layouts are timed on their own by bench_components.py.)
     """
     st, q = base, base.quality
     if name == "default":
         return st
     for part in name.split("+"):
-        if part == "exact":
-            st = dataclasses.replace(st, bound_gate=False)
-        elif part == "gate":
-            st = dataclasses.replace(st, bound_gate=True)
-        elif part in ("fused", "materialised"):
-            q = dataclasses.replace(q, enumeration_barriers=() if part == "fused" else BARRIERS)
-        elif part.startswith("mat") and set(part[3:]) <= set("egv"):
-            names = {"e": "edge_factors", "g": "gon_factors", "v": "values"}
-            q = dataclasses.replace(q, enumeration_barriers=tuple(names[c] for c in part[3:]))
-        elif part.startswith("chunk"):
+        if part.startswith("chunk"):
             q = dataclasses.replace(q, min_norm_chunk=int(part[5:]))
         elif part.startswith("split"):
             q = dataclasses.replace(q, min_norm_chunk=None, min_norm_chunks=int(part[5:]))
         elif part == "quarter":
             q = dataclasses.replace(q, min_norm_chunk=None)
-        elif part in ("scalars", "packed", "unrolled"):
-            q = dataclasses.replace(q, min_norm_loop=part)
         elif part == "no_min_norm":
             q = dataclasses.replace(q, min_norm_steps=0)
         elif part in ("memo", "no_memo"):
             st = dataclasses.replace(st, memo=part == "memo")
-        elif part in ("levels_scan", "levels_unrolled"):
-            st = dataclasses.replace(st, level_loop=part[7:])
         elif part == "edges4":
             st = dataclasses.replace(st, num_edges=4)
         else:
@@ -113,7 +95,7 @@ def main(argv=None):
     # Q inside the search: the default, the kernel without its min-norm part (cheaper,
     # batch-dependent where not force closed), and a 4-edge cone (cheaper, coarser).  Any
     # other name is a "+"-joined list of changes to the default (variant_settings), e.g.
-    # exact (every θ exact, no bound gate), fused, chunk4096, packed, unrolled.
+    # chunk4096, split32+no_memo.
     variants = {name: variant_settings(base, name) for name in ("default", "no_min_norm", "edges4")}
     if args.quick:
         variants = {"default": base}
@@ -184,8 +166,7 @@ def main(argv=None):
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
             rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
-                             first_call_s=t_compile, num_edges=st.num_edges, bound_gate=st.bound_gate,
-                             level_loop=st.level_loop, memo=st.memo,
+                             first_call_s=t_compile, num_edges=st.num_edges, memo=st.memo,
                              quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")
