@@ -858,7 +858,7 @@ def _plan(num_queries: int, part: LeafPartition, budget_bytes: int) -> tuple[int
     ``budget_bytes`` as float32 arrays (XLA fuses the first into the bit packing); so would a
     chunk's (P, T, L) distances (fused with their minimum over L).  Below 32 queries' worth
     of budget B stays 32.  Chunks are also capped at 2^20 distances on CPU (cache-sized
-    tiles; larger ones measured no faster) and 2^24 elsewhere (enough for a GPU, while a
+    tiles) and 2^24 elsewhere (enough for a GPU, while a
     block's last, partly empty chunk wastes little); blocks at 2^12 queries on CPU and 2^14
     elsewhere.
     """
@@ -1019,9 +1019,9 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
     """R of Eq. (5): distance to the nearest manifold code, and that sample's index.
 
     Two exact methods ("auto", the default: "pruned" for codes of at most
-    ``PRUNE_MAX_DIM`` = 8 dimensions, e.g. the Barrett hand's D = 6, else "brute"; with
-    K = 4, D = 12, pruning evaluated 28 % of brute force's distances and ran 2.7x slower on
-    the CPU than the "dot" tiles):
+    ``PRUNE_MAX_DIM`` = 8 dimensions, e.g. the Barrett hand's D = 6, else "brute": in more
+    dimensions the boxes prune too little to pay for the bookkeeping,
+    ``experiments/results/reach_pruning_cpu.md``):
       * "pruned": branch and bound over the leaves of the manifold's k-d partition
         (:class:`LeafPartition`, :func:`_pruned_kernel`): an upper bound from each query's
         home leaf, then only the leaves whose bounding boxes come nearer than that bound, in

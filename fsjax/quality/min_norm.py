@@ -229,8 +229,8 @@ def _gated_min_norm(steps: int, chunk: int | None = None, chunks: int = 4):
     compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
     (T = ``chunk``, or 1 / ``chunks`` of the batch), so a batch where a quarter of the grasps
     need it costs a quarter of the ungated min-norm part.  (Each chunk also costs a fixed
-    number of kernel launches, about 150 on the H200: with few grasps per chunk, fewer
-    larger chunks may win.)  Nested vmaps (chains x candidates, a parameter
+    number of kernel launches: with few grasps per chunk, fewer larger chunks may win.)
+    Nested vmaps (chains x candidates, a parameter
     sweep over those) are flattened into one batch first.  Values equal the ungated ones
     up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
     differently shaped batch differently).
