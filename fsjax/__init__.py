@@ -27,6 +27,7 @@ from fsjax.hierarchy import level_sizes
 from fsjax.hand import Hand
 from fsjax.hand import barrett
 from fsjax.hand import synthetic_hand
+from fsjax import hands
 from fsjax.reachability import ReachabilityManifold
 from fsjax.reachability import ReachabilitySettings
 from fsjax.reachability import FieldSettings
@@ -84,6 +85,7 @@ __all__ = [
     "Hand",
     "barrett",
     "synthetic_hand",
+    "hands",
     "ReachabilityManifold",
     "ReachabilitySettings",
     "FieldSettings",

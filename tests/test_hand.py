@@ -254,3 +254,14 @@ def test_fingertip_poses_rejects_batches_and_synthetic_bad_k():
         barrett().fingertip_poses(np.zeros((2, 4)))
     with pytest.raises(ValueError, match="num_fingers"):
         synthetic_hand(1)
+
+
+def test_hands_namespace_names_every_hand():
+    """``fsjax.hands`` is where a user picks a hand: the same hands as fsjax.hand's builders."""
+    import fsjax
+
+    assert fsjax.hands.barrett().joint_names == barrett().joint_names
+    four = fsjax.hands.synthetic(4)
+    assert four.num_fingers == 4 and four.joint_names == synthetic_hand(4).joint_names
+    with pytest.raises(ValueError, match="num_fingers"):
+        fsjax.hands.synthetic(1)
