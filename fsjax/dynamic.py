@@ -225,8 +225,9 @@ def make_dynamic_kernel(ds: DynamicScene):
     """
     from mujoco import mjx
 
-    m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0, jnp.float32),
-                                  jnp.asarray(ds.load * DIRECTIONS, jnp.float32)))
+    # JAX's default float width (float32; float64 with jax_enable_x64), as put_model's arrays
+    m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0),
+                                  jnp.asarray(ds.load * DIRECTIONS)))
     static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
                   object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
                   hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
