@@ -328,7 +328,9 @@ class SceneSettings:
     # ejects objects that MJX (and MuJoCo at 100 / 50) hold; both stop early at the tolerance.
     solver_iterations: int = 100  # Newton iterations
     ls_iterations: int = 50  # line search iterations
-    max_geom_pairs: int = 48  # MJX: nearest sphere-box pairs collided per step (-1: all)
+    # MJX: nearest sphere-box pairs collided per step (-1: all); at 48 MJX dropped grasps that
+    # plain MuJoCo (every pair) holds (experiments/results/mjx_pairs.md)
+    max_geom_pairs: int = 96
     max_contact_points: int = 24  # MJX: deepest contacts kept per step (-1: all)
     draw_mesh: bool = True  # add the object's mesh as a visual-only geom (if the model has one)
 
