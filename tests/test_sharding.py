@@ -15,8 +15,11 @@ from fsjax import _batch
 
 HERE = Path(__file__).resolve().parent
 # per-device batches of other sizes fuse and round differently: the last float32 bits differ
-CONTINUOUS = ("theta", "realised_hand_qpos", "realised_hand_pos", "realised_contacts", "realised_rho",
-              "displacement", "rotation")
+CONTINUOUS = ("theta", "realised_hand_qpos", "realised_hand_pos", "realised_contacts", "realised_rho")
+# ... and a contact simulation carries such a difference on (MJX keeps the nearest collision
+# pairs, whose order a rounding can swap): the dynamic test's worst displacement (m) and
+# rotation (rad) agree to these, far inside its 20 mm and 15 degree limits; its verdicts exactly
+SIMULATED = {"displacement": 1e-4, "rotation": 1e-3}
 
 
 def test_four_host_devices_give_the_grasps_of_one(tmp_path):
@@ -50,6 +53,8 @@ def test_four_host_devices_give_the_grasps_of_one(tmp_path):
                 continue
             if k in CONTINUOUS:
                 np.testing.assert_allclose(four[k], v, rtol=1e-4, atol=1e-5, err_msg=k)
+            elif k in SIMULATED:
+                np.testing.assert_allclose(four[k], v, rtol=0, atol=SIMULATED[k], err_msg=k)
             else:
                 np.testing.assert_array_equal(four[k], v, err_msg=k)
 
