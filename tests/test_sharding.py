@@ -30,18 +30,10 @@ def test_four_host_devices_give_the_grasps_of_one(tmp_path):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(HERE.parent), env.get("PYTHONPATH", "")])
-    # the four-device job runs while this process runs the one-device job (a core each)
-    log = tmp_path / "four.log"
-    with open(log, "w") as stream:
-        job = subprocess.Popen([sys.executable, str(HERE / "sharding_job.py"), str(out)], env=env,
-                               stdout=stream, stderr=subprocess.STDOUT)
-        try:
-            one = sharding_job.run()
-            job.wait(timeout=900)
-        finally:
-            if job.poll() is None:
-                job.kill()
-    assert job.returncode == 0, log.read_text()[-3000:]
+    done = subprocess.run([sys.executable, str(HERE / "sharding_job.py"), str(out)], env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    one = sharding_job.run()
     # every stage ran: chains realised (the bunny's coarse sphere fit leaves their contacts off
     # the object, so both realisation kernels and a second round run), grasps simulated
     assert int(one["devices"]) == 1 and (one["realised_reason"] >= 0).sum() >= 8
