@@ -23,32 +23,25 @@ import mujoco
 import numpy as np
 
 import provenance  # experiments/provenance.py
+from load_bearing import pad_forces  # experiments/load_bearing.py
 
 from fsjax import dynamic
 
 
 def grips(folder: Path) -> tuple[list[dict], float]:
-    """Per tested accepted grasp: its row, held, resistance, grip (N) and pads touching."""
+    """Per tested accepted grasp: its row, held, resistance, grip (N) and hand geoms touching."""
     ds, g = dynamic.load_saved(folder)
     m = ds.model
     d = mujoco.MjData(m)
     tested = np.flatnonzero(g["accepted"] & np.isfinite(g["displacement"]))
     rows = []
-    force = np.zeros(6)
     for c in tested:
         schedule = ds.control_schedule(g["ctrl_pregrasp"][c], g["ctrl_grasp"][c], g["ctrl_squeeze"][c])
         dynamic.squeeze_mujoco(ds, d, g["hand_pos"][c], g["hand_quat"][c], g["qpos_pregrasp"][c],
                                g["ctrl_pregrasp"][c], schedule)
-        per_body = {}
-        for i in range(d.ncon):
-            b1, b2 = m.geom_bodyid[d.contact[i].geom1], m.geom_bodyid[d.contact[i].geom2]
-            if ds.object_body not in (b1, b2):
-                continue
-            mujoco.mj_contactForce(m, d, i, force)  # contact frame: the normal force first
-            other = b2 if b1 == ds.object_body else b1
-            per_body[int(other)] = per_body.get(int(other), 0.0) + float(force[0])
+        forces = pad_forces(m, d, ds.object_body)
         rows.append(dict(row=int(c), held=bool(g["dynamic_stable"][c]), resistance=float(g["force_resistance"][c]),
-                         grip_n=float(sum(per_body.values())), bodies=len(per_body),
+                         grip_n=sum(fn for _, fn, _ in forces.values()), geoms=len(forces),
                          settle_mm=1e3 * float(g["settle_shift"][c])))
     return rows, float(ds.load)
 

@@ -60,18 +60,20 @@ def torque(folders) -> None:
             print(f"  rho {rho:.3f} m: Spearman(Q, resistance) {spearmanr(q, r)[0]:.3f}")
 
 
-def _pad_forces(m, d, body) -> dict:
-    """{hand geom: (contacts, normal force, tangential force)} of the object's contacts now."""
+def pad_forces(m, d, body) -> dict:
+    """{hand geom: (contacts, normal force N, tangential force N)} of the object's contacts now."""
     out = {}
+    f = np.zeros(6)
     for i in range(d.ncon):
         c = d.contact[i]
+        if body not in (m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]):
+            continue
         other = c.geom2 if m.geom_bodyid[c.geom1] == body else c.geom1
-        f = np.zeros(6)
-        mujoco.mj_contactForce(m, d, i, f)
+        mujoco.mj_contactForce(m, d, i, f)  # contact frame: the normal force first
         name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, other)
         n, fn, ft = out.get(name, (0, 0.0, 0.0))
         out[name] = (n + 1, fn + float(f[0]), ft + float(np.linalg.norm(f[1:3])))
-    return {k: (n, round(fn, 2), round(ft, 2)) for k, (n, fn, ft) in out.items()}
+    return out
 
 
 def trace(folder, rows) -> None:
@@ -88,13 +90,13 @@ def trace(folder, rows) -> None:
                                            g["ctrl_pregrasp"][c], schedule)
             com0 = d.xipos[body].copy()
             if k == 0:
-                print(f"  settle {1e3 * np.linalg.norm(com0 - start):.1f} mm; at the squeeze {_pad_forces(m, d, body)}")
+                print(f"  settle {1e3 * np.linalg.norm(com0 - start):.1f} mm; at the squeeze { {k: (n, round(fn, 2), round(ft, 2)) for k, (n, fn, ft) in pad_forces(m, d, body).items()} }")
             d.xfrc_applied[body, :3] = ds.load * direction
             for t in range(hold):
                 mujoco.mj_step(m, d)
                 if np.linalg.norm(d.xipos[body] - com0) > s.max_displacement:
                     print(f"  load {direction.astype(int)}: past the limit at {t * m.opt.timestep:.3f} s, "
-                          f"touching {_pad_forces(m, d, body)}")
+                          f"touching { {k: (n, round(fn, 2), round(ft, 2)) for k, (n, fn, ft) in pad_forces(m, d, body).items()} }")
                     break
             else:
                 print(f"  load {direction.astype(int)}: held, {1e3 * np.linalg.norm(d.xipos[body] - com0):.1f} mm")

@@ -347,8 +347,7 @@ def fig6_row(result: PipelineResult) -> dict:
     )
     paper = b.stats.get("paper_check")
     if paper:
-        row["paper_check"] = dict({k: paper[k] for k in ("chains", "stable", "rounds")},
-                                  stable_pct=100.0 * paper["stable"] / paper["chains"] if paper["chains"] else float("nan"))
+        row["paper_check"] = {k: paper[k] for k in ("chains", "stable", "stable_pct", "rounds")}
     if result.tolerance is not None:
         for factor, share in result.tolerance.items():
             row[f"tolerance_{factor:g}r_pct"] = 100.0 * float(np.mean(share)) if len(share) else float("nan")
@@ -388,6 +387,6 @@ def summary_lines(result: PipelineResult) -> list[str]:
     paper = b.stats.get("paper_check")
     if paper and paper["chains"] and b.realised is not None:
         lines.append(f"the paper's final check (a)-(c) alone: {paper['chains']} chains in {paper['rounds']:.2f} rounds, "
-                     f"{100.0 * paper['stable'] / paper['chains']:.1f}% of those realised force closed")
+                     f"{paper['stable_pct']:.1f}% of those realised force closed")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.times.items()))
     return lines

@@ -831,11 +831,13 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
 
 def _paper_check(first_round: np.ndarray, stable: np.ndarray) -> dict:
     """Fig. 6 under the paper's protocol: chains whose hypothesis passed Sec. V-A's final check
-    (a)-(c), their mean rounds to it, and how many of those first hypotheses realised force
-    closed (its "Stable"), and per chain (C,) that round (0: never passed) and verdict."""
+    (a)-(c), their mean rounds to it, how many (and what share) of those first hypotheses
+    realised force closed (its "Stable"), and per chain (C,) that round (0: never passed) and
+    verdict."""
     passed = first_round > 0
-    return dict(chains=int(passed.sum()), stable=int(stable[passed].sum()),
-                rounds=float(first_round[passed].mean()) if passed.any() else float("nan"),
+    chains, held = int(passed.sum()), int(stable[passed].sum())
+    return dict(chains=chains, stable=held, stable_pct=100.0 * held / chains if chains else float("nan"),
+                rounds=float(first_round[passed].mean()) if chains else float("nan"),
                 first_round=first_round, first_stable=stable)
 
 

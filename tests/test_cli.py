@@ -111,7 +111,7 @@ def test_summary_shares_count_every_chain_run():
     assert any(line.startswith("accepted share of chains") and line.endswith(" 81.2%") for line in lines), lines
     assert any(line.startswith("dynamic share of tested") and line.endswith(" 92.3%") for line in lines), lines
     assert not any("(a)-(c)" in line for line in lines)  # no realisation ran: nothing beyond the check
-    paper = dict(chains=15, stable=12, rounds=1.4)
+    paper = dict(chains=15, stable=12, stable_pct=80.0, rounds=1.4)
     realised = dataclasses.replace(batch, realised={}, stats=dict(batch.stats, paper_check=paper))
     lines = evaluation.summary_lines(evaluation.PipelineResult(None, realised, None, {}, None))
     assert "(a)-(c) alone: 15 chains in 1.40 rounds, 80.0% of those realised force closed" in "\n".join(lines)
