@@ -32,7 +32,7 @@ import numpy as np
 import provenance  # experiments/provenance.py
 
 import fsjax
-from fsjax import dynamic, evaluation, search
+from fsjax import dynamic, evaluation, realisation, search
 from fsjax.fingertip import NoUnitsError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,6 +60,10 @@ class Fig6Settings:
     processes: int = 8  # plain-MuJoCo replay workers
     dynamic_sample: int | None = None  # dynamic test on this many accepted grasps (None: all)
     seed: int = 0
+    # realisation's candidates per hypothesis: nearest samples per finger assignment, realised
+    # (None: RealisationSettings' defaults)
+    neighbours: int | None = None
+    realised: int | None = None
 
 
 QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
@@ -75,8 +79,11 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
         return dict(row, units=0, accepted=0, note=str(error), wall_s=time.perf_counter() - t0)
     units = len(problem.space)
     settings = search.SearchSettings(max_iter=s.max_iter)
+    width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised).items() if v is not None}
+    rsettings = dataclasses.replace(realisation.RealisationSettings(), **width)
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, settings=settings,
-                                  max_rounds=s.max_rounds, progress=True, dynamic_sample=s.dynamic_sample)
+                                  max_rounds=s.max_rounds, progress=True, dynamic_sample=s.dynamic_sample,
+                                  realisation_settings=rsettings)
     fig = evaluation.fig6_row(res)
     b = res.batch
     row.update(units=units, accepted=fig["accepted"], stable_pct=fig["stable_pct"], dynamic_pct=fig["dynamic_pct"],
@@ -166,6 +173,9 @@ def main(argv=None):
     ap.add_argument("--dynamic-sample", type=int, default=None,
                     help="run the dynamic test on this many accepted grasps per row, spread evenly")
     ap.add_argument("--seed", type=int, default=None, help="seed of the search's keys (default 0)")
+    ap.add_argument("--candidates", default=None, metavar="NB:M",
+                    help="realisation's candidates: NB nearest samples per finger assignment, M realised "
+                         "(written to fig6_candNBxM.*)")
     ap.add_argument("--table", type=Path, default=None,
                     help="print the markdown table of this fig6 JSON at the first --mu, run nothing")
     args = ap.parse_args(argv)
@@ -180,11 +190,16 @@ def main(argv=None):
         s = dataclasses.replace(s, dynamic_sample=args.dynamic_sample)
     if args.seed is not None:
         s = dataclasses.replace(s, seed=args.seed)
+    if args.candidates:
+        nb, m = (int(v) for v in args.candidates.split(":"))
+        if nb < 1 or m < 1:
+            raise ValueError(f"--candidates needs NB, M >= 1, got {args.candidates}")
+        s = dataclasses.replace(s, neighbours=nb, realised=m)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "fig6" + ("_quick" if args.quick else "")
+    stem = "fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
     json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
     result = json.loads(json_path.read_text()) if json_path.exists() else dict(rows=[])
     result.update(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
