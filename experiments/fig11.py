@@ -131,6 +131,11 @@ def header(s: ScanSettings, experiment: str, paper) -> dict:
                 rows=[])
 
 
+def sized(s: ScanSettings, default: ScanSettings) -> str:
+    """The file stem's mark of a chain count other than the default one (``_chains256``)."""
+    return "" if s.chains == default.chains else f"_chains{s.chains}"
+
+
 def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
     """The command line shared with fig12.py (``extra(parser)`` adds its own arguments): (args,
     the settings it picks)."""
@@ -142,6 +147,7 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
     ap.add_argument("--noise", type=float, default=None, help=f"sensor noise, m (default {full.noise:g})")
     ap.add_argument("--objects", default=None, help="comma-separated (default: bunny,plane,waschmittel)")
     ap.add_argument("--seed", type=int, default=None, help=f"seed of the scan's noise and the search (default {full.seed})")
+    ap.add_argument("--chains", type=int, default=None, help=f"chains per row (default {full.chains}; the paper ran 100)")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     s = quick if args.quick else full
@@ -149,6 +155,10 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
         s = dataclasses.replace(s, seed=args.seed)
     if args.noise is not None:
         s = dataclasses.replace(s, noise=args.noise)
+    if args.chains is not None:
+        if args.chains < 1:
+            raise ValueError(f"--chains must be >= 1, got {args.chains}")
+        s = dataclasses.replace(s, chains=args.chains)
     if args.objects:
         s = dataclasses.replace(s, objects=tuple(args.objects.split(",")))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -157,7 +167,7 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
 
 def main(argv=None):
     args, s = parse(argv, __doc__, ScanSettings(), QUICK)
-    stem = "fig11" + ("_quick" if args.quick else "")
+    stem = "fig11" + ("_quick" if args.quick else "") + sized(s, QUICK if args.quick else ScanSettings())
     result = header(s, "fig11", PAPER)
     for obj in s.objects:
         mesh = pointcloud.load_mesh(obj)

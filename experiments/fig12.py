@@ -38,7 +38,8 @@ QUICK = dataclasses.replace(fig11.QUICK, noise=0.0)
 def main(argv=None):
     args, s = fig11.parse(argv, __doc__, SETTINGS, QUICK, extra=lambda ap: ap.add_argument(
         "--views", choices=sorted(VIEWS), default="axes", help="the cameras (default: along the axes)"))
-    stem = "fig12" + ("_quick" if args.quick else "") + ("" if args.views == "axes" else f"_{args.views}")
+    stem = ("fig12" + ("_quick" if args.quick else "") + ("" if args.views == "axes" else f"_{args.views}")
+            + fig11.sized(s, QUICK if args.quick else SETTINGS))
     result = fig11.header(s, "fig12", None)
     for obj in s.objects:
         mesh = pointcloud.load_mesh(obj)
