@@ -8,7 +8,7 @@ Per object (bunny, plane, Waschmittel; the paper's three), ``fsjax.synthesize`` 
 load).  Then, as in the paper, each contact of a planned grasp is moved independently to a
 cloud point within one and within two fingertip unit sizes (the unit radius r), and the share
 of such nearby grasps that stay force closed (exact Q > 0) is recorded per grasp
-(:func:`fsjax.realisation.positioning_tolerance`).  The figure is the mean share with its
+(:func:`fsjax.evaluation.positioning_tolerance`).  The figure is the mean share with its
 standard deviation over the grasps, per object and error limit.  Beside it, the errors
 realisation really made (Fig. 8): the share of grasps whose realised contacts all lie within
 1 r and within 2 r of the planned ones, which is what the paper's "the positioning errors
@@ -66,7 +66,7 @@ def run_object(obj: str, s: Fig9Settings) -> dict:
     if not st["found"]:
         return dict(row, wall_s=time.perf_counter() - t0)
     cloud = problem.cloud
-    tol = realisation.positioning_tolerance(b.positions, cloud.points, cloud.normals, problem.radius,
+    tol = evaluation.positioning_tolerance(b.positions, cloud.points, cloud.normals, problem.radius,
                                             center=cloud.centroid, mu=problem.mu, torque_radius=cloud.radius,
                                             factors=s.factors, samples=s.samples, seed=s.seed)
     err = np.linalg.norm(b.realised["contacts"] - b.positions, axis=-1).max(axis=1) / problem.radius  # (C,) in r

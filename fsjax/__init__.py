@@ -52,7 +52,7 @@ from fsjax.grasps import Reason
 from fsjax.realisation import RealisationSettings
 from fsjax.realisation import Realiser
 from fsjax.realisation import make_collision_check
-from fsjax.realisation import positioning_tolerance
+from fsjax.evaluation import positioning_tolerance
 from fsjax.realisation import realise
 from fsjax.realisation import realise_batch
 from fsjax.dynamic import DynamicScene

@@ -19,9 +19,11 @@ import jax
 import numpy as np
 
 from fsjax import dynamic, realisation, search
+from fsjax import quality as _quality
 from fsjax.grasps import GraspBatch, Reason, REASONS
 
-__all__ = ["PipelineResult", "run_pipeline", "synthesize_grasps", "fig6_row", "summary_lines", "FUNNEL_STAGES"]
+__all__ = ["PipelineResult", "run_pipeline", "synthesize_grasps", "fig6_row", "summary_lines", "FUNNEL_STAGES",
+           "positioning_tolerance"]
 
 # The funnel as printed: (label, key of stats["funnel"]), each stage a subset of the one before
 # within a round; hypotheses count every round's, the last three count chains.
@@ -118,7 +120,7 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     if tolerance and acc.size:
         t0 = time.perf_counter()
         cloud = problem.cloud
-        tol = realisation.positioning_tolerance(
+        tol = positioning_tolerance(
             batch.positions[acc], cloud.points, cloud.normals, problem.radius, center=cloud.centroid,
             mu=problem.mu, torque_radius=cloud.radius)
         times["tolerance"] = time.perf_counter() - t0
@@ -390,3 +392,61 @@ def summary_lines(result: PipelineResult) -> list[str]:
                      f"{paper['stable_pct']:.1f}% of those realised force closed")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in result.times.items()))
     return lines
+
+
+def positioning_tolerance(positions, cloud_points, cloud_normals, unit_radius, *, center, mu,
+                          torque_radius, factors=(1.0, 2.0), samples: int = 32, seed: int = 0,
+                          exact: bool = True) -> dict:
+    """Share of perturbed grasps that stay force closed (the paper's Fig. 9).
+
+    Each contact of a grasp is moved, independently, to a cloud point drawn uniformly among
+    those within ``factor * unit_radius`` of it (one and two fingertip unit sizes; the unit
+    size is the unit's radius r, Sec. III-A), with the cloud's normal there (made inward);
+    the perturbed grasp is stable if its exact Q_mu > 0.
+
+    Args:
+        positions: (C, K, 3) contacts (the synthesised C_g*, object frame).
+        cloud_points, cloud_normals: (N, 3) the object's cloud and OUTWARD unit normals.
+        unit_radius: fingertip unit radius r (m).
+        center, mu, torque_radius: as for :func:`fsjax.quality.l1_quality_exact`.
+        factors: error limits in units of r.
+        samples: perturbed grasps per grasp and factor.
+        exact: use the exact Q (host); False uses the batched JAX Q (an upper bound).
+
+    Returns:
+        {factor: (C,) share in [0, 1]}.
+    """
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(positions, np.float64)
+    pts = np.asarray(cloud_points, np.float64)
+    nrm = np.asarray(cloud_normals, np.float64)
+    if pos.ndim != 3 or pos.shape[-1] != 3:
+        raise ValueError(f"positions must be (C, K, 3), got {pos.shape}")
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
+        raise ValueError(f"cloud points/normals must be (N, 3), got {pts.shape}, {nrm.shape}")
+    if not np.isfinite(pos).all():
+        raise ValueError("positions contain non-finite values")
+    if not unit_radius > 0 or samples < 1:
+        raise ValueError(f"unit_radius must be > 0 and samples >= 1, got {unit_radius}, {samples}")
+    C, K, _ = pos.shape
+    tree = cKDTree(pts)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for f in factors:
+        choice = np.empty((C, samples, K), np.int64)
+        for c in range(C):
+            for k in range(K):
+                near = tree.query_ball_point(pos[c, k], float(f) * unit_radius)
+                if not near:  # the contact is farther than the limit from the cloud: itself
+                    near = [int(tree.query(pos[c, k])[1])]
+                choice[c, :, k] = rng.choice(near, size=samples)
+        p = pts[choice]  # (C, S, K, 3)
+        n = -nrm[choice]
+        args = dict(center=center, mu=mu, radius=torque_radius)
+        if exact:
+            q = _quality.l1_quality_exact(p.reshape(-1, K, 3), n.reshape(-1, K, 3), **args)
+        else:
+            q = np.asarray(_quality.l1_quality(p.reshape(-1, K, 3), n.reshape(-1, K, 3), **args))
+        out[float(f)] = (q.reshape(C, samples) > 0).mean(axis=1)
+    return out
