@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import types
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -12,6 +15,8 @@ from fsjax import cli, evaluation
 from fsjax.cli import main
 from fsjax.grasps import GraspBatch, Reason
 from fsjax.realisation import RealisationSettings
+
+EXPERIMENTS_FOLDER = Path(__file__).resolve().parents[1] / "experiments"  # the checkout's
 
 
 def test_demo_asks_for_grasps_that_hold(tmp_path, capsys, small_manifold_settings):
@@ -123,23 +128,24 @@ def test_experiment_lists_the_scripts_with_a_quick_size(capsys):
     assert main(["experiment"]) == 0
     listed = capsys.readouterr().out
     assert main(["experiment", "--list"]) == 0 and capsys.readouterr().out == listed
-    folder = cli._experiments_folder()
-    assert set(cli.EXPERIMENTS) == {p.stem for p in folder.glob("*.py") if "--quick" in p.read_text()}
+    assert set(cli.EXPERIMENTS) == {p.stem for p in EXPERIMENTS_FOLDER.glob("*.py") if "--quick" in p.read_text()}
     for name in cli.EXPERIMENTS:
         assert any(line.split()[:1] == [name] and len(line.split()) > 3 for line in listed.splitlines()), name
     assert "The paper's Fig. 6 on its six objects" in listed
 
 
-def test_experiment_command_passes_its_arguments_through():
+def test_experiment_command_passes_its_arguments_through(monkeypatch, capsys):
     """--quick, --out and --seed are taken before or after NAME; the rest goes to the script in order."""
-    args = cli.build_parser().parse_args(["experiment", "--seed", "3", "fig6", "--cases", "bunny:r1", "--quick",
-                                          "--mu", "0.5", "1.0"])
-    command = cli._experiment_command(args)
-    assert command[1] == str(cli._experiments_folder() / "fig6.py")
-    assert command[2:] == ["--quick", "--out", "out/experiments/fig6", "--seed", "3", "--cases", "bunny:r1",
-                           "--mu", "0.5", "1.0"]
-    args = cli.build_parser().parse_args(["experiment", "search_experiments", "--out=/tmp/x", "--chains", "8"])
-    assert cli._experiment_command(args)[2:] == ["--out", "/tmp/x", "--chains", "8"]
+    commands = []
+    ran = lambda command, env: commands.append(command) or types.SimpleNamespace(returncode=0)  # noqa: E731
+    monkeypatch.setattr(subprocess, "run", ran)
+    assert main(["experiment", "--seed", "3", "fig6", "--cases", "bunny:r1", "--quick", "--mu", "0.5", "1.0"]) == 0
+    assert commands[0][1] == str(EXPERIMENTS_FOLDER / "fig6.py")
+    assert commands[0][2:] == ["--quick", "--out", "out/experiments/fig6", "--seed", "3", "--cases", "bunny:r1",
+                               "--mu", "0.5", "1.0"]
+    assert main(["experiment", "search_experiments", "--out=/tmp/x", "--chains", "8"]) == 0
+    assert commands[1][2:] == ["--out", "/tmp/x", "--chains", "8"]
+    assert "running " + " ".join(commands[1][1:]) in capsys.readouterr().out
 
 
 def test_experiment_runs_the_script(tmp_path, capfd):
