@@ -257,13 +257,15 @@ def test_optimisation_runs_only_where_the_plain_closure_is_not_accepted(ball_rz,
 
     pos, nrm = np.stack([targets, targets + np.array([1e-4, 0.0, 0.0])]), np.stack([normals] * 2)
     rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0))
-    r = R.realise(rz, man, pos, nrm, kernels=R.Kernels(check=k.check, realise=full, plain=plain), chunk=64)
+    # chunks of 4 rows, ball_realised's (one compile of each kernel): hypothesis 0's M = 4
+    # candidates are still one call
+    r = R.realise(rz, man, pos, nrm, kernels=R.Kernels(check=k.check, realise=full, plain=plain), chunk=4)
     plain_rows = np.concatenate(seen["plain"])
     assert plain_rows.any() and not plain_rows.all()  # both hypotheses ran the plain closure
     assert len(seen["full"]) == 1 and np.concatenate(seen["full"]).all()  # only hypothesis 0 is optimised
     assert r["ok"][1] and r["rho"][1] == r["rho_init"][1]  # hypothesis 1: the plain closure's grasp
     every = dataclasses.replace(rz, settings=dataclasses.replace(rz.settings, optimise_all=True))
-    ref = R.realise(every, man, pos[:1], nrm[:1], kernels=k, chunk=64)
+    ref = R.realise(every, man, pos[:1], nrm[:1], kernels=k, chunk=4)
     for key in ("reason", "rho", "contacts", "hand_pos", "force_resistance"):
         np.testing.assert_array_equal(r[key][0], ref[key][0])
 
@@ -324,13 +326,13 @@ def test_collision_check_sees_non_pad_contact(ball_rz, consistent):
 def test_shared_kernels_serve_every_object_of_one_size(hand, ball_rz):
     other = R.Realiser.build(hand, _ball(radius=0.03, centre=(0.0, 0.01, 0.16)), ball_rz.settings)
     assert R._shared_kernels(other) is R._shared_kernels(ball_rz)
-    # and bind each object's own spheres
+    # and bind each object's own spheres (4 rows: the compile of ball_realised's chunks)
     a, b = R.Kernels.build(ball_rz), R.Kernels.build(other)
-    t = jnp.zeros((1, 3, 3), jnp.float32) + jnp.asarray([0.0, 0.0, 0.15], jnp.float32)
-    tips = jnp.asarray(np.eye(3)[None] * 0.03, jnp.float32)
-    q = jnp.zeros((1, 4), jnp.float32)
+    t = jnp.zeros((4, 3, 3), jnp.float32) + jnp.asarray([0.0, 0.0, 0.15], jnp.float32)
+    tips = jnp.asarray(np.tile(np.eye(3)[None] * 0.03, (4, 1, 1)), jnp.float32)
+    q = jnp.zeros((4, 4), jnp.float32)
     oa, ob = a.realise(t, tips, q), b.realise(t, tips, q)
-    assert np.asarray(oa.reason).shape == (1,)
+    assert np.asarray(oa.reason).shape == (4,)
     # the planned contact's distance to the surface differs: each call saw its own spheres
     assert not np.allclose(np.asarray(oa.surface_dist), np.asarray(ob.surface_dist))
 
