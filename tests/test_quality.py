@@ -271,7 +271,7 @@ def test_exact_sign_agrees_with_nnls_on_bunny_grasps(bunny_units):
 
 def test_force_closed_margin():
     rng = np.random.default_rng(34)
-    p, n = sphere_grasps(rng, 128)
+    p, n = sphere_grasps(rng, 256)  # the kernel's batch of 256 (compiled above): its first 128 were the test's
     args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
     qe = Q.l1_quality_exact(p, n, **args)
     qa = Q.l1_quality(p, n, **args)
@@ -441,7 +441,7 @@ def test_two_contacts_never_force_close():
 
 def test_four_contacts_walk_against_exact():
     rng = np.random.default_rng(7)
-    p, n = sphere_grasps(rng, 64, 4)
+    p, n = sphere_grasps(rng, 256, 4)  # K = 4 at the batch of test_contact_tables_path_equals_direct (one compile)
     args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
     qe = Q.l1_quality_exact(p, n, **args)
     qa = np.asarray(Q.l1_quality(p, n, **args), np.float64)
