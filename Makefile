@@ -32,10 +32,11 @@ demo: $(STAMP)
 
 # Two worker processes, a test file each at a time (a file's fixtures and compiles stay in one
 # process): the suite is mostly single-threaded XLA compiles.  TEST_WORKERS=0 runs it in one.
+# --no-loadscope-reorder: the workers take the files longest first (tests/conftest.py).
 TEST_WORKERS ?= 2
 
 test: $(STAMP)
-	@set +e; $(VENV)/bin/python -m pytest $$( [ "$(TEST_WORKERS)" = 0 ] || echo "-n $(TEST_WORKERS) --dist loadfile" ) $(PYTEST_ARGS); rc=$$?; \
+	@set +e; $(VENV)/bin/python -m pytest $$( [ "$(TEST_WORKERS)" = 0 ] || echo "-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder" ) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)

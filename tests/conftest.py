@@ -14,6 +14,23 @@ os.environ.setdefault("FSJAX_CACHE_DIR", os.path.join(os.path.dirname(__file__),
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 
+# Files in the order the xdist workers should take them, the longest first (measured on the
+# 2-core CPU): with `--dist loadfile` a worker takes its next file when two of its tests are
+# left, so a long file taken last (the sharding test's subprocess) leaves the other worker idle
+# at the end.  The Makefile passes --no-loadscope-reorder, which keeps this order (xdist would
+# otherwise sort the files by their number of tests).  Files not named follow in their own order.
+LONGEST_FIRST = ("test_search.py", "test_quality.py", "test_realisation.py", "test_sharding.py", "test_cli.py",
+                 "test_reachability.py", "test_notebooks.py", "test_hand.py", "test_cache.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    def rank(item):
+        name = item.path.name
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: a file's tests keep their order
+
+
 def pytest_configure(config):
     # The persistent compilation cache: the two worker processes (and tests that jit the same
     # computation under another wrapper) compile each executable once.
