@@ -42,11 +42,19 @@ def _jitted(name, **static):
     return jax.jit(functools.partial(getattr(search, name), **static))
 
 
+_ORACLES = {}
+
+
 def _theta_oracle(problem, params):
-    """θ of one grasp, computed (never read from the memo tables)."""
-    computed = dataclasses.replace(SETTINGS, memo=False)
-    # the level traced, as in the kernel's scan over levels: one compile for every level
-    obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0])
+    """θ of one grasp, computed (never read from the memo tables); one jitted function per
+    problem and params, so that the tests using the module's fixtures trace it once."""
+    key = (id(problem), id(params))
+    if key not in _ORACLES:
+        computed = dataclasses.replace(SETTINGS, memo=False)
+        # the level traced, as in the kernel's scan over levels: one compile for every level
+        obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0])
+        _ORACLES[key] = (problem, params, obj)  # holding them keeps the ids unique
+    obj = _ORACLES[key][2]
     return lambda level, units: float(obj(int(level), jnp.asarray(list(units), jnp.int32)))
 
 
