@@ -25,7 +25,7 @@ from fsjax import realisation as R
 from fsjax import search
 from fsjax.grasps import Reason
 
-ROLES = {R._PALM: "palm", R._PROXIMAL: "proximal links", R._DISTAL: "distal shells", R._PAD: "pads"}
+ROLES = {R._PALM: "palm", R._PROXIMAL: "proximal links"}  # the links rule (c) checks
 
 
 def geom_phi_kernel(rz: R.Realiser):
@@ -82,8 +82,6 @@ def main(argv=None):
     bp = phi[np.arange(n), best]  # (n, G) the least-colliding candidate's geoms
     role_hit = {}
     for role, name in ROLES.items():
-        if role in (R._PAD, R._DISTAL):
-            continue
         hit = np.any((rz.geom_role == role)[None] & (bp < -tol), axis=1) & blocked & np.isfinite(depth[np.arange(n), best])
         role_hit[name] = int(hit.sum())
     d = 1e3 * depth[np.arange(n), best][blocked]
