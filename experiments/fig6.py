@@ -64,6 +64,7 @@ class Fig6Settings:
     # (None: RealisationSettings' defaults)
     neighbours: int | None = None
     realised: int | None = None
+    beta: float | None = None  # β of θ's penetration term (None: Params.default's)
 
 
 QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
@@ -81,7 +82,8 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
     settings = search.SearchSettings(max_iter=s.max_iter)
     width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised).items() if v is not None}
     rsettings = dataclasses.replace(realisation.RealisationSettings(), **width)
-    res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, settings=settings,
+    params = None if s.beta is None else search.Params.default(beta=s.beta)
+    res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, params=params, settings=settings,
                                   max_rounds=s.max_rounds, progress=True, dynamic_sample=s.dynamic_sample,
                                   realisation_settings=rsettings)
     fig = evaluation.fig6_row(res)
@@ -176,6 +178,8 @@ def main(argv=None):
     ap.add_argument("--candidates", default=None, metavar="NB:M",
                     help="realisation's candidates: NB nearest samples per finger assignment, M realised "
                          "(written to fig6_candNBxM.*)")
+    ap.add_argument("--beta", type=float, default=None,
+                    help="β of θ's penetration term (0: the paper's θ; written to fig6_betaB.*)")
     ap.add_argument("--table", type=Path, default=None,
                     help="print the markdown table of this fig6 JSON at the first --mu, run nothing")
     args = ap.parse_args(argv)
@@ -195,11 +199,14 @@ def main(argv=None):
         if nb < 1 or m < 1:
             raise ValueError(f"--candidates needs NB, M >= 1, got {args.candidates}")
         s = dataclasses.replace(s, neighbours=nb, realised=m)
+    if args.beta is not None:
+        s = dataclasses.replace(s, beta=args.beta)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
+    stem = ("fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
+            + (f"_beta{s.beta:g}" if args.beta is not None else ""))
     json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
     result = json.loads(json_path.read_text()) if json_path.exists() else dict(rows=[])
     result.update(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),

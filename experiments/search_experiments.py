@@ -43,7 +43,7 @@ def zeta_sweep(problem, zetas, num_chains, settings, params, seed: int = 1):
     keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
     p = len(zetas)
     swept = search.Params(zeta=jnp.asarray(zetas, jnp.float32), alpha=jnp.full(p, params.alpha),
-                          residual_threshold=jnp.full(p, params.residual_threshold))
+                          residual_threshold=jnp.full(p, params.residual_threshold), beta=jnp.full(p, params.beta))
     traced = dataclasses.replace(settings, trace=True)
     seconds, (state, info) = timed(lambda: search.sweep(keys, problem.data, swept, traced, problem.num_fingers), 1)
     rows = []

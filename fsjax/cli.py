@@ -137,7 +137,9 @@ def _search_args(parser, chains: int):
     parser.add_argument("--rounds", type=int, default=None,
                         help="most runs of Alg. 1 per chain (default 10; with --grasps 1: fresh blocks replace restarts)")
     parser.add_argument("--zeta", type=float, default=None, help="ζ of Eq. (6)")
-    parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR")
+    parser.add_argument("--alpha", type=float, default=None, help="weight α of R in θ = Q - αR - βP")
+    parser.add_argument("--beta", type=float, default=None,
+                        help="weight β of the aligned hand's penetration P in θ (0: the paper's θ)")
     parser.add_argument("--threshold", type=float, default=None, help="largest accepted residual R")
     parser.add_argument("--mu", type=float, default=None,
                         help="friction coefficient μ (default: fsjax.search.DEFAULT_MU, 0.5)")
@@ -160,7 +162,8 @@ def _search_params(args):
         zeta=float(defaults.zeta) if args.zeta is None else args.zeta,
         alpha=float(defaults.alpha) if args.alpha is None else args.alpha,
         residual_threshold=(float(defaults.residual_threshold) if args.threshold is None
-                            else args.threshold))
+                            else args.threshold),
+        beta=float(defaults.beta) if args.beta is None else args.beta)
 
 
 def _prepare_problem(args):

@@ -74,7 +74,7 @@ class GraspBatch:
     normals: np.ndarray  # (C, K, 3) planned inward contact normals
     quality: np.ndarray  # (C,) exact L1 quality Q_mu of the planned contacts (NaN: not needed, see final_check)
     residual: np.ndarray  # (C,) exact reachability residual R of Eq. (5)
-    theta: np.ndarray  # (C,) objective θ = Q + αR of the final solution, α < 0 (search.Params keeps |α|: Q - |α|R)
+    theta: np.ndarray  # (C,) objective θ = Q + αR - βP of the final solution, α < 0 (search.Params keeps |α|)
     sample: np.ndarray  # (C,) int32, nearest manifold sample
     joints: np.ndarray  # (C, A) that sample's actuated joint values (Joint_g init)
     accepted: np.ndarray  # (C,) bool, passed the final check of Sec. V-A

@@ -27,7 +27,7 @@ import numpy as np
 
 from fsjax._cache import array_digest, cache_dir, cache_key
 
-__all__ = ["Hand", "barrett", "synthetic_hand", "BARRETT_MJCF"]
+__all__ = ["Hand", "aligned_clearance", "barrett", "kabsch", "synthetic_hand", "BARRETT_MJCF"]
 
 BARRETT_MJCF = Path(__file__).resolve().parent / "assets" / "barrett.xml"
 
@@ -36,6 +36,50 @@ BARRETT_MJCF = Path(__file__).resolve().parent / "assets" / "barrett.xml"
 GRASP_CENTRE_ITERATIONS = 6
 # Slack on the joint limits when validating q: float32 rounding of a limit itself.
 LIMIT_TOL = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# The hand placed on an object: alignment and clearance (jittable, one grasp)
+# --------------------------------------------------------------------------------------------
+def kabsch(src: jax.Array, dst: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Least-squares rigid transform R src + t ~ dst (Kabsch), for (K, 3) correspondences.
+
+    Returns:
+        R (3, 3), t (3,), rms residual (), and the ratio of the second to the first singular
+        value of the centred source (near 0: the source points are collinear, R is undefined).
+    """
+    cs = src.mean(axis=0)
+    cd = dst.mean(axis=0)
+    h = (src - cs).T @ (dst - cd)
+    u, s, vt = jnp.linalg.svd(h)
+    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    d = jnp.where(d == 0, 1.0, d)
+    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)) @ u.T
+    t = cd - r @ cs
+    rms = jnp.sqrt(jnp.mean(jnp.sum((src @ r.T + t - dst) ** 2, axis=-1)))
+    sv = jnp.linalg.svd(src - cs, compute_uv=False)
+    return r, t, rms, sv[1] / jnp.maximum(sv[0], 1e-12)
+
+
+def aligned_clearance(hand: "Hand", tips: jax.Array, targets: jax.Array, q: jax.Array,
+                      centres: jax.Array, radii: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The hand aligned onto contacts, and how far its palm and proximal links keep off the object.
+
+    The hand at actuated coordinates ``q`` (A,) (nominal coupling), moved by the Kabsch
+    transform of its fingertips ``tips`` (K, 3) (hand frame) onto ``targets`` (K, 3) (object
+    frame); the object a union of spheres ``centres`` (S, 3), ``radii`` (S,) (object frame).
+
+    Returns the least signed distance () between the object and every geom that is not on a
+    distal link (the palm, knuckles and proximal links: what must not touch in a fingertip
+    grasp), negative where one penetrates, and Kabsch's rms residual and conditioning (see
+    :func:`kabsch`).
+    """
+    r, t, rms, cond = kabsch(tips, targets)
+    centres_h = (centres - t) @ r  # object spheres in the hand frame
+    xpos, xmat, _ = hand.link_frames(hand.qpos(q))
+    geoms = np.nonzero(~hand.geometry.distal)[0]
+    phi = hand.geometry.distances(xpos, xmat, centres_h, geoms) - radii[None]
+    return jnp.min(phi), rms, cond
 
 
 @dataclasses.dataclass(frozen=True)

@@ -203,7 +203,7 @@ def encode_np(positions: np.ndarray, normals: np.ndarray, normal_weight: float =
 # Containers (pytrees: arrays are leaves, settings are static)
 # --------------------------------------------------------------------------------------------
 @partial(jax.tree_util.register_dataclass,
-         data_fields=["values", "lo", "step"], meta_fields=["bins", "lookup"])
+         data_fields=["values", "lo", "step", "nearest"], meta_fields=["bins", "lookup"])
 @dataclasses.dataclass(frozen=True)
 class DistanceField:
     """Distance to the nearest manifold code at the nodes of a regular grid (fast path)."""
@@ -213,6 +213,7 @@ class DistanceField:
     step: jax.Array  # (D,) node spacing
     bins: int
     lookup: str  # "simplex", "multilinear" or "nearest" (FieldSettings)
+    nearest: jax.Array | None = None  # (bins,)*D int32, the sample each node's value measures
 
 
 @partial(jax.tree_util.register_dataclass,
@@ -436,19 +437,21 @@ def _grid_nodes(lo: np.ndarray, step: np.ndarray, bins: int, start: int, stop: i
     return lo + idx * step
 
 
-def _field_exact(codes: np.ndarray, lo, step, bins: int) -> np.ndarray:
-    """Exact node values by the device brute force of :func:`query_exact` (GPU, or small)."""
+def _field_exact(codes: np.ndarray, lo, step, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact node values and nearest samples by the device brute force of :func:`query_exact` (GPU, or small)."""
     samples = jnp.asarray(codes, jnp.float32)
     total = bins ** len(lo)
     out = np.empty(total, np.float32)
+    index = np.empty(total, np.int32)
     chunk = 1 << 18
     for start in range(0, total, chunk):
         stop = min(start + chunk, total)
         nodes = jnp.asarray(_grid_nodes(lo, step, bins, start, stop), jnp.float32)
         mode = _default_mode()
         qb, mb = _blocks(stop - start, len(codes), DEFAULT_BLOCK_BYTES)
-        out[start:stop] = np.asarray(_nearest_kernel(samples, nodes, qb, mb, mode)[0])
-    return out
+        d, i = _nearest_kernel(samples, nodes, qb, mb, mode)
+        out[start:stop], index[start:stop] = np.asarray(d), np.asarray(i)
+    return out, index
 
 
 @partial(jax.jit, static_argnames=("bins", "rounds"))
@@ -521,7 +524,8 @@ def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSetti
     :func:`query_exact`), "sweep" (candidate propagation, :func:`_field_sweep_kernel`,
     O(nodes * D) per sweep) or "auto" (exact when nodes * samples <= 2e10, else sweep: the
     default 16^6-node field of a 10^6-sample manifold is a sweep on every backend).  Returns named
-    arrays ``values`` ((bins,)*D float32), ``lo`` (D,), ``step`` (D,), or None when
+    arrays ``values`` ((bins,)*D float32), ``nearest`` ((bins,)*D int32: the sample whose
+    distance each node holds), ``lo`` (D,), ``step`` (D,), or None when
     bins^D > ``settings.max_cells`` (the fast query then falls back to the exact one).
     """
     codes = np.asarray(codes, np.float64)
@@ -540,16 +544,17 @@ def build_distance_field(codes: np.ndarray, settings: FieldSettings = FieldSetti
     if method == "auto":
         method = "exact" if total * len(codes) <= 2e10 else "sweep"
     if method == "exact":
-        values = _field_exact(codes, lo, step, settings.bins)
+        values, nearest = _field_exact(codes, lo, step, settings.bins)
     elif method == "sweep":
-        values, _ = _field_sweep_kernel(jnp.asarray(codes, jnp.float32),
-                                        jnp.asarray(lo, jnp.float32),
-                                        jnp.asarray(step, jnp.float32),
-                                        settings.bins, 2)
-        values = np.asarray(values, np.float32)
+        values, nearest = _field_sweep_kernel(jnp.asarray(codes, jnp.float32),
+                                              jnp.asarray(lo, jnp.float32),
+                                              jnp.asarray(step, jnp.float32),
+                                              settings.bins, 2)
+        values, nearest = np.asarray(values, np.float32), np.asarray(nearest, np.int32)
     else:
         raise ValueError(f"unknown distance-field method {method!r} (auto, exact, sweep)")
-    return {"values": values.reshape((settings.bins,) * dim), "lo": lo, "step": step}
+    shape = (settings.bins,) * dim
+    return {"values": values.reshape(shape), "nearest": nearest.reshape(shape), "lo": lo, "step": step}
 
 
 def build_partition(codes: np.ndarray, leaf_size: int = LEAF_SIZE) -> dict[str, np.ndarray]:
@@ -644,7 +649,8 @@ def _to_device(data, fdata, hand, settings, field_settings, key, mu, pdata=None)
                           lo=jnp.asarray(fdata["lo"], jnp.float32),
                           step=jnp.asarray(fdata["step"], jnp.float32),
                           bins=int(fdata["values"].shape[0]),
-                          lookup=str(field_settings.lookup))
+                          lookup=str(field_settings.lookup),
+                          nearest=jnp.asarray(fdata["nearest"], jnp.int32))
     codes = np.asarray(codes, np.float32)
     return ReachabilityManifold(
         codes=jnp.asarray(codes),
@@ -703,12 +709,15 @@ def _load_or_build(hand, settings, field, mu, verbose, folder, key, path) -> Rea
         fpath = folder / f"{hand.name}_{key}_field_{fkey}.npz"
         if fpath.exists():
             with np.load(fpath) as z:
-                fdata = {k: z[k] for k in z.files} if "values" in z.files else None
-        else:
+                fdata = {k: z[k] for k in z.files}
+        # files from before the nodes kept their nearest sample are rebuilt
+        if fdata is None or ("values" in fdata and "nearest" not in fdata):
             if verbose:
                 print(f"building distance field {fpath.name}", flush=True)
             fdata = build_distance_field(data["codes"], field)
             atomic_savez(fpath, **(fdata if fdata is not None else {"none": np.zeros(0)}))
+        elif "values" not in fdata:  # no field for these settings (bins^D too large)
+            fdata = None
     # the exact query's k-d partition, built once (about 1 s on a CPU for 2^20 samples)
     ppath = folder / f"{hand.name}_{key}_partition_{LEAF_SIZE}_{code_digest('reachability')}.npz"
     if ppath.exists():
@@ -1078,22 +1087,53 @@ def query_exact(manifold: ReachabilityManifold, codes, *,
 LOOKUPS = ("simplex", "multilinear", "nearest")
 
 
-@jax.jit
-def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
-    """Distance-field residual (Q,) for codes (Q, D) (FieldSettings: the three lookups)."""
+def _kuhn_simplex(t: jax.Array, base: jax.Array, strides: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    """The D + 1 nodes (Q, D + 1) of the Kuhn simplex holding each query and its interpolation
+    weights: the cell's axes ordered by decreasing fractional coordinate ``t`` (Q, D), vertex k
+    adds the first k of them to the cell's ``base`` node, and the weights are the gaps between
+    consecutive sorted t values."""
+    dim = t.shape[-1]
+    # rank[d] = position of axis d in the order (ties broken by axis index).
+    ti, tj = t[:, :, None], t[:, None, :]
+    earlier = np.arange(dim)[None, :] < np.arange(dim)[:, None]  # e < d
+    before = (tj > ti) | ((tj == ti) & earlier[None])  # axis e ordered before d
+    rank = jnp.sum(before, axis=2)  # (Q, D)
+    onehot = rank[:, :, None] == np.arange(dim)[None, None, :]  # (Q, D, k)
+    t_sorted = jnp.sum(jnp.where(onehot, t[:, :, None], 0.0), axis=1)  # (Q, D) desc
+    step_off = jnp.sum(jnp.where(onehot, jnp.asarray(strides)[None, :, None], 0),
+                       axis=1)  # (Q, D): stride of the k-th axis in the order
+    vert = base[:, None] + jnp.concatenate(
+        [jnp.zeros_like(step_off[:, :1]), jnp.cumsum(step_off, axis=1)], axis=1)
+    upper = jnp.concatenate([jnp.ones_like(t_sorted[:, :1]), t_sorted], axis=1)
+    lower = jnp.concatenate([t_sorted, jnp.zeros_like(t_sorted[:, :1])], axis=1)
+    return vert, upper - lower
+
+
+def _cell(field: DistanceField, codes: jax.Array):
+    """Grid coordinates of codes (Q, D): base node index, fractions in the cell, node strides and
+    the squared distance to the grid's box (0 inside)."""
     dim = codes.shape[-1]
     bins = field.bins
-    values = field.values.reshape(-1)
     strides = np.array([bins ** (dim - 1 - d) for d in range(dim)], np.int32)
     hi = field.lo + field.step * (bins - 1)
     inside = jnp.clip(codes, field.lo, hi)
     outside2 = jnp.sum((codes - inside) ** 2, axis=-1)
     u = (inside - field.lo) / field.step  # (Q, D) in [0, bins - 1]
+    base = jnp.clip(jnp.floor(u), 0, bins - 2)
+    return u, base, strides, outside2
+
+
+@jax.jit
+def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
+    """Distance-field residual (Q,) for codes (Q, D) (FieldSettings: the three lookups)."""
+    bins = field.bins
+    values = field.values.reshape(-1)
+    u, base, strides, outside2 = _cell(field, codes)
+    dim = codes.shape[-1]
     if field.lookup == "nearest":
         node = jnp.clip(jnp.round(u), 0, bins - 1).astype(jnp.int32) @ strides
         inner = values[node]
     else:
-        base = jnp.clip(jnp.floor(u), 0, bins - 2)
         t = u - base  # (Q, D) in [0, 1]
         base = base.astype(jnp.int32) @ strides
         if field.lookup == "multilinear":
@@ -1105,22 +1145,8 @@ def _field_kernel(field: DistanceField, codes: jax.Array) -> jax.Array:
                 off = jnp.concatenate([off, off + int(strides[d])])
             inner = jnp.sum(w * values[base[:, None] + off[None, :]], axis=-1)
         else:
-            # Kuhn simplex: order the axes by decreasing t; vertex k adds the first k axes
-            # of that order; weights are the gaps between consecutive sorted t values.
-            # rank[d] = position of axis d in the order (ties broken by axis index).
-            ti, tj = t[:, :, None], t[:, None, :]
-            earlier = np.arange(dim)[None, :] < np.arange(dim)[:, None]  # e < d
-            before = (tj > ti) | ((tj == ti) & earlier[None])  # axis e ordered before d
-            rank = jnp.sum(before, axis=2)  # (Q, D)
-            onehot = rank[:, :, None] == np.arange(dim)[None, None, :]  # (Q, D, k)
-            t_sorted = jnp.sum(jnp.where(onehot, t[:, :, None], 0.0), axis=1)  # (Q, D) desc
-            step_off = jnp.sum(jnp.where(onehot, jnp.asarray(strides)[None, :, None], 0),
-                               axis=1)  # (Q, D): stride of the k-th axis in the order
-            vert = base[:, None] + jnp.concatenate(
-                [jnp.zeros_like(step_off[:, :1]), jnp.cumsum(step_off, axis=1)], axis=1)
-            upper = jnp.concatenate([jnp.ones_like(t_sorted[:, :1]), t_sorted], axis=1)
-            lower = jnp.concatenate([t_sorted, jnp.zeros_like(t_sorted[:, :1])], axis=1)
-            inner = jnp.sum((upper - lower) * values[vert], axis=-1)  # D + 1 nodes
+            vert, weight = _kuhn_simplex(t, base, strides)
+            inner = jnp.sum(weight * values[vert], axis=-1)  # D + 1 nodes
     return jnp.sqrt(outside2 + inner**2)
 
 
@@ -1139,6 +1165,29 @@ def query_fast(manifold: ReachabilityManifold, codes) -> jax.Array:
     codes = jnp.asarray(codes, jnp.float32)
     lead = codes.shape[:-1]
     return _field_kernel(manifold.field, codes.reshape(-1, codes.shape[-1])).reshape(lead)
+
+
+def nearest_fast(manifold: ReachabilityManifold, codes) -> jax.Array:
+    """A near manifold sample (...,) int32 for codes (..., D), from the distance field: of the
+    samples nearest to the D + 1 nodes of the query's Kuhn simplex (``DistanceField.nearest``),
+    the one nearest to the query.  The search reads its hand configuration (the aligned hand's
+    clearance in θ); the final check and realisation use the exact nearest (:func:`query_grasps`).
+    Falls back to the exact query where the manifold has no field.  Jittable.
+    """
+    _check_manifold(manifold)
+    _check_codes(codes, manifold.code_size)
+    field = manifold.field
+    if field is None or field.nearest is None:
+        return query_exact(manifold, codes)[1]
+    codes = jnp.asarray(codes, jnp.float32)
+    lead = codes.shape[:-1]
+    flat = codes.reshape(-1, codes.shape[-1])
+    u, base, strides, _ = _cell(field, flat)
+    vert, _ = _kuhn_simplex(u - base, base.astype(jnp.int32) @ strides, strides)
+    cand = field.nearest.reshape(-1)[vert]  # (Q, D + 1)
+    d2 = jnp.sum((manifold.codes[cand] - flat[:, None]) ** 2, axis=-1)
+    best = jnp.take_along_axis(cand, jnp.argmin(d2, axis=1)[:, None], axis=1)[:, 0]
+    return best.reshape(lead)
 
 
 def query_grasps(manifold: ReachabilityManifold, positions, normals, *,

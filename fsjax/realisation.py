@@ -50,7 +50,7 @@ from fsjax import quality as _quality
 from fsjax._batch import chunked_calls
 from fsjax._cache import array_digest, cache_key, persistent_jit
 from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
-from fsjax.hand import GEOM_SDF
+from fsjax.hand import GEOM_SDF, aligned_clearance, kabsch
 from fsjax.scene import ObjectModel
 
 __all__ = [
@@ -120,26 +120,6 @@ THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0)
 # ----------------------------------------------------------------------------------------
 # Small geometry kernels (pure JAX, one grasp)
 # ----------------------------------------------------------------------------------------
-
-
-def kabsch(src: jax.Array, dst: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Least-squares rigid transform R src + t ~ dst (Kabsch), for (K, 3) correspondences.
-
-    Returns:
-        R (3, 3), t (3,), rms residual (), and the ratio of the second to the first singular
-        value of the centred source (near 0: the source points are collinear, R is undefined).
-    """
-    cs = src.mean(axis=0)
-    cd = dst.mean(axis=0)
-    h = (src - cs).T @ (dst - cd)
-    u, s, vt = jnp.linalg.svd(h)
-    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
-    d = jnp.where(d == 0, 1.0, d)
-    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(d)) @ u.T
-    t = cd - r @ cs
-    rms = jnp.sqrt(jnp.mean(jnp.sum((src @ r.T + t - dst) ** 2, axis=-1)))
-    sv = jnp.linalg.svd(src - cs, compute_uv=False)
-    return r, t, rms, sv[1] / jnp.maximum(sv[0], 1e-12)
 
 
 def _rotvec(w: jax.Array) -> jax.Array:
@@ -743,15 +723,10 @@ def make_collision_check(rz: Realiser):
     Cost: one kinematics and G x S box distances per grasp.
     """
     tol = rz.settings.contact_tol
-    others = jnp.asarray(~np.isin(rz.geom_role, (_PAD, _DISTAL)))
 
     def one(targets, tips, q):
-        r, t, rms, cond = kabsch(tips, targets)
-        ok = (rms <= rz.settings.align_tol) & (cond > 1e-4)
-        centres_h = (rz.centres - t) @ r
-        xpos, xmat, _ = _kinematics(rz, rz.hand.qpos(q))
-        phi, _ = _geom_phi(rz, xpos, xmat, centres_h)
-        return ok & (jnp.min(jnp.where(others, phi, jnp.inf)) > -tol)
+        phi, rms, cond = aligned_clearance(rz.hand, tips, targets, q, rz.centres, rz.radii)
+        return (rms <= rz.settings.align_tol) & (cond > 1e-4) & (phi > -tol)
 
     def check(targets, tips, q):
         batch = targets.shape[:-2]
@@ -1096,19 +1071,25 @@ def realise_batch(batch, rz: Realiser, manifold, **kwargs):
 
 
 def for_problem(problem, *, object_settings=None, settings: RealisationSettings = RealisationSettings(),
-            mesh=None) -> Realiser:
+                mesh=None) -> Realiser:
     """The hand and object of a prepared synthesis problem, ready for realisation.
 
-    The object model (:func:`fsjax.scene.object_model`, a cached sphere fit) is built from the
-    problem's cloud with the problem's friction coefficient, so that realisation, the verdicts
-    and the dynamic test's scene share the planner's μ.
+    The object model is the problem's (:func:`fsjax.search.prepare`'s sphere fit, which the
+    search's penetration term also reads), with the problem's friction coefficient, so that
+    realisation, the verdicts and the dynamic test's scene share the planner's object and μ.
+    ``object_settings`` other than the problem's fit another model (cached); ``mesh`` is
+    kept for drawing and the dynamic test's scene.
     """
     from fsjax.scene import ObjectSettings, object_model
 
     cloud = problem.cloud
-    obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""),
-                       settings=ObjectSettings() if object_settings is None else object_settings,
-                       mu=problem.mu, mesh=mesh, scale=getattr(cloud, "scale", 1.0))
+    own = getattr(problem, "object_settings", None)
+    if object_settings is None:
+        object_settings = ObjectSettings() if own is None else own
+    obj = getattr(problem, "obj", None)
+    if obj is None or object_settings != own or mesh is not None:
+        obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
+                           mu=problem.mu, mesh=mesh, scale=getattr(cloud, "scale", 1.0))
     return Realiser.build(problem.hand, obj, settings)
 
 

@@ -4,12 +4,15 @@ The search works on the packed fingertip hierarchy (:class:`fsjax.hierarchy.Pack
 a grasp hypothesis is a tuple of K node indices of one hierarchy level, one per finger, and
 its objective is Eq. (1)'s
 
-    θ(C_g) = Q(C_g) - α R(C_g),
+    θ(C_g) = Q(C_g) - α R(C_g) - β P(C_g),
 
 with Q the L1 quality of Sec. IV-A on the nodes' positions and inward normals
 (:mod:`fsjax.quality`) and R the reachability residual of Eq. (5) (:mod:`fsjax.reachability`).
 The paper writes θ = Q + αR with α < 0 and reports α = 0.4 as the penalty's weight; here
-``alpha`` is that positive weight.
+``alpha`` is that positive weight.  P, which the paper's θ lacks, is how deep the object
+reaches into the palm or proximal links of the hand placed on the contacts (the near
+manifold sample, aligned as the final check aligns it: :func:`reach_terms`); β = 0 or
+``prepare(obstacle=False)`` gives the paper's θ.
 
 One chain runs Alg. 1:
 
@@ -56,6 +59,7 @@ from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_mu
 from fsjax._cache import array_digest, atomic_savez, cache_dir, cache_key, code_digest, persistent_jit
 from fsjax import reachability as _reach
 from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
+from fsjax.hand import aligned_clearance
 
 # The friction coefficient of a problem unless the caller says otherwise.  The paper only says μ
 # is known; the authors' planner uses 1.0.  0.5 is rubber on a dry, smooth household surface at
@@ -106,6 +110,7 @@ def default_memo_tuples() -> int:
 
 PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis scaled to [0, 1])
 DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
+DEFAULT_BETA = 10.0  # β per metre of penetration of the aligned hand (Params.default)
 
 
 @jax.tree_util.register_dataclass
@@ -114,12 +119,13 @@ class Params:
     """Swept hyperparameters, a dynamic pytree: a sweep is a ``vmap``, not a recompile."""
 
     zeta: jax.Array  # ζ of Eq. (6), the acceptance temperature
-    alpha: jax.Array  # α, the weight of the reachability penalty in θ = Q - αR (R in metres)
+    alpha: jax.Array  # α, the weight of the reachability penalty in θ = Q - αR - βP (R in metres)
     residual_threshold: jax.Array  # final check (b): largest accepted exact residual
+    beta: jax.Array  # β, the weight of the aligned hand's penetration P (metres); 0: the paper's θ
 
     @staticmethod
     def default(zeta: float = 3e-3, alpha: float = DEFAULT_ALPHA,
-                residual_threshold: float = 0.03) -> "Params":
+                residual_threshold: float = 0.03, beta: float = DEFAULT_BETA) -> "Params":
         """The defaults: ζ from the sweep (experiments/search_experiments.py), α = 5.
 
         The paper's α = 0.4 weights R measured in the authors' code, whose every axis the
@@ -130,16 +136,35 @@ class Params:
         makes 4x as many hypotheses reachable as α = 2 at a small cost in Q, and larger values
         gain little more while the chains collapse onto fewer grasps.  The residual threshold,
         which the paper does not give, is 30 mm of code distance.
+
+        β weights the penetration P of the hand aligned on the contacts (:func:`penetration`),
+        which the paper's θ lacks: without it a third to a half of the plane's and the
+        waschmittel's hypotheses end with the palm or a proximal link 4-10 mm inside the
+        object and restart (experiments/results/aligned_collisions.md).  β = 10 makes 5 mm of
+        penetration cost 0.05, about the Q of a typical force-closed grasp, so the search
+        leaves such contacts; experiments/results/clearance_term.md measures it.
         """
         f = jnp.float32
-        return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold))
+        return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold), beta=f(beta))
 
 
 class MemoLevel(NamedTuple):
-    """Q and R of every ordered K-tuple of one level's nodes, indexed [u_0, ..., u_{K-1}]."""
+    """Q, R and P of every ordered K-tuple of one level's nodes, indexed [u_0, ..., u_{K-1}]."""
 
     quality: jax.Array  # (s,)*K exact Q (the search's kernel, min-norm part included)
     residual: jax.Array  # (s,)*K fast R
+    penetration: jax.Array  # (s,)*K P of the aligned hand (0 without an obstacle)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Obstacle:
+    """The object as the hand placed on a hypothesis meets it (the collision check of Sec. V-A):
+    the sphere union of :func:`fsjax.scene.object_model`, object frame, and the hand."""
+
+    centres: jax.Array  # (S, 3)
+    radii: jax.Array  # (S,)
+    hand: object = dataclasses.field(metadata=dict(static=True))  # fsjax.hand.Hand (hashes by id)
 
 
 @jax.tree_util.register_dataclass
@@ -164,6 +189,7 @@ class SearchData:
     # lookup instead of Q.  memo_key: (num_edges, quality.value_settings) they were computed with.
     memo: tuple = ()
     memo_key: Optional[tuple] = dataclasses.field(default=None, metadata=dict(static=True))
+    obstacle: Optional[Obstacle] = None  # None: θ without the penetration term
 
     @property
     def num_levels(self) -> int:
@@ -177,6 +203,7 @@ class State(NamedTuple):
     theta: jax.Array  # () θ of the solution
     quality: jax.Array  # () Q of the solution
     residual: jax.Array  # () fast R of the solution
+    penetration: jax.Array  # () P of the solution
 
 
 class Info(NamedTuple):
@@ -185,27 +212,51 @@ class Info(NamedTuple):
     theta: jax.Array  # θ after the step
     quality: jax.Array  # Q after the step
     residual: jax.Array  # R after the step
+    penetration: jax.Array  # P after the step
     accepted: jax.Array  # bool, the proposal was accepted
 
 
 # ----------------------------------------------------------------------------------------
-# The objective θ = Q - αR.
+# The objective θ = Q - αR - βP.
 # ----------------------------------------------------------------------------------------
+
+
+def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
+    """R and P of one grasp (``positions``, inward ``normals`` (K, 3)): the fast residual and
+    the penetration of the hand placed on the contacts.
+
+    P: the manifold sample :func:`fsjax.reachability.nearest_fast` finds for the grasp's code,
+    aligned by Kabsch onto the contacts as the final check aligns the exact nearest one; how
+    deep the object reaches into its palm or proximal links (:func:`fsjax.hand.aligned_clearance`),
+    0 where they keep clear, and 0 without ``data.obstacle``.
+    """
+    codes = data.reach.encode(positions, normals)
+    if data.obstacle is None:
+        r = _reach.query_fast(data.reach, codes)
+        return r, jnp.zeros_like(r)
+    if data.reach.field is None:  # no fast path: one exact query gives both
+        r, s = _reach.query_exact(data.reach, codes)
+    else:
+        r, s = _reach.query_fast(data.reach, codes), _reach.nearest_fast(data.reach, codes)
+    ob = data.obstacle
+    phi, _, _ = aligned_clearance(ob.hand, data.reach.positions[s], positions, data.reach.joints[s],
+                                  ob.centres, ob.radii)
+    return r, jnp.maximum(-phi, 0.0)
 
 
 def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int,
               quality: _quality.QualitySettings = SearchSettings.quality):
-    """θ, Q and R for one grasp: ``positions`` and inward ``normals`` (K, 3)."""
+    """θ, Q, R and P for one grasp: ``positions`` and inward ``normals`` (K, 3)."""
     q = _quality.l1_quality_unchecked(
         positions, normals, center=data.center, mu=data.mu, radius=data.torque_scale, num_edges=num_edges,
         settings=quality)
-    r = _reach.query_fast(data.reach, data.reach.encode(positions, normals))
-    return q - params.alpha * r, q, r
+    r, p = reach_terms(data, positions, normals)
+    return q - params.alpha * r - params.beta * p, q, r, p
 
 
 def objective_units(data: SearchData, params: Params, level: int, units: jax.Array,
                     settings: SearchSettings = SearchSettings()):
-    """θ, Q and R of the grasp on the nodes ``units (K,)`` of ``level``: what a chain evaluates.
+    """θ, Q, R and P of the grasp on the nodes ``units (K,)`` of ``level``: what a chain evaluates.
 
     Equals :func:`objective` on the nodes' positions and normals up to float32 rounding; Q
     comes from the nodes' precomputed :class:`fsjax.quality.ContactTables` (their cone
@@ -216,26 +267,28 @@ def objective_units(data: SearchData, params: Params, level: int, units: jax.Arr
 
 
 def _bound_stage(data, params, level: int, units, settings: SearchSettings):
-    """θ's upper bound for ``units`` and what finishing it needs: (θ bound, QualityBound, R).
+    """θ's upper bound for ``units`` and what finishing it needs: (θ bound, QualityBound, parts).
 
     θ's bound uses Q's (:func:`fsjax.quality.quality_bound_from_tables`), so θ <= it
-    exactly: Q = min(bound, min-norm value), and θ = Q - αR is monotone in Q in floating
-    point too.  For a cone other than the tables' (direct :func:`objective`), θ is exact
-    already and the QualityBound is None.
+    exactly: Q = min(bound, min-norm value), and θ = Q - αR - βP is monotone in Q in floating
+    point too; ``parts`` is (R, P).  For a cone other than the tables' (direct
+    :func:`objective`) or a tabulated level, θ is exact already, the QualityBound is None
+    and ``parts`` is (Q, R, P).
     """
     memo = _memo_level(data, level, settings)
     if memo is not None:  # a tabulated level: θ exact from the lookup
-        q, r = memo.quality[tuple(units)], memo.residual[tuple(units)]
-        return q - params.alpha * r, None, (q, r)
+        u = tuple(units)
+        q, r, p = memo.quality[u], memo.residual[u], memo.penetration[u]
+        return q - params.alpha * r - params.beta * p, None, (q, r, p)
     pos = data.positions[level, units]
     nrm = data.normals[level, units]
     if settings.num_edges != data.tables.wrenches.shape[-2]:  # tables for another cone: direct
-        theta, q, r = objective(data, params, pos, nrm, settings.num_edges, settings.quality)
-        return theta, None, (q, r)
+        theta, q, r, p = objective(data, params, pos, nrm, settings.num_edges, settings.quality)
+        return theta, None, (q, r, p)
     tables = jax.tree_util.tree_map(lambda a: a[level, units], data.tables)
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
-    r = _reach.query_fast(data.reach, data.reach.encode(pos, nrm))
-    return b.bound - params.alpha * r, b, r
+    r, p = reach_terms(data, pos, nrm)
+    return b.bound - params.alpha * r - params.beta * p, b, (r, p)
 
 
 def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
@@ -260,13 +313,13 @@ def _memo_levels(data: SearchData, settings: SearchSettings, top: int) -> int:
     return m
 
 
-def _finish_stage(params, theta_bound, b, r, need, settings: SearchSettings):
-    """θ, Q, R: exact where ``need`` (or where the grasp is decided), θ's bound elsewhere."""
+def _finish_stage(params, theta_bound, b, parts, need, settings: SearchSettings):
+    """θ, Q, R, P: exact where ``need`` (or where the grasp is decided), θ's bound elsewhere."""
     if b is None:
-        q, r = r
-        return theta_bound, q, r
+        return (theta_bound,) + tuple(parts)
+    r, p = parts
     q = _quality.quality_finish(b, need, settings.num_edges, settings.quality)
-    return q - params.alpha * r, q, r
+    return q - params.alpha * r - params.beta * p, q, r, p
 
 
 # ----------------------------------------------------------------------------------------
@@ -311,8 +364,7 @@ def init(key, data: SearchData, params: Params, *, level: int, num_fingers: int,
     """Alg. 1 line 3: K nodes uniformly at random from level ``level``."""
     u = _draw_init(key, num_fingers)
     units = _uniform_index(u, jnp.broadcast_to(data.size[level], (num_fingers,)))
-    theta, q, r = objective_units(data, params, level, units, settings)
-    return State(units, theta, q, r)
+    return State(units, *objective_units(data, params, level, units, settings))
 
 
 def extend(key, state: State, data: SearchData, params: Params, *, level: int,
@@ -350,21 +402,21 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
 
     def body(best, block):
         units, ok = block
-        bound, b, r = jax.vmap(lambda u: _bound_stage(data, params, level, u, settings))(units)
+        bound, b, parts = jax.vmap(lambda u: _bound_stage(data, params, level, u, settings))(units)
         # A child whose θ bound is below the best exact θ so far (the decided children's θ
         # is exact) cannot be the argmax: its min-norm part is skipped.
         decided = ok if b is None else ok & ~b.undecided
         best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
         need = ok & (bound >= best_exact)
-        theta, q, r = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
-            bound, b, r, need)
+        theta, q, r, p = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
+            bound, b, parts, need)
         theta = jnp.where(ok, theta, -jnp.inf)
         i = jnp.argmax(theta)
         better = theta[i] > best.theta  # strict: the first best combination wins, as argmax
-        cand = State(units[i], theta[i], q[i], r[i])
+        cand = State(units[i], theta[i], q[i], r[i], p[i])
         return jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), cand, best), None
 
-    first = State(children[0], jnp.float32(-jnp.inf), jnp.float32(0), jnp.float32(0))
+    first = State(children[0], jnp.float32(-jnp.inf), jnp.float32(0), jnp.float32(0), jnp.float32(0))
     return jax.lax.scan(body, first, blocks)[0]
 
 
@@ -385,18 +437,13 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.  A
     # proposal whose θ bound fails the test fails it with its exact θ <= bound too: only
     # the others need Q's min-norm part.
-    bound, b, r = _bound_stage(data, params, level, units, settings)
+    bound, b, parts = _bound_stage(data, params, level, units, settings)
     need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
-    theta, q, r = _finish_stage(params, bound, b, r, need, settings)
-    prob = jax.nn.sigmoid((theta - state.theta) / params.zeta)
+    proposal = State(units, *_finish_stage(params, bound, b, parts, need, settings))
+    prob = jax.nn.sigmoid((proposal.theta - state.theta) / params.zeta)
     accept = prob >= u[2]
-    new = State(
-        jnp.where(accept, units, state.units),
-        jnp.where(accept, theta, state.theta),
-        jnp.where(accept, q, state.quality),
-        jnp.where(accept, r, state.residual),
-    )
-    return new, Info(new.theta, new.quality, new.residual, accept)
+    new = jax.tree_util.tree_map(lambda a, b_: jnp.where(accept, a, b_), proposal, state)
+    return new, Info(new.theta, new.quality, new.residual, new.penetration, accept)
 
 
 def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
@@ -519,6 +566,8 @@ class Problem:
     radius: float  # fingertip unit radius r of Eq. (2)
     mu: float  # friction coefficient
     num_edges: int  # friction-cone edges E
+    obj: object = None  # fsjax.scene.ObjectModel: the collision model the search and realisation share
+    object_settings: object = None  # fsjax.scene.ObjectSettings it was built with
 
     @property
     def num_fingers(self) -> int:
@@ -531,7 +580,8 @@ class Problem:
 
 def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
             mu: float = DEFAULT_MU, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
-            memo_tuples: Optional[int] = None, pad_units: Optional[int] = None, progress: bool = False) -> Problem:
+            memo_tuples: Optional[int] = None, pad_units: Optional[int] = None, object_settings=None,
+            obstacle: bool = True, progress: bool = False) -> Problem:
     """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
 
     Args:
@@ -550,11 +600,16 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
       pad_units: pad the packed hierarchy to at least this many nodes per level, so that
         problems of different sizes share one compiled search kernel (their memo tables must
         have the same shapes too, e.g. only the top level's).
+      object_settings: :class:`fsjax.scene.ObjectSettings` of the object's collision model
+        (a sphere union fitted to the cloud, cached on disk), which the search's penetration
+        term, realisation and the dynamic test share.
+      obstacle: False leaves the penetration term out of θ (the paper's θ; ``Params.beta``
+        then has no effect and the search does not pay for the term).
 
     The manifold and the memo tables are cached on disk (keyed by their inputs, see
     :func:`load_or_build_memo`); the rest is rebuilt, which takes about a second for the bunny.
     """
-    from fsjax import fingertip, hand as hand_mod, hierarchy, pointcloud
+    from fsjax import fingertip, hand as hand_mod, hierarchy, pointcloud, scene
 
     if not isinstance(cloud, pointcloud.PointCloud):
         cloud = pointcloud.load_object(cloud)
@@ -571,9 +626,15 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
         mu=float(mu), verbose=progress)
     if manifold.num_fingers != hand.num_fingers:
         raise ValueError(f"manifold has {manifold.num_fingers} fingers but the hand has {hand.num_fingers}")
+    object_settings = scene.ObjectSettings() if object_settings is None else object_settings
+    obj = scene.object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
+                             mu=float(mu), scale=getattr(cloud, "scale", 1.0))
     data = _search_data(tree.packed(pad_units), cloud, mu, manifold, num_edges)
+    if obstacle:
+        data = dataclasses.replace(data, obstacle=Obstacle(jnp.asarray(obj.centres, jnp.float32),
+                                                           jnp.asarray(obj.radii, jnp.float32), hand))
     data = load_or_build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
-    return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges))
+    return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges), obj, object_settings)
 
 
 def _check_memo_tuples(memo_tuples) -> int:
@@ -587,15 +648,14 @@ MEMO_BLOCK = 8192  # tuples evaluated at once while tabulating (one compile for 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _memo_block(data: SearchData, level, units, settings: SearchSettings):
-    params = Params.default()  # Q and R do not depend on the parameters
-    _, q, r = jax.vmap(lambda u: objective_units(data, params, level, u, settings))(units)
-    return q, r
+    params = Params.default()  # Q, R and P do not depend on the parameters
+    return jax.vmap(lambda u: objective_units(data, params, level, u, settings))(units)[1:]
 
 
 def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
                settings: SearchSettings = SearchSettings()) -> SearchData:
     """``data`` with :class:`MemoLevel` tables for its top levels of at most ``memo_tuples``
-    K-tuples: Q (exact, the kernel of ``settings.quality`` with its min-norm part) and R of
+    K-tuples: Q (exact, the kernel of ``settings.quality`` with its min-norm part), R and P of
     each, by the very code a chain runs (:func:`objective_units`), in blocks of MEMO_BLOCK."""
     memo_tuples = _check_memo_tuples(memo_tuples)
     K = int(num_fingers)
@@ -606,39 +666,40 @@ def build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
         if n ** K > memo_tuples:
             break
         grid = np.stack(np.meshgrid(*[np.arange(n)] * K, indexing="ij"), -1).reshape(-1, K).astype(np.int32)
-        q, r = [], []
+        parts = []
         for i in range(0, len(grid), MEMO_BLOCK):
             block = grid[i:i + MEMO_BLOCK]
             pad = MEMO_BLOCK - len(block)
             block = np.concatenate([block, np.zeros((pad, K), np.int32)]) if pad else block
-            qb, rb = _memo_block(data, jnp.int32(level), jnp.asarray(block), settings)
-            q.append(qb[:MEMO_BLOCK - pad])
-            r.append(rb[:MEMO_BLOCK - pad])
-        memo.append(MemoLevel(jnp.concatenate(q).reshape((n,) * K), jnp.concatenate(r).reshape((n,) * K)))
+            parts.append([a[:MEMO_BLOCK - pad] for a in _memo_block(data, jnp.int32(level), jnp.asarray(block), settings)])
+        memo.append(MemoLevel(*[jnp.concatenate(a).reshape((n,) * K) for a in zip(*parts)]))
     return dataclasses.replace(data, memo=tuple(memo), memo_key=_memo_key(settings) if memo else None)
 
 
 def load_or_build_memo(data: SearchData, num_fingers: int, memo_tuples: int,
                        settings: SearchSettings = SearchSettings()) -> SearchData:
     """:func:`build_memo`, cached on disk (``cache_dir("memo")``): keyed by the hierarchy, the
-    object's centre, scale and μ, the manifold's key, the settings, the backend (float32 sums
-    round differently there) and the source of the modules that compute Q and R."""
+    object's centre, scale and μ, the obstacle and hand, the manifold's key, the settings, the
+    backend (float32 sums round differently there) and the source of the modules that compute
+    Q, R and P."""
     memo_tuples = _check_memo_tuples(memo_tuples)
     arrays = array_digest(data.positions, data.normals, data.size, data.child_start, data.child_count,
                           data.nbr_start, data.nbr_count, data.center, data.mu, data.torque_scale)
+    ob = data.obstacle
+    obstacle = None if ob is None else (array_digest(ob.centres, ob.radii), ob.hand.digest)
     key = cache_key(arrays=arrays, manifold=data.reach.key, fingers=int(num_fingers), tuples=memo_tuples,
-                    settings=repr(settings), backend=jax.default_backend(),
-                    code=code_digest("quality", "reachability", "search"))
+                    settings=repr(settings), backend=jax.default_backend(), obstacle=obstacle,
+                    code=code_digest("quality", "reachability", "search", "hand"))
     path = cache_dir("memo") / f"memo_{key}.npz"
     if path.exists():
         with np.load(path) as z:
             levels = int(z["levels"])
-            memo = tuple(MemoLevel(jnp.asarray(z[f"quality_{i}"]), jnp.asarray(z[f"residual_{i}"]))
+            memo = tuple(MemoLevel(*[jnp.asarray(z[f"{name}_{i}"]) for name in MemoLevel._fields])
                          for i in range(levels))
         return dataclasses.replace(data, memo=memo, memo_key=_memo_key(settings) if memo else None)
     data = build_memo(data, num_fingers, memo_tuples, settings)
     tables = {f"{name}_{i}": np.asarray(getattr(m, name)) for i, m in enumerate(data.memo)
-              for name in ("quality", "residual")}
+              for name in MemoLevel._fields}
     atomic_savez(path, levels=len(data.memo), **tables)
     return data
 

@@ -231,7 +231,8 @@ def test_sweep_is_a_vmap_over_params(problem):
     keys = jax.random.split(jax.random.PRNGKey(4), CHAINS)
     zetas = jnp.asarray([1e-3, 1e-2, 1e-1], jnp.float32)
     d = search.Params.default()
-    swept = search.Params(zeta=zetas, alpha=jnp.full(3, d.alpha), residual_threshold=jnp.full(3, d.residual_threshold))
+    swept = search.Params(zeta=zetas, alpha=jnp.full(3, d.alpha), residual_threshold=jnp.full(3, d.residual_threshold),
+                          beta=jnp.full(3, d.beta))
     out, _ = search.sweep(keys, problem.data, swept, SETTINGS, problem.num_fingers)
     for i, z in enumerate(np.asarray(zetas)):
         single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=float(z)), SETTINGS,
