@@ -24,6 +24,7 @@ import fsjax
 from fsjax import realisation as R
 from fsjax import search
 from fsjax.grasps import Reason
+from fsjax.hand import MIN_CONDITION
 
 ROLES = {R._PALM: "palm", R._PROXIMAL: "proximal links"}  # the links rule (c) checks
 
@@ -34,7 +35,7 @@ def geom_phi_kernel(rz: R.Realiser):
 
     def one(targets, tips, q):
         r, t, rms, cond = R.kabsch(tips, targets)
-        ok = (rms <= rz.settings.align_tol) & (cond > 1e-4)
+        ok = (rms <= rz.settings.align_tol) & (cond > MIN_CONDITION)
         centres_h = (rz.centres - t) @ r
         xpos, xmat, _ = R._kinematics(rz, rz.hand.qpos(q))
         phi, _ = R._geom_phi(rz, xpos, xmat, centres_h)

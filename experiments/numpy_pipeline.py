@@ -70,6 +70,7 @@ import search_reference  # the numpy Alg. 1 of the tests
 import fsjax
 from fsjax import dynamic, evaluation, quality, realisation, reachability, search
 from fsjax.grasps import Reason
+from fsjax.hand import MIN_CONDITION
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,8 +104,71 @@ QUICK = PipelineSettings(library_grasps=100, numpy_grasps=40, numpy_seconds=240.
 # ----------------------------------------------------------------------------------------
 
 
+def geom_sdf_np(local: np.ndarray, size: np.ndarray, is_box: np.ndarray) -> np.ndarray:
+    """Signed distance (g, S) of points ``local`` (g, S, 3), each in its geom's frame, to boxes
+    (half sizes) or capsules (radius, half length) ``size`` (g, 3)."""
+    sdf = np.empty(local.shape[:2])
+    if is_box.any():
+        q = np.abs(local[is_box]) - size[is_box][:, None]
+        sdf[is_box] = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+    if (~is_box).any():
+        lc, sz = local[~is_box], size[~is_box]
+        z = np.clip(lc[..., 2], -sz[:, 1:2], sz[:, 1:2])
+        lc = lc - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
+        sdf[~is_box] = np.linalg.norm(lc, axis=-1) - sz[:, 0:1]
+    return sdf
+
+
+class PenetrationNp:
+    """P of θ for one grasp (``fsjax.search.reach_terms``): the sample of the field's simplex nodes
+    nearest to the grasp's code, aligned onto the contacts by Kabsch, and how deep the object's
+    spheres reach into its palm and proximal links (plain MuJoCo kinematics, numpy distances)."""
+
+    def __init__(self, problem):
+        man, hand = problem.manifold, problem.hand
+        f = man.field
+        self.nearest = np.asarray(f.nearest).reshape(-1)
+        self.codes = np.asarray(man.codes, np.float64)
+        self.tips = np.asarray(man.positions, np.float64)
+        self.joints = np.asarray(man.joints, np.float64)
+        self.lo, self.step, self.bins = np.asarray(f.lo, np.float64), np.asarray(f.step, np.float64), int(f.bins)
+        self.strides = self.bins ** np.arange(man.code_size - 1, -1, -1)
+        self.model, self.data = hand.model, mujoco.MjData(hand.model)
+        self.coupling = np.asarray(hand.coupling, np.float64)
+        self.offset = np.asarray(hand.coupling_offset, np.float64)
+        self.geoms = np.flatnonzero(~hand.geometry.distal)
+        self.size = np.asarray(self.model.geom_size, np.float64)[self.geoms]
+        self.is_box = np.asarray(self.model.geom_type)[self.geoms] == int(mujoco.mjtGeom.mjGEOM_BOX)
+        self.centres = np.asarray(problem.obj.centres, np.float64)
+        self.radii = np.asarray(problem.obj.radii, np.float64)
+
+    def sample(self, code: np.ndarray) -> int:
+        """Of the samples the field's nodes keep at the D + 1 nodes of the code's Kuhn simplex,
+        the one nearest to the code."""
+        inside = np.clip(code, self.lo, self.lo + self.step * (self.bins - 1))
+        u = (inside - self.lo) / self.step
+        base = np.clip(np.floor(u), 0, self.bins - 2)
+        order = np.argsort(-(u - base), kind="stable")
+        nodes = int(base @ self.strides) + np.concatenate([[0], np.cumsum(self.strides[order])])
+        cand = self.nearest[nodes]
+        return int(cand[np.argmin(np.linalg.norm(self.codes[cand] - code, axis=-1))])
+
+    def __call__(self, positions: np.ndarray, code: np.ndarray) -> float:
+        s = self.sample(code)
+        r, t, _, cond = kabsch_np(self.tips[s], positions)
+        if not cond > MIN_CONDITION:
+            return search.UNPLACED_PENETRATION
+        self.data.qpos[:] = self.coupling @ self.joints[s] + self.offset
+        mujoco.mj_kinematics(self.model, self.data)
+        xpos, xmat = self.data.geom_xpos[self.geoms], self.data.geom_xmat.reshape(-1, 3, 3)[self.geoms]
+        local = np.matmul(((self.centres - t) @ r)[None] - xpos[:, None], xmat)
+        phi = geom_sdf_np(local, self.size, self.is_box) - self.radii[None]
+        return max(-float(phi.min()), 0.0)
+
+
 class ThetaOracle:
-    """θ = Q - α R of Eq. (1) for one tuple of one level: qhull's Q and the field's R, float64."""
+    """θ = Q - α R - β P of Eq. (1) and the penetration term for one tuple of one level:
+    qhull's Q, the field's R, :class:`PenetrationNp`'s P, float64."""
 
     def __init__(self, problem, params, cache: bool):
         d = problem.data
@@ -113,7 +177,8 @@ class ThetaOracle:
         self.center = np.asarray(d.center, np.float64)
         self.mu, self.torque_scale = float(d.mu), float(d.torque_scale)
         self.num_edges = int(problem.num_edges)
-        self.alpha = float(params.alpha)
+        self.alpha, self.beta = float(params.alpha), float(params.beta)
+        self.penetration = PenetrationNp(problem) if problem.data.obstacle is not None else None
         man = problem.manifold
         f = man.field
         if f is None or f.lookup != "simplex":
@@ -143,8 +208,8 @@ class ThetaOracle:
         inner = float(weights @ self.values[nodes])
         return float(np.sqrt(outside2 + inner * inner))
 
-    def parts(self, level: int, units) -> tuple[float, float]:
-        """(Q, R) of the tuple ``units`` of ``level``."""
+    def parts(self, level: int, units) -> tuple[float, float, float]:
+        """(Q, R, P) of the tuple ``units`` of ``level``."""
         self.calls += 1
         key = (level, tuple(int(u) for u in units))
         if self.cache is not None and key in self.cache:
@@ -153,14 +218,16 @@ class ThetaOracle:
         pos, nrm = self.positions[level][list(units)], self.normals[level][list(units)]
         q = float(quality.l1_quality_exact(pos[None], nrm[None], center=self.center, mu=self.mu,
                                            radius=self.torque_scale, num_edges=self.num_edges)[0])
-        r = self.residual(reachability.encode_np(pos, nrm, *self.code_args))
+        code = reachability.encode_np(pos, nrm, *self.code_args)
+        r = self.residual(code)
+        p = 0.0 if self.penetration is None else self.penetration(pos, code)
         if self.cache is not None:
-            self.cache[key] = (q, r)
-        return q, r
+            self.cache[key] = (q, r, p)
+        return q, r, p
 
     def __call__(self, level: int, units) -> float:
-        q, r = self.parts(level, units)
-        return q - self.alpha * r
+        q, r, p = self.parts(level, units)
+        return q - self.alpha * r - self.beta * p
 
 
 def chain_uniforms(rng: np.random.Generator, num_levels: int, settings: search.SearchSettings, num_fingers: int):
@@ -175,7 +242,7 @@ def chain_uniforms(rng: np.random.Generator, num_levels: int, settings: search.S
 def final_check(oracle: ThetaOracle, tree: cKDTree, units, threshold: float) -> tuple[int, dict]:
     """Rules (a) and (b) of Sec. V-A for one level-0 tuple: (reason, the contacts and residual)."""
     pos, nrm = oracle.positions[0][list(units)], oracle.normals[0][list(units)]
-    q, _ = oracle.parts(0, units)
+    q = oracle.parts(0, units)[0]
     r, index = tree.query(reachability.encode_np(pos, nrm, *oracle.code_args))
     if not quality.force_closed(q):
         reason = Reason.UNSTABLE
@@ -261,18 +328,7 @@ class SequentialRealiser:
         nearest sphere; also the frames."""
         xpos, xmat = self._frames(qpos)
         local = np.matmul(centres_h[None] - xpos[geoms][:, None], xmat[geoms])  # (g, S, 3) in the geom frame
-        size = self.size[geoms]
-        box = self.is_box[geoms]
-        sdf = np.empty(local.shape[:2])
-        if box.any():
-            q = np.abs(local[box]) - size[box][:, None]
-            sdf[box] = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
-        if (~box).any():
-            lc, sz = local[~box], size[~box]
-            z = np.clip(lc[..., 2], -sz[:, 1:2], sz[:, 1:2])
-            lc = lc - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
-            sdf[~box] = np.linalg.norm(lc, axis=-1) - sz[:, 0:1]
-        sdf -= self.radii[None]
+        sdf = geom_sdf_np(local, self.size[geoms], self.is_box[geoms]) - self.radii[None]
         phi = np.full(len(self.size), np.inf)
         sphere = np.zeros(len(self.size), np.int64)
         phi[geoms], sphere[geoms] = sdf.min(axis=1), sdf.argmin(axis=1)
@@ -293,7 +349,7 @@ class SequentialRealiser:
         """Restart rule (c): the aligned hand at the sample's joints touches the object at no
         link but the distal ones (``fsjax.realisation.make_collision_check``)."""
         r, t, rms, cond = kabsch_np(tips, targets)
-        if not (rms <= self.s.align_tol and cond > 1e-4):
+        if not (rms <= self.s.align_tol and cond > MIN_CONDITION):
             return False
         phi = self._phi(self.coupling @ q + self.offset, (self.centres - t) @ r, self.all_geoms)[0]
         return bool(np.min(phi, where=self.not_tip, initial=np.inf) > -self.s.contact_tol)
@@ -397,7 +453,7 @@ class SequentialRealiser:
         if np.any(np.abs(sd) > s.surface_tol) or not np.all(np.isfinite(targets)):
             return dict(reason=int(Reason.OFF_OBJECT))
         r, t, rms, cond = kabsch_np(tips, targets)
-        if not (rms <= s.align_tol and cond > 1e-4 and np.all(np.isfinite(r))):
+        if not (rms <= s.align_tol and cond > MIN_CONDITION and np.all(np.isfinite(r))):
             return dict(reason=int(Reason.ALIGN_FAILED))
         centres_h = (self.centres - t) @ r
         c = self.close(q0, centres_h)

@@ -36,6 +36,9 @@ BARRETT_MJCF = Path(__file__).resolve().parent / "assets" / "barrett.xml"
 GRASP_CENTRE_ITERATIONS = 6
 # Slack on the joint limits when validating q: float32 rounding of a limit itself.
 LIMIT_TOL = 1e-6
+# Kabsch conditioning (second over first singular value of the centred fingertips) below which
+# the contacts are (nearly) collinear and the rotation about their line undefined.
+MIN_CONDITION = 1e-4
 
 
 # --------------------------------------------------------------------------------------------

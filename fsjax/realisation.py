@@ -50,7 +50,7 @@ from fsjax import quality as _quality
 from fsjax._batch import chunked_calls
 from fsjax._cache import array_digest, cache_key, persistent_jit
 from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
-from fsjax.hand import GEOM_SDF, aligned_clearance, kabsch
+from fsjax.hand import GEOM_SDF, MIN_CONDITION, aligned_clearance, kabsch
 from fsjax.scene import ObjectModel
 
 __all__ = [
@@ -508,7 +508,7 @@ class Placement(NamedTuple):
 def align(rz: Realiser, p: Candidate) -> Placement:
     """Stage 1: Kabsch alignment of the sample's fingertips onto C_g* (Fig. 4)."""
     r, t, rms, cond = kabsch(p.tips, p.targets)
-    ok = (rms <= rz.settings.align_tol) & (cond > 1e-4) & jnp.all(jnp.isfinite(r))
+    ok = (rms <= rz.settings.align_tol) & (cond > MIN_CONDITION) & jnp.all(jnp.isfinite(r))
     r = jnp.where(ok, r, jnp.eye(3, dtype=r.dtype))
     t = jnp.where(ok, t, jnp.zeros(3, t.dtype))
     zero = jnp.zeros((), p.targets.dtype)
@@ -726,7 +726,7 @@ def make_collision_check(rz: Realiser):
 
     def one(targets, tips, q):
         phi, rms, cond = aligned_clearance(rz.hand, tips, targets, q, rz.centres, rz.radii)
-        return (rms <= rz.settings.align_tol) & (cond > 1e-4) & (phi > -tol)
+        return (rms <= rz.settings.align_tol) & (cond > MIN_CONDITION) & (phi > -tol)
 
     def check(targets, tips, q):
         batch = targets.shape[:-2]

@@ -59,7 +59,7 @@ from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_mu
 from fsjax._cache import array_digest, atomic_savez, cache_dir, cache_key, code_digest, persistent_jit
 from fsjax import reachability as _reach
 from fsjax.grasps import CLEAN, FORCE_CLOSED, GraspBatch, Reason
-from fsjax.hand import aligned_clearance
+from fsjax.hand import MIN_CONDITION, aligned_clearance
 
 # The friction coefficient of a problem unless the caller says otherwise.  The paper only says μ
 # is known; the authors' planner uses 1.0.  0.5 is rubber on a dry, smooth household surface at
@@ -111,6 +111,9 @@ def default_memo_tuples() -> int:
 PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis scaled to [0, 1])
 DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
 DEFAULT_BETA = 10.0  # β per metre of penetration of the aligned hand (Params.default)
+# P of contacts the hand cannot be aligned on (collinear or coincident): deeper than the
+# penetrations aligned hands show (p90 about 21 mm, experiments/results/aligned_collisions.md)
+UNPLACED_PENETRATION = 0.05
 
 
 @jax.tree_util.register_dataclass
@@ -228,7 +231,8 @@ def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
     P: the manifold sample :func:`fsjax.reachability.nearest_fast` finds for the grasp's code,
     aligned by Kabsch onto the contacts as the final check aligns the exact nearest one; how
     deep the object reaches into its palm or proximal links (:func:`fsjax.hand.aligned_clearance`),
-    0 where they keep clear, and 0 without ``data.obstacle``.
+    0 where they keep clear, ``UNPLACED_PENETRATION`` where the contacts are collinear (no
+    placement), and 0 without ``data.obstacle``.
     """
     codes = data.reach.encode(positions, normals)
     if data.obstacle is None:
@@ -239,9 +243,10 @@ def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
     else:
         r, s = _reach.query_fast(data.reach, codes), _reach.nearest_fast(data.reach, codes)
     ob = data.obstacle
-    phi, _, _ = aligned_clearance(ob.hand, data.reach.positions[s], positions, data.reach.joints[s],
-                                  ob.centres, ob.radii)
-    return r, jnp.maximum(-phi, 0.0)
+    phi, _, cond = aligned_clearance(ob.hand, data.reach.positions[s], positions, data.reach.joints[s],
+                                     ob.centres, ob.radii)
+    # (nearly) collinear contacts: the hand's placement is undefined and rule (c) rejects it
+    return r, jnp.where(cond > MIN_CONDITION, jnp.maximum(-phi, 0.0), UNPLACED_PENETRATION)
 
 
 def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int,

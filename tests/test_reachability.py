@@ -332,8 +332,25 @@ def test_field_sweep_is_an_upper_bound_close_to_exact(manifolds):
     # node values are the exact nearest distances (spot check against cKDTree)
     nodes = reach._grid_nodes(exact["lo"], exact["step"], 6, 0, 6**6)
     pick = np.random.default_rng(0).integers(0, 6**6, 300)
-    np.testing.assert_allclose(exact["values"].ravel()[pick], cKDTree(codes).query(nodes[pick])[0],
-                               atol=RES_TOL)
+    dist, index = cKDTree(codes).query(nodes[pick])
+    np.testing.assert_allclose(exact["values"].ravel()[pick], dist, atol=RES_TOL)
+    # each node keeps the sample its value measures: the nearest one (exact), its candidate (sweep)
+    np.testing.assert_array_equal(exact["nearest"].ravel()[pick], index)
+    cand = sweep["nearest"].ravel()
+    np.testing.assert_allclose(sweep["values"].ravel(), np.linalg.norm(codes[cand] - nodes, axis=-1), atol=RES_TOL)
+
+
+def simplex_np(t, base):
+    """The Kuhn simplex of each query: its D + 1 nodes (grid coordinates) and weights."""
+    dim = t.shape[1]
+    order = np.argsort(-t, axis=1, kind="stable")
+    ts = np.take_along_axis(t, order, 1)
+    w = np.concatenate([1 - ts[:, :1], ts[:, :-1] - ts[:, 1:], ts[:, -1:]], axis=1)
+    steps = np.zeros((len(t), dim + 1, dim))
+    for k in range(1, dim + 1):
+        steps[:, k] = steps[:, k - 1]
+        steps[np.arange(len(t)), k, order[:, k - 1]] = 1
+    return base[:, None] + steps, w
 
 
 def field_lookup_np(fdata, bins, queries, lookup):
@@ -353,17 +370,38 @@ def field_lookup_np(fdata, bins, queries, lookup):
         w = np.prod(np.where(corners[None], t[:, None], 1 - t[:, None]), -1)
         verts = base[:, None] + corners[None]
     else:
-        order = np.argsort(-t, axis=1, kind="stable")
-        ts = np.take_along_axis(t, order, 1)
-        w = np.concatenate([1 - ts[:, :1], ts[:, :-1] - ts[:, 1:], ts[:, -1:]], axis=1)
-        steps = np.zeros((len(t), dim + 1, dim))
-        for k in range(1, dim + 1):
-            steps[:, k] = steps[:, k - 1]
-            steps[np.arange(len(t)), k, order[:, k - 1]] = 1
-        verts = base[:, None] + steps
+        verts, w = simplex_np(t, base)
     value = np.sum(w * values[verts.astype(int) @ strides], -1)
     bound = np.sum(w * np.linalg.norm((u[:, None] - verts) * fdata["step"], axis=-1), -1)
     return value, bound
+
+
+def test_nearest_fast_is_the_best_sample_of_the_simplex_nodes(manifolds):
+    """The search's near sample: of the nodes' samples of the query's Kuhn simplex, the one
+    nearest to the query (numpy reference); often the exact nearest, never nearer than it."""
+    man = manifolds["barrett"]
+    codes = np.asarray(man.codes, np.float64)
+    fdata = build_distance_field(codes, FieldSettings(bins=6), method="exact")
+    field = reach.DistanceField(values=jnp.asarray(fdata["values"]), lo=jnp.asarray(fdata["lo"], jnp.float32),
+                                step=jnp.asarray(fdata["step"], jnp.float32), bins=6, lookup="simplex",
+                                nearest=jnp.asarray(fdata["nearest"]))
+    man = dataclasses.replace(man, field=field)
+    queries = box_queries(codes, 2000, np.random.default_rng(5), grow=0.05)
+    got = np.asarray(jax.jit(reach.nearest_fast)(man, queries))
+    u = (queries.astype(np.float64) - fdata["lo"]) / fdata["step"]
+    base = np.clip(np.floor(u), 0, 4)
+    verts, _ = simplex_np(u - base, base)
+    strides = np.array([6 ** (5 - d) for d in range(6)])
+    cand = fdata["nearest"].reshape(-1)[verts.astype(int) @ strides]  # (Q, D + 1)
+    d = np.linalg.norm(codes[cand] - queries[:, None].astype(np.float64), axis=-1)
+    ref = np.take_along_axis(cand, d.argmin(1)[:, None], 1)[:, 0]
+    np.testing.assert_array_equal(got, ref)
+    exact_d, exact_i = cKDTree(codes).query(queries.astype(np.float64))
+    assert np.all(np.linalg.norm(codes[got] - queries, axis=-1) >= exact_d - 1e-6)
+    assert np.mean(got == exact_i) > 0.25  # 0.30 on this coarse 6-bin grid
+    # without a field: the exact query's sample
+    bare = dataclasses.replace(man, field=None)
+    np.testing.assert_array_equal(np.asarray(reach.nearest_fast(bare, queries[:50])), exact_i[:50])
 
 
 @pytest.mark.parametrize("lookup", ["simplex", "multilinear", "nearest"])

@@ -45,17 +45,22 @@ def _jitted(name, **static):
 _ORACLES = {}
 
 
-def _theta_oracle(problem, params):
-    """θ of one grasp, computed (never read from the memo tables); one jitted function per
-    problem and params, so that the tests using the module's fixtures trace it once."""
+def _parts_oracle(problem, params):
+    """θ, Q, R and P of one grasp, computed (never read from the memo tables); one jitted
+    function per problem and params, so that the tests using the module's fixtures trace it once."""
     key = (id(problem), id(params))
     if key not in _ORACLES:
         computed = dataclasses.replace(SETTINGS, memo=False)
         # the level traced, as in the kernel's scan over levels: one compile for every level
-        obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed)[0])
+        obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed))
         _ORACLES[key] = (problem, params, obj)  # holding them keeps the ids unique
     obj = _ORACLES[key][2]
-    return lambda level, units: float(obj(int(level), jnp.asarray(list(units), jnp.int32)))
+    return lambda level, units: tuple(float(v) for v in obj(int(level), jnp.asarray(list(units), jnp.int32)))
+
+
+def _theta_oracle(problem, params):
+    parts = _parts_oracle(problem, params)
+    return lambda level, units: parts(level, units)[0]
 
 
 def test_kernel_matches_sequential_reference(problem, params):
@@ -74,6 +79,28 @@ def test_kernel_matches_sequential_reference(problem, params):
         np.testing.assert_allclose(np.asarray(info.theta[c]), trace, rtol=0, atol=1e-4)
 
 
+def test_theta_parts_match_the_numpy_reference(problem, params):
+    """θ = Q - αR - βP of a chain against the sequential numpy side (experiments/numpy_pipeline.py):
+    qhull's Q, the field's simplex R, and P from the field's near sample aligned by numpy
+    Kabsch, plain MuJoCo kinematics and numpy box distances to the object's spheres."""
+    from numpy_pipeline import ThetaOracle
+
+    reference = ThetaOracle(problem, params, cache=False)
+    parts = _parts_oracle(problem, params)
+    rng = np.random.default_rng(21)
+    data = problem.data
+    penetrating = 0
+    for level in (0, 1):
+        for units in rng.integers(0, int(data.size[level]), (30, problem.num_fingers)):
+            theta, q, r, p = parts(level, units)
+            q_ref, r_ref, p_ref = reference.parts(level, units)
+            assert q == pytest.approx(q_ref, abs=2e-4) and r == pytest.approx(r_ref, abs=1e-5)
+            assert p == pytest.approx(p_ref, abs=2e-5)
+            assert theta == pytest.approx(reference(level, units), abs=3e-4)
+            penetrating += p_ref > 1e-3
+    assert penetrating >= 3  # the term is exercised: some aligned hands go into the bunny
+
+
 def test_extension_is_true_argmax(problem, params):
     """Extension returns the best of all child combinations when they fit the bound (on a
     level without memo tables: the children's θ computed)."""
@@ -90,7 +117,7 @@ def test_extension_is_true_argmax(problem, params):
         if np.prod(counts) > 64:
             continue
         th = theta_fn(level + 1, parent)
-        state = search.State(jnp.asarray(parent, jnp.int32), jnp.float32(th), jnp.float32(0), jnp.float32(0))
+        state = search.State(jnp.asarray(parent, jnp.int32), jnp.float32(th), *[jnp.float32(0)] * 3)
         out = _jitted("extend", level=level, settings=dataclasses.replace(SETTINGS, max_children=64))(
             jax.random.PRNGKey(0), state, data, params)
         grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
@@ -119,10 +146,11 @@ def test_memo_tables_are_the_kernels_values(problem, params):
     for j, memo in enumerate(data.memo):
         level = top - j
         units = jnp.asarray(rng.integers(0, int(sizes[level]), (64, 3)), jnp.int32)
-        theta, q, r = jax.vmap(lambda u: search.objective_units(data, params, level, u, computed))(units)
+        theta, q, r, p = jax.vmap(lambda u: search.objective_units(data, params, level, u, computed))(units)
         idx = tuple(np.asarray(units).T)
         np.testing.assert_allclose(np.asarray(memo.quality)[idx], q, atol=1e-6, rtol=0)
         np.testing.assert_allclose(np.asarray(memo.residual)[idx], r, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(memo.penetration)[idx], p, atol=1e-6, rtol=0)
         got = search.objective_units(data, params, level, units[0], SETTINGS)
         assert float(got[1]) == float(np.asarray(memo.quality)[idx][0])
     assert search._memo_levels(data, SETTINGS, top) == len(data.memo) == 2
@@ -215,9 +243,7 @@ def test_jit_equals_eager(problem, params):
         if q < 0:
             break
     assert q < 0
-    theta = _theta_oracle(problem, params)(0, units)
-    r = (q - theta) / float(params.alpha)  # θ = Q - αR (alpha stored positive)
-    state = search.State(jnp.asarray(units, jnp.int32), *map(jnp.float32, (theta, q, r)))
+    state = search.State(jnp.asarray(units, jnp.int32), *map(jnp.float32, _parts_oracle(problem, params)(0, units)))
     few = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
     key = jax.random.PRNGKey(9)
     jitted, _ = _jitted("step", level=0, settings=few)(key, state, data, params)
