@@ -63,20 +63,25 @@ def main(argv=None):
     ap.add_argument("--betas", type=float, nargs="+", default=[0.0, 2.0, 5.0, 10.0])
     ap.add_argument("--chains", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--obstacle-spheres", type=int, default=None,
+                    help="spheres of the penetration term's object model (default: prepare's)")
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     device = jax.devices()[0]
     result = dict(experiment="clearance_sweep", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),
                   device=str(getattr(device, "device_kind", device)), platform=device.platform, rows=[])
-    path = args.out / f"clearance_sweep_{device.platform}.json"
+    tag = "" if args.obstacle_spheres is None else f"_s{args.obstacle_spheres}"
+    path = args.out / f"clearance_sweep_{device.platform}{tag}.json"
     for case in args.cases.split(","):
         obj, radius = case.split(":")
-        problem = fsjax.prepare(obj, radius=radius)
+        kw = {} if args.obstacle_spheres is None else dict(obstacle_spheres=args.obstacle_spheres)
+        problem = fsjax.prepare(obj, radius=radius, **kw)
         rz = R.for_problem(problem)
         check = jax.jit(R.make_collision_check(rz))
         for beta in args.betas:
-            row = dict(object=obj, radius=radius, **one_round(problem, rz, check, beta, args.chains, args.seed))
+            row = dict(object=obj, radius=radius, obstacle_spheres=int(problem.data.obstacle.radii.shape[0]),
+                       **one_round(problem, rz, check, beta, args.chains, args.seed))
             result["rows"].append(row)
             print(json.dumps(row), flush=True)
             path.write_text(json.dumps(result, indent=1))

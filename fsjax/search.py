@@ -12,7 +12,7 @@ The paper writes θ = Q + αR with α < 0 and reports α = 0.4 as the penalty's 
 ``alpha`` is that positive weight.  P, which the paper's θ lacks, is how deep the object
 reaches into the palm or proximal links of the hand placed on the contacts (the near
 manifold sample, aligned as the final check aligns it: :func:`reach_terms`); β = 0 or
-``prepare(obstacle=False)`` gives the paper's θ.
+``prepare(obstacle_spheres=0)`` gives the paper's θ.
 
 One chain runs Alg. 1:
 
@@ -110,7 +110,8 @@ def default_memo_tuples() -> int:
 
 PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis scaled to [0, 1])
 DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
-DEFAULT_BETA = 10.0  # β per metre of penetration of the aligned hand (Params.default)
+DEFAULT_BETA = 5.0  # β per metre of penetration of the aligned hand (Params.default)
+OBSTACLE_SPHERES = 48  # spheres of the object model the penetration term reads (prepare)
 # P of contacts the hand cannot be aligned on (collinear or coincident): deeper than the
 # penetrations aligned hands show (p90 about 21 mm, experiments/results/aligned_collisions.md)
 UNPLACED_PENETRATION = 0.05
@@ -143,9 +144,10 @@ class Params:
         β weights the penetration P of the hand aligned on the contacts (:func:`penetration`),
         which the paper's θ lacks: without it a third to a half of the plane's and the
         waschmittel's hypotheses end with the palm or a proximal link 4-10 mm inside the
-        object and restart (experiments/results/aligned_collisions.md).  β = 10 makes 5 mm of
-        penetration cost 0.05, about the Q of a typical force-closed grasp, so the search
-        leaves such contacts; experiments/results/clearance_term.md measures it.
+        object and restart (experiments/results/aligned_collisions.md).  β = 5 makes 5 mm of
+        penetration cost 0.025, the Q of a typical force-closed grasp on the plane; of β = 0,
+        2, 5 and 10 it passes the most first-round hypotheses through rules (a)-(c) on the
+        plane and the waschmittel (experiments/results/clearance_term.md).
         """
         f = jnp.float32
         return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold), beta=f(beta))
@@ -586,7 +588,7 @@ class Problem:
 def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, eta: float = 1.0,
             mu: float = DEFAULT_MU, num_edges: int = 8, fingertip_settings=None, manifold_settings=None,
             memo_tuples: Optional[int] = None, pad_units: Optional[int] = None, object_settings=None,
-            obstacle: bool = True, progress: bool = False) -> Problem:
+            obstacle_spheres: Optional[int] = OBSTACLE_SPHERES, progress: bool = False) -> Problem:
     """Build a synthesis problem: fingertip space, hierarchy and reachability manifold.
 
     Args:
@@ -608,8 +610,11 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
       object_settings: :class:`fsjax.scene.ObjectSettings` of the object's collision model
         (a sphere union fitted to the cloud, cached on disk), which the search's penetration
         term, realisation and the dynamic test share.
-      obstacle: False leaves the penetration term out of θ (the paper's θ; ``Params.beta``
-        then has no effect and the search does not pay for the term).
+      obstacle_spheres: spheres of the model θ's penetration term measures against: a coarser
+        fit of the same cloud with the same settings, since the term's cost grows with them and
+        it only steers the search (restart rule (c) checks the full model); None: the full
+        model; 0: no term (the paper's θ; ``Params.beta`` then has no effect and the search
+        does not pay for it).
 
     The manifold and the memo tables are cached on disk (keyed by their inputs, see
     :func:`load_or_build_memo`); the rest is rebuilt, which takes about a second for the bunny.
@@ -635,9 +640,12 @@ def prepare(cloud, hand=None, *, radius="r1", levels: int = 4, top: int = 20, et
     obj = scene.object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
                              mu=float(mu), scale=getattr(cloud, "scale", 1.0))
     data = _search_data(tree.packed(pad_units), cloud, mu, manifold, num_edges)
-    if obstacle:
-        data = dataclasses.replace(data, obstacle=Obstacle(jnp.asarray(obj.centres, jnp.float32),
-                                                           jnp.asarray(obj.radii, jnp.float32), hand))
+    if obstacle_spheres is None or obstacle_spheres > 0:
+        coarse = obj if obstacle_spheres is None else scene.object_model(
+            cloud.points, cloud.normals, settings=dataclasses.replace(object_settings, num_spheres=int(obstacle_spheres)),
+            mu=float(mu))
+        data = dataclasses.replace(data, obstacle=Obstacle(jnp.asarray(coarse.centres, jnp.float32),
+                                                           jnp.asarray(coarse.radii, jnp.float32), hand))
     data = load_or_build_memo(data, hand.num_fingers, memo_tuples, SearchSettings(num_edges=int(num_edges)))
     return Problem(cloud, space, tree, hand, manifold, data, float(r), float(mu), int(num_edges), obj, object_settings)
 
