@@ -121,8 +121,9 @@ def geom_sdf_np(local: np.ndarray, size: np.ndarray, is_box: np.ndarray) -> np.n
 
 class PenetrationNp:
     """P of θ for one grasp (``fsjax.search.reach_terms``): the sample of the field's simplex nodes
-    nearest to the grasp's code, aligned onto the contacts by Kabsch, and how deep the object's
-    spheres reach into its palm and proximal links (plain MuJoCo kinematics, numpy distances)."""
+    nearest to the grasp's code, aligned onto the contacts by Kabsch, and how deep the spheres of
+    the term's object model reach into its palm and proximal links (plain MuJoCo kinematics,
+    numpy distances)."""
 
     def __init__(self, problem):
         man, hand = problem.manifold, problem.hand
@@ -139,8 +140,8 @@ class PenetrationNp:
         self.geoms = np.flatnonzero(~hand.geometry.distal)
         self.size = np.asarray(self.model.geom_size, np.float64)[self.geoms]
         self.is_box = np.asarray(self.model.geom_type)[self.geoms] == int(mujoco.mjtGeom.mjGEOM_BOX)
-        self.centres = np.asarray(problem.obj.centres, np.float64)
-        self.radii = np.asarray(problem.obj.radii, np.float64)
+        self.centres = np.asarray(problem.data.obstacle.centres, np.float64)  # the term's model
+        self.radii = np.asarray(problem.data.obstacle.radii, np.float64)
 
     def sample(self, code: np.ndarray) -> int:
         """Of the samples the field's nodes keep at the D + 1 nodes of the code's Kuhn simplex,
@@ -156,7 +157,8 @@ class PenetrationNp:
     def __call__(self, positions: np.ndarray, code: np.ndarray) -> float:
         s = self.sample(code)
         r, t, _, cond = kabsch_np(self.tips[s], positions)
-        if not cond > MIN_CONDITION:
+        sv = np.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+        if not (cond > MIN_CONDITION and sv[1] > MIN_CONDITION * sv[0]):
             return search.UNPLACED_PENETRATION
         self.data.qpos[:] = self.coupling @ self.joints[s] + self.offset
         mujoco.mj_kinematics(self.model, self.data)

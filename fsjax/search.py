@@ -111,7 +111,7 @@ def default_memo_tuples() -> int:
 PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis scaled to [0, 1])
 DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
 DEFAULT_BETA = 5.0  # β per metre of penetration of the aligned hand (Params.default)
-OBSTACLE_SPHERES = 48  # spheres of the object model the penetration term reads (prepare)
+OBSTACLE_SPHERES = 96  # spheres of the object model the penetration term reads (prepare)
 # P of contacts the hand cannot be aligned on (collinear or coincident): deeper than the
 # penetrations aligned hands show (p90 about 21 mm, experiments/results/aligned_collisions.md)
 UNPLACED_PENETRATION = 0.05
@@ -233,8 +233,8 @@ def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
     P: the manifold sample :func:`fsjax.reachability.nearest_fast` finds for the grasp's code,
     aligned by Kabsch onto the contacts as the final check aligns the exact nearest one; how
     deep the object reaches into its palm or proximal links (:func:`fsjax.hand.aligned_clearance`),
-    0 where they keep clear, ``UNPLACED_PENETRATION`` where the contacts are collinear (no
-    placement), and 0 without ``data.obstacle``.
+    0 where they keep clear, ``UNPLACED_PENETRATION`` where the sample's fingertips or the
+    contacts are (nearly) collinear or coincident (no placement), and 0 without ``data.obstacle``.
     """
     codes = data.reach.encode(positions, normals)
     if data.obstacle is None:
@@ -247,8 +247,10 @@ def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
     ob = data.obstacle
     phi, _, cond = aligned_clearance(ob.hand, data.reach.positions[s], positions, data.reach.joints[s],
                                      ob.centres, ob.radii)
-    # (nearly) collinear contacts: the hand's placement is undefined and rule (c) rejects it
-    return r, jnp.where(cond > MIN_CONDITION, jnp.maximum(-phi, 0.0), UNPLACED_PENETRATION)
+    # (nearly) collinear fingertips or contacts: the rotation of the placement is undefined
+    sv = jnp.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+    placed = (cond > MIN_CONDITION) & (sv[1] > MIN_CONDITION * sv[0])
+    return r, jnp.where(placed, jnp.maximum(-phi, 0.0), UNPLACED_PENETRATION)
 
 
 def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int,
