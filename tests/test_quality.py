@@ -18,7 +18,7 @@ from grasp_samples import sphere_grasps  # experiments/grasp_samples.py
 from quality_variants import MIN_NORM_LOOPS, l1_quality_variant, warm_starts  # experiments/quality_variants.py
 
 from fsjax import quality as Q
-from fsjax.quality.enumeration import _enumerated_quality, _pattern_wrenches
+from fsjax.quality.enumeration import _enumerated_quality
 from fsjax.quality.exact import _min_norm_point_np
 from fsjax.quality.min_norm import _gated_min_norm, _min_norm_value
 from fsjax.quality.wrenches import _tangent_frame_np
@@ -361,10 +361,12 @@ def test_bunny_grasps_match_exact(bunny_units):
     assert_close_to_exact(Q.l1_quality(p, n, **args), qe)
 
 
-@pytest.mark.parametrize("num_edges", [4])  # the default 8 is checked throughout
+# E = 4 (the pyramid some experiments run), the E of test_reduced_enumeration_equals_direct_6x6 and
+# its batch of 200 (padded to 256): one compile serves both; the default 8 is checked throughout
+@pytest.mark.parametrize("num_edges", [4])
 def test_other_edge_counts_match_exact(num_edges):
     rng = np.random.default_rng(5)
-    p, n = sphere_grasps(rng, 60)
+    p, n = sphere_grasps(rng, 200)
     args = dict(center=np.zeros(3), mu=0.6, radius=1.0, num_edges=num_edges)
     assert_close_to_exact(Q.l1_quality(p, n, **args), Q.l1_quality_exact(p, n, **args))
 
@@ -392,8 +394,9 @@ def test_contact_tables_path_equals_direct(bunny_units):
             assert 0.2 < undecided.mean() < 1.0
             assert np.all(bound >= q_tab) and np.all(bound[~undecided] == q_tab[~undecided])
             finish = jax.jit(Q.quality_finish)
-            np.testing.assert_allclose(np.asarray(finish(b, True)), q_tab, atol=1e-7, rtol=0)
-            np.testing.assert_array_equal(np.asarray(finish(b, False)), bound)
+            every, none = jnp.ones(256, bool), jnp.zeros(256, bool)  # the shape of `some` below: one compile
+            np.testing.assert_allclose(np.asarray(finish(b, every)), q_tab, atol=1e-7, rtol=0)
+            np.testing.assert_array_equal(np.asarray(finish(b, none)), bound)
             some = np.arange(256) % 3 == 0
             got = np.asarray(finish(b, jnp.asarray(some)))
             np.testing.assert_allclose(got[some], q_tab[some], atol=1e-7, rtol=0)
@@ -403,22 +406,33 @@ def test_contact_tables_path_equals_direct(bunny_units):
             assert np.all(q_tab >= q_ex - 1e-6)  # an upper bound either way
 
 
-def test_gated_min_norm_equals_ungated():
-    """The min-norm part solved only where needed, in compacted chunks, under nested vmaps."""
+@pytest.fixture(scope="module")
+def sphere_min_norm():
+    """1200 sphere grasps' wrenches W, the kernel's own warm starts of the min-norm part (the
+    farthest separating facet, where there is one), which grasps need that part, and its
+    ungated value h(u*) there (+inf elsewhere): one compile serves the two tests below."""
     rng = np.random.default_rng(22)
-    N = 1200  # chunks of 300: the grasps that need it fill 2 to 4 of them
-    p, n = sphere_grasps(rng, N)
-    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
-    # the kernel's own warm starts: the farthest separating facet, where there is one
-    q_enum, best = jax.vmap(lambda w: _enumerated_quality(w, 8))(W)
-    rows = jnp.asarray(_pattern_wrenches(8))[best]
-    use = q_enum < 0
-    need = ~((q_enum > 0) & jnp.isfinite(q_enum))
-    assert 0.3 < float(jnp.mean(need)) < 0.8
+    p, n = sphere_grasps(rng, 1200)  # chunks of 300: the grasps that need it fill 2 to 4 of them
     steps = Q.MIN_NORM_STEPS_WARM
-    want = np.asarray(jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W, rows, use))
-    want = np.where(np.asarray(need), want, np.inf)
-    gated = _gated_min_norm(steps)
+
+    @jax.jit
+    def prepare(p, n):
+        W = Q.cone_wrenches(p, n, jnp.zeros(3), 0.5, 1.0, 8)
+        rows, use = warm_starts(W)  # experiments/quality_variants.py: the library's own
+        q_enum = jax.vmap(lambda w: _enumerated_quality(w, 8))(W)[0]  # (the same enumeration, once under jit)
+        need = ~((q_enum > 0) & jnp.isfinite(q_enum))
+        want = jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W, rows, use)
+        return W, rows, use, need, jnp.where(need, want, jnp.inf)
+
+    return prepare(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32))
+
+
+def test_gated_min_norm_equals_ungated(sphere_min_norm):
+    """The min-norm part solved only where needed, in compacted chunks, under nested vmaps."""
+    W, rows, use, need, want = sphere_min_norm
+    assert 0.3 < float(jnp.mean(need)) < 0.8
+    want = np.asarray(want)
+    gated = _gated_min_norm(Q.MIN_NORM_STEPS_WARM)
     got = np.asarray(jax.jit(jax.vmap(gated))(W, rows, use, need))
     # the same per-grasp solve; only XLA's rounding may differ with the batch's shape
     np.testing.assert_array_equal(np.isinf(got), ~np.asarray(need))
@@ -537,7 +551,7 @@ def test_bad_input_raises():
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("num_edges", [5])  # 8 (the default) is checked against exact elsewhere
+@pytest.mark.parametrize("num_edges", [4])  # test_other_edge_counts_match_exact's; 8 (the default) throughout
 def test_reduced_enumeration_equals_direct_6x6(num_edges, bunny_units):
     """The library's 3 x 3 reduced facet solves give the direct 6 x 6 enumeration's Q.
 
@@ -582,14 +596,11 @@ def test_sampling_and_walk_baselines_are_upper_bounds():
     assert np.median(np.abs(qw - qe)[qe > 0.01] / qe[qe > 0.01]) < 1e-4
 
 
-def test_min_norm_loop_layouts_agree():
+def test_min_norm_loop_layouts_agree(sphere_min_norm):
     """The packed Wolfe loop gives the library's h(u) of the min-norm direction u where the
     origin is outside the hull (inside, u is rounding noise); the unrolled one, whose compile
     alone takes half a minute, is the benchmarks' concern."""
-    rng = np.random.default_rng(23)
-    p, n = sphere_grasps(rng, 64)
-    W = Q.cone_wrenches(jnp.asarray(p, jnp.float32), jnp.asarray(n, jnp.float32), jnp.zeros(3), 0.5, 1.0, 8)
-    rows, use = warm_starts(W)
+    W, rows, use = (a[:64] for a in sphere_min_norm[:3])
     assert 0.2 < float(jnp.mean(use)) < 0.8
     for loop, steps in (("packed", Q.MIN_NORM_STEPS_WARM),):
         def h(name):
