@@ -157,9 +157,11 @@ def test_barrett_grasp_contacts_on_the_rounded_tips():
     m = hand.model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(3)
-    qs = hand.sample_q(rng, 48, grasp_range=True)
-    with jax.enable_x64(True):
-        pos, nrm = (np.asarray(a) for a in jax.jit(jax.vmap(hand.grasp_contacts))(jnp.asarray(qs)))
+    many = hand.sample_q(rng, 4000, grasp_range=True)  # for the spans below
+    with jax.enable_x64(True):  # one compile: the brute-force check takes the first 48
+        contacts = [np.asarray(a) for a in jax.jit(jax.vmap(hand.grasp_contacts))(jnp.asarray(many))]
+    qs = many[:48]
+    pos, nrm = (a[:48] for a in contacts)
     beta = np.linspace(0.0, 0.5 * np.pi, 4001)
     tips = 0
     for i, q in enumerate(qs):
@@ -189,10 +191,9 @@ def test_barrett_grasp_contacts_on_the_rounded_tips():
     # force closed (at half of mu = 0.5) thumb-to-finger spans below 100 mm
     from fsjax.reachability import _pads_force_closed
 
-    qs = hand.sample_q(rng, 4000, grasp_range=True)
     with jax.enable_x64(True):
-        for fk, short in ((hand.grasp_contacts, True), (hand.fingertip_poses, False)):
-            p, n = (np.asarray(a) for a in jax.jit(jax.vmap(fk))(jnp.asarray(qs)))
+        faces = [np.asarray(a) for a in jax.jit(jax.vmap(hand.fingertip_poses))(jnp.asarray(many))]
+        for (p, n), short in ((contacts, True), (faces, False)):
             ok = _pads_force_closed(p, n, 0.25)
             span = np.linalg.norm(p[:, :2] - p[:, 2:], axis=-1).max(axis=1)
             assert ok.any() and (span[ok].min() < 0.1) == short
