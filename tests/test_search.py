@@ -17,6 +17,8 @@ from fsjax.grasps import Reason
 # One static setting for the whole file: every distinct setting is another (slow) compile.
 SETTINGS = search.SearchSettings(max_iter=12, max_children=16, trace=True)
 CHAINS = 16  # likewise one batch size
+# 2 Wolfe cycles: a step cheap enough to run eagerly (test_jit_equals_eager), compiled once
+FEW_MIN_NORM = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
 
 
 @pytest.fixture(scope="module")
@@ -190,24 +192,27 @@ def test_memo_tables_are_cached_on_disk(problem, tmp_path, monkeypatch):
 
 
 def test_proposals_are_valid_neighbours(problem, params):
-    """Every state visited on every level is a valid node; each move is to a G_Φ neighbour."""
-    settings = SETTINGS
+    """Every state visited is a valid node; each move is to a G_Φ neighbour (level 0, from a
+    random start, with test_jit_equals_eager's compiled step: Q's accuracy plays no part here)."""
     data = problem.data
-    state = _jitted("init", level=1, num_fingers=problem.num_fingers, settings=settings)(
-        jax.random.PRNGKey(1), data, params)
-    step = _jitted("step", level=1, settings=settings)
-    ns, nc = np.asarray(data.nbr_start[1]), np.asarray(data.nbr_count[1])
+    units = np.random.default_rng(2).integers(0, int(data.size[0]), problem.num_fingers)
+    state = search.State(jnp.asarray(units, jnp.int32), *map(jnp.float32, _parts_oracle(problem, params)(0, units)))
+    step = _jitted("step", level=0, settings=FEW_MIN_NORM)
+    ns, nc = np.asarray(data.nbr_start[0]), np.asarray(data.nbr_count[0])
     prev = np.asarray(state.units)
+    moves = 0
     for k in jax.random.split(jax.random.PRNGKey(2), 60):
         state, _ = step(k, state, data, params)
         cur = np.asarray(state.units)
-        assert np.all((cur >= 0) & (cur < int(data.size[1])))
+        assert np.all((cur >= 0) & (cur < int(data.size[0])))
         moved = np.flatnonzero(cur != prev)
         assert len(moved) <= 1
         for f in moved:
             assert ns[prev[f]] <= cur[f] < ns[prev[f]] + nc[prev[f]]
-            assert problem.hierarchy.neighbours(1, int(prev[f])).tolist().count(int(cur[f])) == 1
+            assert problem.hierarchy.neighbours(0, int(prev[f])).tolist().count(int(cur[f])) == 1
+        moves += len(moved)
         prev = cur
+    assert moves > 0
 
 
 def test_acceptance_limits(problem):
@@ -244,11 +249,10 @@ def test_jit_equals_eager(problem, params):
             break
     assert q < 0
     state = search.State(jnp.asarray(units, jnp.int32), *map(jnp.float32, _parts_oracle(problem, params)(0, units)))
-    few = dataclasses.replace(SETTINGS, quality=dataclasses.replace(SETTINGS.quality, min_norm_steps=2))
     key = jax.random.PRNGKey(9)
-    jitted, _ = _jitted("step", level=0, settings=few)(key, state, data, params)
+    jitted, _ = _jitted("step", level=0, settings=FEW_MIN_NORM)(key, state, data, params)
     with jax.disable_jit():
-        eager, _ = search.step(key, state, data, params, level=0, settings=few)
+        eager, _ = search.step(key, state, data, params, level=0, settings=FEW_MIN_NORM)
     np.testing.assert_array_equal(np.asarray(eager.units), np.asarray(jitted.units))
     np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
 
