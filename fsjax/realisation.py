@@ -1080,14 +1080,12 @@ def for_problem(problem, *, object_settings=None, settings: RealisationSettings 
     ``object_settings`` other than the problem's fit another model (cached); ``mesh`` is
     kept for drawing and the dynamic test's scene.
     """
-    from fsjax.scene import ObjectSettings, object_model
+    from fsjax.scene import object_model
 
     cloud = problem.cloud
-    own = getattr(problem, "object_settings", None)
-    if object_settings is None:
-        object_settings = ObjectSettings() if own is None else own
-    obj = getattr(problem, "obj", None)
-    if obj is None or object_settings != own or mesh is not None:
+    object_settings = problem.object_settings if object_settings is None else object_settings
+    obj = problem.obj
+    if object_settings != problem.object_settings or mesh is not None:
         obj = object_model(cloud.points, cloud.normals, name=getattr(cloud, "name", ""), settings=object_settings,
                            mu=problem.mu, mesh=mesh, scale=getattr(cloud, "scale", 1.0))
     return Realiser.build(problem.hand, obj, settings)

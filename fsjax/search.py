@@ -141,7 +141,7 @@ class Params:
         gain little more while the chains collapse onto fewer grasps.  The residual threshold,
         which the paper does not give, is 30 mm of code distance.
 
-        β weights the penetration P of the hand aligned on the contacts (:func:`penetration`),
+        β weights the penetration P of the hand aligned on the contacts (:func:`reach_terms`),
         which the paper's θ lacks: without it a third to a half of the plane's and the
         waschmittel's hypotheses end with the palm or a proximal link 4-10 mm inside the
         object and restart (experiments/results/aligned_collisions.md).  β = 5 makes 5 mm of
@@ -575,8 +575,8 @@ class Problem:
     radius: float  # fingertip unit radius r of Eq. (2)
     mu: float  # friction coefficient
     num_edges: int  # friction-cone edges E
-    obj: object = None  # fsjax.scene.ObjectModel: the collision model the search and realisation share
-    object_settings: object = None  # fsjax.scene.ObjectSettings it was built with
+    obj: object  # fsjax.scene.ObjectModel: the collision model realisation and the dynamic test read
+    object_settings: object  # fsjax.scene.ObjectSettings it was built with
 
     @property
     def num_fingers(self) -> int:
