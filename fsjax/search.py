@@ -522,8 +522,10 @@ def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:
     return 1 + num_levels * settings.max_iter + (num_levels - 1) * settings.max_children
 
 
+@persistent_jit(static_argnames=("settings", "num_fingers"))
 def sweep(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
-    """:func:`run_chains` vmapped over a batch of ``Params`` (leading axis P): one compile."""
+    """:func:`run_chains` vmapped over a batch of ``Params`` (leading axis P): one compile,
+    traced once across processes (``persistent_jit``)."""
     fn = functools.partial(run_chains, settings=settings, num_fingers=num_fingers)
     return jax.vmap(lambda p: fn(keys, data, p))(params)
 
