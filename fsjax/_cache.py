@@ -84,13 +84,15 @@ class PersistentJit:
 
     JAX's compilation cache skips the compile in a fresh process but not the Python tracing
     and lowering, which for the search kernel takes longer than running it.  A top-level call
-    on one device saves the exported (traced and lowered) program under the cache folder,
-    keyed by the code of every fsjax module, ``identity``, the static arguments and the
-    arguments' shapes and dtypes; a later process loads it and only lowers a call to it, whose
-    compile the compilation cache then serves.  Calls under a trace (vmap, grad, an enclosing
-    jit), with inputs spread over several devices, or without the ``flatbuffers`` package that
-    serialisation needs run the plain ``jax.jit``, the same program; so does every call with
-    ``FSJAX_EXPORT=0`` in the environment.
+    saves the exported (traced and lowered) program under the cache folder, keyed by the code
+    of every fsjax module, ``identity``, the static arguments and the arguments' shapes and
+    dtypes; a later process loads it and only lowers a call to it, whose compile the
+    compilation cache then serves.  The program is exported for one device; called with
+    inputs spread over several (a mesh of ``fsjax._batch``), the compiler partitions it as it
+    would the traced function, so a process on several devices skips the tracing too.
+    Calls under a trace (vmap, grad, an enclosing jit) or without the ``flatbuffers`` package
+    that serialisation needs run the plain ``jax.jit``, the same program; so does every call
+    with ``FSJAX_EXPORT=0`` in the environment.
 
     Args:
         fn: the function to compile.
@@ -179,8 +181,10 @@ class PersistentJit:
             out_leaves, box["tree"] = jax.tree_util.tree_flatten(out)
             return out_leaves
 
+        # abstract arguments: the program is exported for one device whatever the inputs' sharding
+        specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in map(jax.typeof, leaves)]
         try:
-            exported = jax.export.export(jax.jit(flat))(*leaves)
+            exported = jax.export.export(jax.jit(flat))(*specs)
             blob = exported.serialize()
         except Exception as error:  # the failure, to report once the plain jit has run
             return None, f"{type(error).__name__}: {error}"
@@ -219,18 +223,12 @@ def _tree_key(treedef) -> str | None:
 
 
 def _exportable(leaves) -> bool:
-    """Concrete arrays on one device, and serialisation available."""
+    """Concrete arrays, and serialisation available."""
     import jax
 
     if not _HAVE_FLATBUFFERS or os.environ.get("FSJAX_EXPORT", "1") == "0":
         return False
-    for x in leaves:
-        if isinstance(x, jax.core.Tracer):
-            return False
-        sharding = getattr(x, "sharding", None)
-        if sharding is not None and len(sharding.device_set) > 1:
-            return False
-    return True
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
 def persistent_jit(fn=None, *, name: str | None = None, static_argnames=(), identity: str = ""):
