@@ -48,6 +48,8 @@ def run() -> dict:
     d = dynamic.dynamic_test(b, rz_d, ds, use_mjx=True, chunk=DYNAMIC_ROWS).realised
     out.update(displacement=d["displacement"], rotation=d["rotation"], dynamic_stable=d["dynamic_stable"])
     out["devices"] = np.array(jax.device_count())
+    # programs of the kernels traced here rather than loaded from an export (PersistentJit)
+    out["traced"] = np.array(sum(f._jit._cache_size() for f in (search.run_chains, dynamic._dynamic_batch)))
     return out
 
 

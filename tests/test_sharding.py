@@ -24,8 +24,12 @@ SIMULATED = {"displacement": 1e-4, "rotation": 1e-3}
 
 def test_four_host_devices_give_the_grasps_of_one(tmp_path):
     """Search, realisation and the MJX dynamic test with every batch on a mesh of four CPU
-    devices (``--xla_force_host_platform_device_count=4``), against the same job here on one:
+    devices (``--xla_force_host_platform_device_count=4``, the one-device programs' exports
+    partitioned), against the same job here on one:
     the same units, verdicts, rounds and funnel; the continuous outputs to float32 rounding."""
+    # one device first: its calls export the programs (those earlier tests have not), which
+    # the four-device job then loads and the compiler partitions, rather than tracing them
+    one = sharding_job.run()
     out = tmp_path / "four.npz"
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
@@ -33,15 +37,16 @@ def test_four_host_devices_give_the_grasps_of_one(tmp_path):
     done = subprocess.run([sys.executable, str(HERE / "sharding_job.py"), str(out)], env=env,
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    one = sharding_job.run()
     # every stage ran: chains realised (the bunny's coarse sphere fit leaves their contacts off
     # the object, so both realisation kernels and a second round run), grasps simulated
     assert int(one["devices"]) == 1 and (one["realised_reason"] >= 0).sum() >= 8
     assert np.all(one["rounds"] == 2) and one["dynamic_stable"].any() and not one["dynamic_stable"].all()
     with np.load(out) as four:
         assert int(four["devices"]) == 4
+        # the search and the MJX kernel ran on the mesh from the exports the run above left
+        assert int(four["traced"]) == 0
         for k, v in one.items():
-            if k == "devices":
+            if k in ("devices", "traced"):
                 continue
             if k in CONTINUOUS:
                 np.testing.assert_allclose(four[k], v, rtol=1e-4, atol=1e-5, err_msg=k)
