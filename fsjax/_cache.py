@@ -124,7 +124,11 @@ class PersistentJit:
     def programs(self) -> int:
         """How many programs this function holds: signatures exported or loaded, and those
         the plain jit traced."""
-        return sum(call is not None for call, _ in self._loaded.values()) + self._jit._cache_size()
+        return sum(call is not None for call, _ in self._loaded.values()) + self.traced()
+
+    def traced(self) -> int:
+        """How many programs the plain jit traced in this process (none were loaded for them)."""
+        return self._jit._cache_size()
 
     def __call__(self, *args, **kwargs):
         import warnings

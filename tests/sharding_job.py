@@ -49,7 +49,7 @@ def run() -> dict:
     out.update(displacement=d["displacement"], rotation=d["rotation"], dynamic_stable=d["dynamic_stable"])
     out["devices"] = np.array(jax.device_count())
     # programs of the kernels traced here rather than loaded from an export (PersistentJit)
-    out["traced"] = np.array(sum(f._jit._cache_size() for f in (search.run_chains, dynamic._dynamic_batch)))
+    out["traced"] = np.array(sum(f.traced() for f in (search.run_chains, dynamic._dynamic_batch)))
     return out
 
 
