@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import platform
 import time
@@ -151,12 +152,15 @@ def main(argv=None):
             keys = jax.random.split(jax.random.PRNGKey(args.seed), c)
             t0 = time.perf_counter()
             try:
-                jax.block_until_ready(search.run_chains(keys, problem.data, params, st, problem.num_fingers))
+                state, _ = jax.block_until_ready(search.run_chains(keys, problem.data, params, st,
+                                                                   problem.num_fingers))
             except Exception as error:  # e.g. out of device memory: record it, go on
                 print(f"{name:>9} chains {c:>7}: failed: {type(error).__name__}: {str(error)[:120]}")
                 rows.append(dict(variant=name, chains=c, error=str(error)[:300]))
                 continue
             t_compile = time.perf_counter() - t0
+            # what the chains found: equal digests, equal grasps (a before/after check)
+            digest = hashlib.sha256(np.asarray(state.units).tobytes()).hexdigest()[:16]
             times = []
             for r in range(args.repeats):
                 keys = jax.random.split(jax.random.PRNGKey(args.seed + r + 1), c)
@@ -166,7 +170,7 @@ def main(argv=None):
             best = min(times)
             evals = search.evaluations_per_chain(st, problem.data.num_levels)
             rows.append(dict(variant=name, chains=c, seconds=best, times=times, chains_per_s=c / best,
-                             first_call_s=t_compile, num_edges=st.num_edges, memo=st.memo,
+                             first_call_s=t_compile, units_digest=digest, num_edges=st.num_edges, memo=st.memo,
                              quality=dataclasses.asdict(st.quality), theta_evals_per_s=c * evals / best))
             print(f"{name:>9} chains {c:>7}: {best:.4f} s  ({c / best:,.0f} chains/s, "
                   f"{c * evals / best:.3g} θ/s; first call {t_compile:.1f} s)")

@@ -55,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsjax import quality as _quality
+from fsjax._gate import gated
 from fsjax._batch import chunked_calls, pad_rows, padded_size, put_rows, rows_multiple, to_host
 from fsjax._cache import array_digest, atomic_savez, cache_dir, cache_key, code_digest, persistent_jit
 from fsjax import reachability as _reach
@@ -236,21 +237,40 @@ def reach_terms(data: SearchData, positions: jax.Array, normals: jax.Array):
     0 where they keep clear, ``UNPLACED_PENETRATION`` where the sample's fingertips or the
     contacts are (nearly) collinear or coincident (no placement), and 0 without ``data.obstacle``.
     """
+    r, sample = _residual_and_sample(data, positions, normals)
+    return r, _penetration(data, positions, sample, True)
+
+
+def _residual_and_sample(data: SearchData, positions, normals):
+    """The fast R of one grasp and the manifold sample P aligns (None without an obstacle)."""
     codes = data.reach.encode(positions, normals)
     if data.obstacle is None:
-        r = _reach.query_fast(data.reach, codes)
-        return r, jnp.zeros_like(r)
+        return _reach.query_fast(data.reach, codes), None
     if data.reach.field is None:  # no fast path: one exact query gives both
-        r, s = _reach.query_exact(data.reach, codes)
-    else:
-        r, s = _reach.query_fast(data.reach, codes), _reach.nearest_fast(data.reach, codes)
+        return _reach.query_exact(data.reach, codes)
+    return _reach.query_fast(data.reach, codes), _reach.nearest_fast(data.reach, codes)
+
+
+def _penetration(data: SearchData, positions, sample, need):
+    """P of one grasp where ``need``, 0 elsewhere; under vmap computed only where needed."""
+    if data.obstacle is None:
+        return jnp.zeros((), positions.dtype)
     ob = data.obstacle
-    phi, _, cond = aligned_clearance(ob.hand, data.reach.positions[s], positions, data.reach.joints[s],
-                                     ob.centres, ob.radii)
-    # (nearly) collinear fingertips or contacts: the rotation of the placement is undefined
-    sv = jnp.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
-    placed = (cond > MIN_CONDITION) & (sv[1] > MIN_CONDITION * sv[0])
-    return r, jnp.where(placed, jnp.maximum(-phi, 0.0), UNPLACED_PENETRATION)
+    xs = (data.reach.positions[sample], positions, data.reach.joints[sample])
+    return _penetration_gate(ob.hand)((ob.centres, ob.radii), xs, need)
+
+
+@functools.lru_cache(maxsize=None)
+def _penetration_gate(hand):
+    def one(obstacle, xs):
+        tips, positions, joints = xs
+        phi, _, cond = aligned_clearance(hand, tips, positions, joints, *obstacle)
+        # (nearly) collinear fingertips or contacts: the rotation of the placement is undefined
+        sv = jnp.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+        placed = (cond > MIN_CONDITION) & (sv[1] > MIN_CONDITION * sv[0])
+        return jnp.where(placed, jnp.maximum(-phi, 0.0), UNPLACED_PENETRATION)
+
+    return gated(one, 0.0)
 
 
 def objective(data: SearchData, params: Params, positions: jax.Array, normals: jax.Array, num_edges: int,
@@ -275,12 +295,14 @@ def objective_units(data: SearchData, params: Params, level: int, units: jax.Arr
     return _finish_stage(params, *_bound_stage(data, params, level, units, settings), True, settings)
 
 
-def _bound_stage(data, params, level: int, units, settings: SearchSettings):
+def _bound_stage(data, params, level: int, units, settings: SearchSettings, gate=None):
     """θ's upper bound for ``units`` and what finishing it needs: (θ bound, QualityBound, parts).
 
     θ's bound uses Q's (:func:`fsjax.quality.quality_bound_from_tables`), so θ <= it
     exactly: Q = min(bound, min-norm value), and θ = Q - αR - βP is monotone in Q in floating
-    point too; ``parts`` is (R, P).  For a cone other than the tables' (direct
+    point too; ``parts`` is (R, P).  ``gate(θ bound without P)`` says where P is needed:
+    elsewhere it is left 0 (so θ's bound is the bound without P, which the caller's test
+    failed already); None: everywhere.  For a cone other than the tables' (direct
     :func:`objective`) or a tabulated level, θ is exact already, the QualityBound is None
     and ``parts`` is (Q, R, P).
     """
@@ -296,8 +318,12 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings):
         return theta, None, (q, r, p)
     tables = jax.tree_util.tree_map(lambda a: a[level, units], data.tables)
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
-    r, p = reach_terms(data, pos, nrm)
-    return b.bound - params.alpha * r - params.beta * p, b, (r, p)
+    r, sample = _residual_and_sample(data, pos, nrm)
+    bound = b.bound - params.alpha * r
+    # -βP <= 0 bounds θ only for β >= 0: a negative β computes P everywhere
+    need = True if gate is None else gate(bound) | (params.beta < 0)
+    p = _penetration(data, pos, sample, need)
+    return bound - params.beta * p, b, (r, p)
 
 
 def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
@@ -411,9 +437,10 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
 
     def body(best, block):
         units, ok = block
-        bound, b, parts = jax.vmap(lambda u: _bound_stage(data, params, level, u, settings))(units)
-        # A child whose θ bound is below the best exact θ so far (the decided children's θ
-        # is exact) cannot be the argmax: its min-norm part is skipped.
+        # A child whose θ bound is below the best exact θ so far cannot be the argmax: its P
+        # (then, with the decided children's exact θ, its min-norm part) is skipped.
+        bound, b, parts = jax.vmap(lambda u, o: _bound_stage(
+            data, params, level, u, settings, gate=lambda t: o & (t >= best.theta)))(units, ok)
         decided = ok if b is None else ok & ~b.undecided
         best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
         need = ok & (bound >= best_exact)
@@ -445,9 +472,12 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
     units = state.units.at[finger].set(candidate)
     # Eq. (6): (1 + exp((θ - θ')/ζ))^-1 = sigmoid((θ' - θ)/ζ), the overflow-free form.  A
     # proposal whose θ bound fails the test fails it with its exact θ <= bound too: only
-    # the others need Q's min-norm part.
-    bound, b, parts = _bound_stage(data, params, level, units, settings)
-    need = jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
+    # the others need Q's min-norm part, and first P: the bound without P decides where.
+    def passes(bound):
+        return jax.nn.sigmoid((bound - state.theta) / params.zeta) >= u[2]
+
+    bound, b, parts = _bound_stage(data, params, level, units, settings, gate=passes)
+    need = passes(bound)
     proposal = State(units, *_finish_stage(params, bound, b, parts, need, settings))
     prob = jax.nn.sigmoid((proposal.theta - state.theta) / params.zeta)
     accept = prob >= u[2]

@@ -10,6 +10,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from fsjax._gate import gated
 from fsjax.quality.soa import _dot_l, _first_true_l
 from fsjax.quality.wrenches import _unit
 
@@ -208,13 +209,6 @@ def _min_norm_direction(W: jax.Array, steps: int, start=None) -> jax.Array:
     return _wolfe_direction(x, Qc)
 
 
-
-# Under vmap the gated min-norm part solves the grasps that need it in chunks of a fraction of
-# the batch (QualitySettings.min_norm_chunks) but at least MIN_NORM_CHUNK_MIN grasps, as many
-# chunks as they fill.
-MIN_NORM_CHUNK_MIN = 256
-
-
 def _min_norm_value(W, rows, use, steps):
     """h(u) of the min-norm direction u of W (N, 6), warm-started from the facet ``rows``."""
     u = _min_norm_direction(W, steps, (rows, use))
@@ -223,54 +217,8 @@ def _min_norm_value(W, rows, use, steps):
 
 @functools.lru_cache(maxsize=None)
 def _gated_min_norm(steps: int, chunk: int | None = None, chunks: int = 4):
-    """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp).
-
-    Its batching rule does the work only for the grasps that need it: their indices are
-    compacted to the front and solved ``ceil(n / T)`` chunks of T at a time in a while loop
-    (T = ``chunk``, or 1 / ``chunks`` of the batch), so a batch where a quarter of the grasps
-    need it costs a quarter of the ungated min-norm part.  (Each chunk also costs a fixed
-    number of kernel launches: with few grasps per chunk, fewer larger chunks may win.)
-    Nested vmaps (chains x candidates, a parameter
-    sweep over those) are flattened into one batch first.  Values equal the ungated ones
-    up to rounding: the same per-grasp computation runs on the same inputs (XLA may round a
-    differently shaped batch differently).
-    """
-
-    @jax.custom_batching.custom_vmap
-    def one(W, rows, use, need):
-        return jax.lax.cond(need, lambda: _min_norm_value(W, rows, use, steps),
-                            lambda: jnp.asarray(jnp.inf, W.dtype))
-
-    @jax.custom_batching.custom_vmap
-    def flat(W, rows, use, need):  # a flat batch (N, ...): the compacted solve
-        N = need.shape[0]
-        T = min(N, chunk if chunk is not None else max(MIN_NORM_CHUNK_MIN, -(-N // chunks)))
-        most = -(-N // T)
-        count = jnp.sum(need.astype(jnp.int32))
-        order = jnp.nonzero(need, size=most * T, fill_value=N)[0].astype(jnp.int32)
-        out = jnp.full((N,), jnp.inf, W.dtype)
-
-        def body(carry):
-            c, out = carry
-            ids = jax.lax.dynamic_slice(order, (c * T,), (T,))
-            safe = jnp.minimum(ids, N - 1)
-            vals = jax.vmap(lambda w, r, u: _min_norm_value(w, r, u, steps))(W[safe], rows[safe], use[safe])
-            return c + 1, out.at[ids].set(vals, mode="drop")  # padding ids (= N) are dropped
-
-        n_chunks = (count + T - 1) // T
-        return jax.lax.while_loop(lambda cr: cr[0] < n_chunks, body, (jnp.int32(0), out))[1]
-
-    def _broadcast(axis_size, in_batched, args):
-        return [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
-
-    @flat.def_vmap
-    def flat_rule(axis_size, in_batched, *args):  # a vmap over a flat batch: merge the axes
-        args = _broadcast(axis_size, in_batched, args)
-        merged = [a.reshape((-1,) + a.shape[2:]) for a in args]
-        return flat(*merged).reshape(axis_size, -1), True
-
-    @one.def_vmap
-    def one_rule(axis_size, in_batched, *args):
-        return flat(*_broadcast(axis_size, in_batched, args)), True
-
-    return one
+    """h(u) of the min-norm direction of W where ``need``, +inf elsewhere (one grasp):
+    ``f(W, rows, use, need)``, whose batching rule solves only the grasps that need it
+    (:func:`fsjax._gate.gated`; ``chunk``, ``chunks`` its chunking)."""
+    g = gated(lambda consts, xs: _min_norm_value(*xs, steps), jnp.inf, chunk, chunks)
+    return lambda W, rows, use, need: g((), (W, rows, use), need)
