@@ -170,7 +170,7 @@ class PenetrationNp:
 
 class ThetaOracle:
     """θ = Q - α R - β P of Eq. (1) and the penetration term for one tuple of one level:
-    qhull's Q, the field's R, :class:`PenetrationNp`'s P, float64."""
+    qhull's Q, the field's R, :class:`PenetrationNp`'s penetration (θ's P: :meth:`term`), float64."""
 
     def __init__(self, problem, params, cache: bool):
         d = problem.data
@@ -211,7 +211,7 @@ class ThetaOracle:
         return float(np.sqrt(outside2 + inner * inner))
 
     def parts(self, level: int, units) -> tuple[float, float, float]:
-        """(Q, R, P) of the tuple ``units`` of ``level``."""
+        """(Q, R, penetration) of the tuple ``units`` of ``level`` (θ's P is :meth:`term` of Q and it)."""
         self.calls += 1
         key = (level, tuple(int(u) for u in units))
         if self.cache is not None and key in self.cache:
@@ -227,9 +227,16 @@ class ThetaOracle:
             self.cache[key] = (q, r, p)
         return q, r, p
 
+    def term(self, q: float, p: float) -> float:
+        """θ's P (``fsjax.search.penetration_term``): P capped where force closed, the cap elsewhere."""
+        if self.penetration is None:
+            return 0.0
+        cap = search.UNPLACED_PENETRATION
+        return min(p, cap) if q > quality.FORCE_CLOSURE_MARGIN else cap
+
     def __call__(self, level: int, units) -> float:
         q, r, p = self.parts(level, units)
-        return q - self.alpha * r - self.beta * p
+        return q - self.alpha * r - self.beta * self.term(q, p)
 
 
 def chain_uniforms(rng: np.random.Generator, num_levels: int, settings: search.SearchSettings, num_fingers: int):

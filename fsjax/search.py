@@ -11,7 +11,8 @@ with Q the L1 quality of Sec. IV-A on the nodes' positions and inward normals
 The paper writes θ = Q + αR with α < 0 and reports α = 0.4 as the penalty's weight; here
 ``alpha`` is that positive weight.  P, which the paper's θ lacks, is how deep the object
 reaches into the palm or proximal links of the hand placed on the contacts (the near
-manifold sample, aligned as the final check aligns it: :func:`reach_terms`); β = 0 or
+manifold sample, aligned as the final check aligns it: :func:`reach_terms`), capped, and the
+cap for grasps that are not force closed (:func:`penetration_term`); β = 0 or
 ``prepare(obstacle_spheres=0)`` gives the paper's θ.
 
 One chain runs Alg. 1:
@@ -113,8 +114,9 @@ PAPER_ALPHA = 0.4  # α of Sec. V-A, in the authors' code units (each code axis 
 DEFAULT_ALPHA = 5.0  # α per metre of our code (Params.default explains the choice)
 DEFAULT_BETA = 5.0  # β per metre of penetration of the aligned hand (Params.default)
 OBSTACLE_SPHERES = 96  # spheres of the object model the penetration term reads (prepare)
-# P of contacts the hand cannot be aligned on (collinear or coincident): deeper than the
-# penetrations aligned hands show (p90 about 21 mm, experiments/results/aligned_collisions.md)
+# P of contacts the hand cannot be aligned on (collinear or coincident), θ's cap on P and its P
+# of grasps that are not force closed: deeper than the penetrations aligned hands show (p90
+# about 21 mm, experiments/results/aligned_collisions.md)
 UNPLACED_PENETRATION = 0.05
 
 
@@ -159,7 +161,7 @@ class MemoLevel(NamedTuple):
 
     quality: jax.Array  # (s,)*K exact Q (the search's kernel, min-norm part included)
     residual: jax.Array  # (s,)*K fast R
-    penetration: jax.Array  # (s,)*K P of the aligned hand (0 without an obstacle)
+    penetration: jax.Array  # (s,)*K θ's P (penetration_term; 0 without an obstacle)
 
 
 @jax.tree_util.register_dataclass
@@ -209,7 +211,7 @@ class State(NamedTuple):
     theta: jax.Array  # () θ of the solution
     quality: jax.Array  # () Q of the solution
     residual: jax.Array  # () fast R of the solution
-    penetration: jax.Array  # () P of the solution
+    penetration: jax.Array  # () θ's P of the solution (penetration_term)
 
 
 class Info(NamedTuple):
@@ -218,7 +220,7 @@ class Info(NamedTuple):
     theta: jax.Array  # θ after the step
     quality: jax.Array  # Q after the step
     residual: jax.Array  # R after the step
-    penetration: jax.Array  # P after the step
+    penetration: jax.Array  # θ's P after the step (penetration_term)
     accepted: jax.Array  # bool, the proposal was accepted
 
 
@@ -280,7 +282,23 @@ def objective(data: SearchData, params: Params, positions: jax.Array, normals: j
         positions, normals, center=data.center, mu=data.mu, radius=data.torque_scale, num_edges=num_edges,
         settings=quality)
     r, p = reach_terms(data, positions, normals)
+    p = penetration_term(data, q, p)
     return q - params.alpha * r - params.beta * p, q, r, p
+
+
+def penetration_term(data: SearchData, quality, penetration):
+    """The P of θ: the aligned hand's penetration, at most ``UNPLACED_PENETRATION``, where the
+    grasp is force closed (Q above ``quality.FORCE_CLOSURE_MARGIN``), and that cap where it is
+    not; 0 without an obstacle.
+
+    So a force-closed grasp never pays more for its penetration than one that is not force
+    closed: the term steers chains to grasps the hand can be placed on without pulling them
+    out of force closure, and P is needed only where Q may be positive.
+    """
+    if data.obstacle is None:
+        return jnp.zeros_like(quality)
+    capped = jnp.minimum(penetration, UNPLACED_PENETRATION)
+    return jnp.where(quality > _quality.FORCE_CLOSURE_MARGIN, capped, UNPLACED_PENETRATION)
 
 
 def objective_units(data: SearchData, params: Params, level: int, units: jax.Array,
@@ -292,7 +310,7 @@ def objective_units(data: SearchData, params: Params, level: int, units: jax.Arr
     wrenches and the per-contact part of the K = 3 enumeration), built once in
     :func:`prepare`, so a proposal pays only for the part that couples its contacts.
     """
-    return _finish_stage(params, *_bound_stage(data, params, level, units, settings), True, settings)
+    return _finish_stage(data, params, *_bound_stage(data, params, level, units, settings), True, settings)
 
 
 def _bound_stage(data, params, level: int, units, settings: SearchSettings, gate=None):
@@ -319,11 +337,16 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings, gate
     tables = jax.tree_util.tree_map(lambda a: a[level, units], data.tables)
     b = _quality.quality_bound_from_tables(tables, settings.num_edges, settings.quality)
     r, sample = _residual_and_sample(data, pos, nrm)
-    bound = b.bound - params.alpha * r
-    # -βP <= 0 bounds θ only for β >= 0: a negative β computes P everywhere
-    need = True if gate is None else gate(bound) | (params.beta < 0)
+    if data.obstacle is None:
+        return b.bound - params.alpha * r, b, (r, jnp.zeros_like(r))
+    # P's least term: 0 where Q's bound leaves force closure possible, the cap elsewhere (a
+    # negative β, never a default, takes the cap everywhere so that the bound still holds)
+    possible = b.bound > _quality.FORCE_CLOSURE_MARGIN
+    least = jnp.where(possible & (params.beta >= 0), 0.0, UNPLACED_PENETRATION)
+    need = possible & (True if gate is None else gate(b.bound - params.alpha * r - params.beta * least))
     p = _penetration(data, pos, sample, need)
-    return bound - params.beta * p, b, (r, p)
+    term = jnp.where(possible & (params.beta >= 0), jnp.minimum(p, UNPLACED_PENETRATION), UNPLACED_PENETRATION)
+    return b.bound - params.alpha * r - params.beta * term, b, (r, p)
 
 
 def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
@@ -348,12 +371,13 @@ def _memo_levels(data: SearchData, settings: SearchSettings, top: int) -> int:
     return m
 
 
-def _finish_stage(params, theta_bound, b, parts, need, settings: SearchSettings):
+def _finish_stage(data, params, theta_bound, b, parts, need, settings: SearchSettings):
     """θ, Q, R, P: exact where ``need`` (or where the grasp is decided), θ's bound elsewhere."""
     if b is None:
         return (theta_bound,) + tuple(parts)
     r, p = parts
     q = _quality.quality_finish(b, need, settings.num_edges, settings.quality)
+    p = penetration_term(data, q, p)
     return q - params.alpha * r - params.beta * p, q, r, p
 
 
@@ -444,7 +468,7 @@ def extend(key, state: State, data: SearchData, params: Params, *, level: int,
         decided = ok if b is None else ok & ~b.undecided
         best_exact = jnp.maximum(best.theta, jnp.max(jnp.where(decided, bound, -jnp.inf)))
         need = ok & (bound >= best_exact)
-        theta, q, r, p = jax.vmap(lambda t, b_, r_, n: _finish_stage(params, t, b_, r_, n, settings))(
+        theta, q, r, p = jax.vmap(lambda t, b_, r_, n: _finish_stage(data, params, t, b_, r_, n, settings))(
             bound, b, parts, need)
         theta = jnp.where(ok, theta, -jnp.inf)
         i = jnp.argmax(theta)
@@ -478,7 +502,7 @@ def step(key, state: State, data: SearchData, params: Params, *, level: int, set
 
     bound, b, parts = _bound_stage(data, params, level, units, settings, gate=passes)
     need = passes(bound)
-    proposal = State(units, *_finish_stage(params, bound, b, parts, need, settings))
+    proposal = State(units, *_finish_stage(data, params, bound, b, parts, need, settings))
     prob = jax.nn.sigmoid((proposal.theta - state.theta) / params.zeta)
     accept = prob >= u[2]
     new = jax.tree_util.tree_map(lambda a, b_: jnp.where(accept, a, b_), proposal, state)

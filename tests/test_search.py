@@ -83,8 +83,9 @@ def test_kernel_matches_sequential_reference(problem, params):
 
 def test_theta_parts_match_the_numpy_reference(problem, params):
     """θ = Q - αR - βP of a chain against the sequential numpy side (experiments/numpy_pipeline.py):
-    qhull's Q, the field's simplex R, and P from the field's near sample aligned by numpy
-    Kabsch, plain MuJoCo kinematics and numpy box distances to the object's spheres."""
+    qhull's Q, the field's simplex R, and the penetration of the field's near sample aligned by
+    numpy Kabsch, plain MuJoCo kinematics and numpy box distances to the object's spheres (θ's
+    P: capped where force closed, the cap elsewhere)."""
     from numpy_pipeline import ThetaOracle
 
     reference = ThetaOracle(problem, params, cache=False)
@@ -93,14 +94,15 @@ def test_theta_parts_match_the_numpy_reference(problem, params):
     data = problem.data
     penetrating = 0
     for level in (0, 1):
-        for units in rng.integers(0, int(data.size[level]), (30, problem.num_fingers)):
+        for units in rng.integers(0, int(data.size[level]), (60, problem.num_fingers)):
             theta, q, r, p = parts(level, units)
             q_ref, r_ref, p_ref = reference.parts(level, units)
             assert q == pytest.approx(q_ref, abs=2e-4) and r == pytest.approx(r_ref, abs=1e-5)
-            assert p == pytest.approx(p_ref, abs=2e-5)
+            assert p == pytest.approx(reference.term(q_ref, p_ref), abs=2e-5)
             assert theta == pytest.approx(reference(level, units), abs=3e-4)
-            penetrating += p_ref > 1e-3
-    assert penetrating >= 3  # the term is exercised: some aligned hands go into the bunny
+            penetrating += (q_ref > quality.FORCE_CLOSURE_MARGIN) and p_ref > 1e-3
+    # the term is exercised: some force-closed grasps' aligned hands go into the bunny
+    assert penetrating >= 3
 
 
 def test_extension_is_true_argmax(problem, params):
