@@ -144,13 +144,15 @@ class Params:
         gain little more while the chains collapse onto fewer grasps.  The residual threshold,
         which the paper does not give, is 30 mm of code distance.
 
-        β weights the penetration P of the hand aligned on the contacts (:func:`reach_terms`),
-        which the paper's θ lacks: without it a third to a half of the plane's and the
-        waschmittel's hypotheses end with the palm or a proximal link 4-10 mm inside the
-        object and restart (experiments/results/aligned_collisions.md).  β = 5 makes 5 mm of
-        penetration cost 0.025, the Q of a typical force-closed grasp on the plane; of β = 0,
-        2, 5 and 10 it passes the most first-round hypotheses through rules (a)-(c) on the
-        plane and the waschmittel (experiments/results/clearance_term.md).
+        β weights θ's P (:func:`penetration_term`), which the paper's θ lacks: without it a
+        third to a half of the plane's and the waschmittel's hypotheses end with the palm or a
+        proximal link 4-10 mm inside the object and restart
+        (experiments/results/aligned_collisions.md).  β = 5 makes 5 mm of penetration cost
+        0.025, the Q of a typical force-closed grasp on the plane.  With P capped where force
+        closed and the cap elsewhere, β = 5 passes 80-96 % of first-round hypotheses through
+        rules (a)-(c) on the plane r1, the waschmittel r2 and the bunny r2 against 53-86 % for
+        β = 0; β = 10 gains on the waschmittel and loses on the plane
+        (experiments/results/fc_term/).
         """
         f = jnp.float32
         return Params(zeta=f(zeta), alpha=f(alpha), residual_threshold=f(residual_threshold), beta=f(beta))
