@@ -146,16 +146,18 @@ def test_memo_tables_are_the_kernels_values(problem, params):
     assert int(sizes[top - len(data.memo)]) ** 3 > search.default_memo_tuples() >= int(sizes[top]) ** 3
     assert data.memo_key == (SETTINGS.num_edges, SETTINGS.quality)  # the defaults: no layout changed
     computed = dataclasses.replace(SETTINGS, memo=False)
+    parts = _parts_oracle(problem, params)  # computed, one grasp at a time (compiled once)
     rng = np.random.default_rng(4)
     for j, memo in enumerate(data.memo):
         level = top - j
-        units = jnp.asarray(rng.integers(0, int(sizes[level]), (64, 3)), jnp.int32)
-        theta, q, r, p = jax.vmap(lambda u: search.objective_units(data, params, level, u, computed))(units)
-        idx = tuple(np.asarray(units).T)
-        np.testing.assert_allclose(np.asarray(memo.quality)[idx], q, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(np.asarray(memo.residual)[idx], r, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(np.asarray(memo.penetration)[idx], p, atol=1e-6, rtol=0)
-        got = search.objective_units(data, params, level, units[0], SETTINGS)
+        units = rng.integers(0, int(sizes[level]), (32, 3))
+        _, q, r, p = np.array([parts(level, u) for u in units]).T
+        idx = tuple(units.T)
+        # the tables' blocks and single grasps round differently in float32
+        np.testing.assert_allclose(np.asarray(memo.quality)[idx], q, atol=2e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(memo.residual)[idx], r, atol=2e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(memo.penetration)[idx], p, atol=2e-6, rtol=0)
+        got = search.objective_units(data, params, level, jnp.asarray(units[0], jnp.int32), SETTINGS)
         assert float(got[1]) == float(np.asarray(memo.quality)[idx][0])
     assert search._memo_levels(data, SETTINGS, top) == len(data.memo) == 2
     assert search._memo_levels(data, computed, top) == 0
