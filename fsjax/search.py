@@ -320,9 +320,9 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings, gate
 
     θ's bound uses Q's (:func:`fsjax.quality.quality_bound_from_tables`), so θ <= it
     exactly: Q = min(bound, min-norm value), and θ = Q - αR - βP is monotone in Q in floating
-    point too; ``parts`` is (R, P).  ``gate(θ bound without P)`` says where P is needed:
-    elsewhere it is left 0 (so θ's bound is the bound without P, which the caller's test
-    failed already); None: everywhere.  For a cone other than the tables' (direct
+    point too; ``parts`` is (R, P).  ``gate(θ's bound with P = 0)`` says where P is needed:
+    elsewhere it is left 0 (so θ's bound is that one, which the caller's test failed
+    already); None: everywhere.  For a cone other than the tables' (direct
     :func:`objective`) or a tabulated level, θ is exact already, the QualityBound is None
     and ``parts`` is (Q, R, P).
     """
@@ -341,14 +341,14 @@ def _bound_stage(data, params, level: int, units, settings: SearchSettings, gate
     r, sample = _residual_and_sample(data, pos, nrm)
     if data.obstacle is None:
         return b.bound - params.alpha * r, b, (r, jnp.zeros_like(r))
-    # P's least term: 0 where Q's bound leaves force closure possible, the cap elsewhere (a
-    # negative β, never a default, takes the cap everywhere so that the bound still holds)
-    possible = b.bound > _quality.FORCE_CLOSURE_MARGIN
-    least = jnp.where(possible & (params.beta >= 0), 0.0, UNPLACED_PENETRATION)
-    need = possible & (True if gate is None else gate(b.bound - params.alpha * r - params.beta * least))
+    def term(p):  # θ's P at Q's bound, at most θ's P at Q; a negative β (never a default)
+        # takes the cap, so that the bound still holds
+        return jnp.where(params.beta >= 0, penetration_term(data, b.bound, p), UNPLACED_PENETRATION)
+
+    possible = b.bound > _quality.FORCE_CLOSURE_MARGIN  # elsewhere θ's P is the cap: no P needed
+    need = possible & (True if gate is None else gate(b.bound - params.alpha * r - params.beta * term(0.0)))
     p = _penetration(data, pos, sample, need)
-    term = jnp.where(possible & (params.beta >= 0), jnp.minimum(p, UNPLACED_PENETRATION), UNPLACED_PENETRATION)
-    return b.bound - params.alpha * r - params.beta * term, b, (r, p)
+    return b.bound - params.alpha * r - params.beta * term(p), b, (r, p)
 
 
 def _memo_level(data: SearchData, level, settings: SearchSettings) -> Optional[MemoLevel]:
