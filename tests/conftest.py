@@ -17,10 +17,13 @@ os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llv
 # Files in the order the xdist workers should take them, the longest first (measured on the
 # 2-core CPU): with `--dist loadfile` a worker takes its next file when two of its tests are
 # left, so a long file taken last (the sharding test's subprocess) leaves the other worker idle
-# at the end.  The Makefile passes --no-loadscope-reorder, which keeps this order (xdist would
-# otherwise sort the files by their number of tests).  Files not named follow in their own order.
-LONGEST_FIRST = ("test_search.py", "test_quality.py", "test_realisation.py", "test_sharding.py", "test_cli.py",
-                 "test_reachability.py", "test_notebooks.py", "test_hand.py", "test_cache.py")
+# at the end.  A file that loads another's compiled programs comes after it has finished on the
+# other worker, else both compile them: the sharding job after the realisation file (its MJX
+# kernel) and the search file (in the first worker), the notebooks after the CLI's exports.
+# The Makefile passes --no-loadscope-reorder, which keeps this order (xdist would otherwise sort
+# the files by their number of tests).  Files not named follow in their own order.
+LONGEST_FIRST = ("test_search.py", "test_realisation.py", "test_quality.py", "test_sharding.py",
+                 "test_reachability.py", "test_cli.py", "test_hand.py", "test_cache.py", "test_notebooks.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
