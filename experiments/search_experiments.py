@@ -3,8 +3,8 @@
     python experiments/search_experiments.py --out experiments/results            # GPU sizes
     python experiments/search_experiments.py --quick --out experiments/results    # 2-core CPU
 
-ζ sweep: one compiled :func:`fsjax.search.sweep` (a vmap over ``Params``) runs C chains per
-ζ; every chain's hypothesis goes through the exact final check (exact Q > 0, exact residual
+ζ sweep: one call of :func:`fsjax.search.sweep` (every ζ's C chains in one run_chains) runs C
+chains per ζ; every chain's hypothesis goes through the exact final check (exact Q > 0, exact residual
 under the threshold).  Reported per ζ: the share of chains that pass, the mean θ, and the
 acceptance rate of proposals on the last level.
 

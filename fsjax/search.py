@@ -560,17 +560,48 @@ def run_chain(key, data: SearchData, params: Params, settings: SearchSettings, n
     return state, info
 
 
-@persistent_jit(static_argnames=("settings", "num_fingers"))
+@persistent_jit(name="search.run_chains", static_argnames=("settings", "num_fingers"))
+def _run_chains(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
+    """:func:`run_chains` with ``params`` given per chain (leading axis C)."""
+    one = lambda k, p: run_chain(k, data, p, settings, num_fingers)  # noqa: E731
+    if settings.chain_block is None or settings.chain_block >= keys.shape[0]:
+        return jax.vmap(one)(keys, params)
+    return jax.lax.map(lambda kp: one(*kp), (keys, params), batch_size=settings.chain_block)
+
+
+def per_chain(params: Params, num_chains: int) -> Params:
+    """``params`` with one value per chain (leading axis C): shared scalars are repeated,
+    values already per chain kept; on several devices split like the chains' keys."""
+    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(params)):  # under a trace: no device puts
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (num_chains,)), params)
+
+    def one(name, a):
+        a = np.asarray(jnp.asarray(a))  # JAX's dtype for it (float32 unless x64)
+        if a.shape not in ((), (num_chains,)):
+            raise ValueError(f"Params.{name} has shape {a.shape}: expected a scalar or one value per chain "
+                             f"({num_chains},)")
+        return put_rows(np.broadcast_to(a, (num_chains,)))
+
+    return Params(**{f.name: one(f.name, getattr(params, f.name)) for f in dataclasses.fields(Params)})
+
+
 def run_chains(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
     """Alg. 1 for C chains at once: ``keys (C, 2)``; returns State and Info with a chain axis.
 
-    With ``settings.chain_block`` the chains run in blocks of that many (``lax.map``), which
+    ``params``: shared by every chain (scalars) or one value per chain (leading axis C); both
+    run the one compiled program of C chains, which :func:`sweep` runs too.  With
+    ``settings.chain_block`` the chains run in blocks of that many (``lax.map``), which
     bounds device memory for very large C.
     """
-    one = lambda k: run_chain(k, data, params, settings, num_fingers)  # noqa: E731
-    if settings.chain_block is None or settings.chain_block >= keys.shape[0]:
-        return jax.vmap(one)(keys)
-    return jax.lax.map(one, keys, batch_size=settings.chain_block)
+    return _run_chains(keys, data, per_chain(params, keys.shape[0]), settings, num_fingers)
+
+
+def _lower_run_chains(keys, data, params, settings, num_fingers):
+    return _run_chains.lower(keys, data, per_chain(params, keys.shape[0]), settings, num_fingers)
+
+
+run_chains.lower = _lower_run_chains  # as jax.jit's, for compile-time measurements
+run_chains.traced = _run_chains.traced  # the programs the persistent jit traced (not loaded)
 
 
 def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:
@@ -578,12 +609,20 @@ def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:
     return 1 + num_levels * settings.max_iter + (num_levels - 1) * settings.max_children
 
 
-@persistent_jit(static_argnames=("settings", "num_fingers"))
 def sweep(keys, data: SearchData, params: Params, settings: SearchSettings, num_fingers: int):
-    """:func:`run_chains` vmapped over a batch of ``Params`` (leading axis P): one compile,
-    traced once across processes (``persistent_jit``)."""
-    fn = functools.partial(run_chains, settings=settings, num_fingers=num_fingers)
-    return jax.vmap(lambda p: fn(keys, data, p))(params)
+    """:func:`run_chains` for each of a batch of ``Params`` (leading axis P) on the same C
+    ``keys``: State and Info with axes (P, C).  The P x C chains are one call of the program
+    of that many chains, one compile for every grid of that size (and for a plain run of as
+    many chains)."""
+    leaves = jax.tree.leaves(params)
+    num_points = int(np.shape(leaves[0])[0]) if leaves and np.ndim(leaves[0]) else 0
+    if num_points < 1 or any(np.shape(a) != (num_points,) for a in leaves):
+        raise ValueError(f"sweep needs Params with one leading axis of P >= 1 values, got shapes "
+                         f"{[np.shape(a) for a in leaves]}")
+    num_chains = keys.shape[0]
+    every = jax.tree.map(lambda a: jnp.repeat(jnp.asarray(a), num_chains), params)  # point-major
+    state, info = run_chains(jnp.tile(keys, (num_points, 1)), data, every, settings, num_fingers)
+    return jax.tree.map(lambda a: a.reshape((num_points, num_chains) + a.shape[1:]), (state, info))
 
 
 # ----------------------------------------------------------------------------------------

@@ -261,17 +261,35 @@ def test_jit_equals_eager(problem, params):
     np.testing.assert_allclose(float(eager.theta), float(jitted.theta), atol=1e-4)
 
 
-def test_sweep_is_a_vmap_over_params(problem):
+def test_sweep_is_run_chains_per_params(problem):
+    """search.sweep of P values on C keys runs the P x C chains as one call (here the kernel
+    test's 16 chains, its compiled program): each value's rows equal run_chains with that
+    value shared by every chain, and so do per-chain Params."""
     keys = jax.random.split(jax.random.PRNGKey(4), CHAINS)
-    zetas = jnp.asarray([1e-3, 1e-2, 1e-1], jnp.float32)
+    zetas = (1e-3, 1e-1)
+    C = CHAINS // len(zetas)
     d = search.Params.default()
-    swept = search.Params(zeta=zetas, alpha=jnp.full(3, d.alpha), residual_threshold=jnp.full(3, d.residual_threshold),
-                          beta=jnp.full(3, d.beta))
-    out, _ = search.sweep(keys, problem.data, swept, SETTINGS, problem.num_fingers)
-    for i, z in enumerate(np.asarray(zetas)):
-        single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=float(z)), SETTINGS,
+    n = len(zetas)
+    swept = search.Params(zeta=jnp.asarray(zetas, jnp.float32), alpha=jnp.full(n, d.alpha),
+                          residual_threshold=jnp.full(n, d.residual_threshold), beta=jnp.full(n, d.beta))
+    out, info = search.sweep(keys[:C], problem.data, swept, SETTINGS, problem.num_fingers)
+    programs = search._run_chains.programs()
+    assert out.units.shape == (n, C, problem.num_fingers) and info.theta.shape[:2] == (n, C)
+    for i, z in enumerate(zetas):
+        single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=z), SETTINGS,
                                       problem.num_fingers)
-        np.testing.assert_array_equal(np.asarray(out.units[i]), np.asarray(single.units))
+        np.testing.assert_array_equal(np.asarray(out.units[i]), np.asarray(single.units[:C]))
+        np.testing.assert_array_equal(np.asarray(out.theta[i]), np.asarray(single.theta[:C]))
+    assert np.any(np.asarray(out.units[0]) != np.asarray(out.units[1]))  # the temperature matters
+    mixed = dataclasses.replace(d, zeta=jnp.repeat(jnp.asarray(zetas, jnp.float32), C))
+    both, _ = search.run_chains(jnp.tile(keys[:C], (n, 1)), problem.data, mixed, SETTINGS, problem.num_fingers)
+    np.testing.assert_array_equal(np.asarray(both.units), np.asarray(out.units).reshape(-1, problem.num_fingers))
+    assert search._run_chains.programs() == programs  # one program of 16 chains served them all
+    with pytest.raises(ValueError, match="one value per chain"):
+        search.run_chains(keys, problem.data, dataclasses.replace(d, zeta=jnp.ones(3)), SETTINGS,
+                          problem.num_fingers)
+    with pytest.raises(ValueError, match="leading axis"):
+        search.sweep(keys, problem.data, d, SETTINGS, problem.num_fingers)
 
 
 def test_synthesize_final_check_and_restarts(problem, loose):
