@@ -70,8 +70,9 @@ class Fig6Settings:
 QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
 
 
-def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
-    """One row: the pipeline, the paper's statistics, the funnel and the replay agreement."""
+def run_row(obj: str, radius: str, mu: float, s: Fig6Settings, save: Path | None = None) -> dict:
+    """One row: the pipeline, the paper's statistics, the funnel and the replay agreement;
+    with ``save``, the row's batch is saved in a folder under it."""
     t0 = time.perf_counter()
     row = dict(object=obj, radius=radius, mu=mu, chains=s.chains, note="")
     try:
@@ -92,6 +93,8 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings) -> dict:
                rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"], funnel=fig["funnel"],
                times=fig["times"], paper_check=fig.get("paper_check"), note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
     row["dynamic_tested"] = fig["dynamic_tested"]
+    if save is not None:
+        b.save(save / f"{obj}_{radius}_mu{mu:g}")
     acc = np.flatnonzero(b.accepted)
     tested = acc[np.isfinite(b.realised["displacement"][acc])] if "displacement" in (b.realised or {}) else acc[:0]
     if tested.size:
@@ -180,6 +183,8 @@ def main(argv=None):
                          "(written to fig6_candNBxM.*)")
     ap.add_argument("--beta", type=float, default=None,
                     help="β of θ's penetration term (0: the paper's θ; written to fig6_betaB.*)")
+    ap.add_argument("--save", type=Path, default=None,
+                    help="save each row's batch under this folder (OBJECT_RADIUS_muMU/grasps.npz, scene)")
     ap.add_argument("--table", type=Path, default=None,
                     help="print the markdown table of this fig6 JSON at the first --mu, run nothing")
     args = ap.parse_args(argv)
@@ -214,7 +219,7 @@ def main(argv=None):
                   settings=dataclasses.asdict(s), paper={f"{o}:{r}": v for (o, r), v in PAPER.items()})
     for mu in args.mu:
         for obj, radius in cases:
-            row = run_row(obj, radius, float(mu), s)
+            row = run_row(obj, radius, float(mu), s, args.save)
             row.update(device=result["device"], commit=result["commit"])
             result["rows"] = [r for r in result["rows"] if (r["object"], r["radius"], r["mu"]) != (obj, radius, mu)]
             result["rows"].append(row)
