@@ -9,7 +9,8 @@ radius (Sec. V-B), the held and dropped grasps' medians, the distinct grasps (ha
 among the drops, and for a few limits how many dropped and held grasps a rule "no realised
 contact farther than that from its planned one" would reject, with the held share of the rest;
 and how far the object moved while the dynamic test's hand closed (``settle_shift``) and the
-realised contacts' force resistance, for the held and the dropped grasps.
+realised contacts' force resistance, for the held and the dropped grasps, and what a higher
+least force resistance (``RealisationSettings.hold_ratio``) would have kept.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from fsjax import fingertip
 
 LIMITS = (0.5, 0.75, 1.0, 1.25, 1.5)  # in fingertip radii
+HOLD_RATIOS = (0.075, 0.1, 0.125, 0.15)  # RealisationSettings.hold_ratio (0.075) and higher ones
 
 
 def report(folder: Path) -> None:
@@ -46,6 +48,11 @@ def report(folder: Path) -> None:
           f"{int((settle[dropped] > 10).sum())} of {int(dropped.sum())} dropped, {int((settle[held] > 10).sum())} held")
     print(f"  force resistance (median): held {np.median(resistance[held]):.3f}, dropped "
           f"{np.median(resistance[dropped]) if dropped.any() else float('nan'):.3f}")
+    for least in HOLD_RATIOS:
+        keep = resistance >= least
+        print(f"  force resistance >= {least:.3f}: keeps {int(keep.sum())} ({int((held & keep).sum())} held, "
+              f"{100 * held[keep].mean():.2f} %); rejects {int((~keep & ~held).sum())} dropped, "
+              f"{int((~keep & held).sum())} held")
     for limit in LIMITS:
         out = far > limit
         rest = ~out
