@@ -569,7 +569,7 @@ def _run_chains(keys, data: SearchData, params: Params, settings: SearchSettings
     return jax.lax.map(lambda kp: one(*kp), (keys, params), batch_size=settings.chain_block)
 
 
-def per_chain(params: Params, num_chains: int) -> Params:
+def _per_chain(params: Params, num_chains: int) -> Params:
     """``params`` with one value per chain (leading axis C): shared scalars are repeated,
     values already per chain kept; on several devices split like the chains' keys."""
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(params)):  # under a trace: no device puts
@@ -593,11 +593,11 @@ def run_chains(keys, data: SearchData, params: Params, settings: SearchSettings,
     ``settings.chain_block`` the chains run in blocks of that many (``lax.map``), which
     bounds device memory for very large C.
     """
-    return _run_chains(keys, data, per_chain(params, keys.shape[0]), settings, num_fingers)
+    return _run_chains(keys, data, _per_chain(params, keys.shape[0]), settings, num_fingers)
 
 
 def _lower_run_chains(keys, data, params, settings, num_fingers):
-    return _run_chains.lower(keys, data, per_chain(params, keys.shape[0]), settings, num_fingers)
+    return _run_chains.lower(keys, data, _per_chain(params, keys.shape[0]), settings, num_fingers)
 
 
 run_chains.lower = _lower_run_chains  # as jax.jit's, for compile-time measurements
