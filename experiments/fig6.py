@@ -18,6 +18,7 @@ hierarchy width and tabulate only the top level, so one search compile serves ev
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -93,14 +94,15 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings, save: Path | None
                rounds=fig["rounds"], time_per_round_s=fig["time_per_round_batch_s"], funnel=fig["funnel"],
                times=fig["times"], paper_check=fig.get("paper_check"), note=b.stats.get("message", "") or ("fewer than 20 units" if units < 20 else ""))
     row["dynamic_tested"] = fig["dynamic_tested"]
-    if save is not None:
-        b.save(save / f"{obj}_{radius}_mu{mu:g}")
+    saved = None if save is None else b.save(save / f"{obj}_{radius}_mu{mu:g}")
     acc = np.flatnonzero(b.accepted)
     tested = acc[np.isfinite(b.realised["displacement"][acc])] if "displacement" in (b.realised or {}) else acc[:0]
     if tested.size:
         pick = tested[np.linspace(0, tested.size - 1, min(s.replay, tested.size)).astype(int)]
-        with tempfile.TemporaryDirectory() as folder:
-            b.save(folder)
+        # the replay reads a saved batch: the one --save wrote, else a temporary copy
+        with contextlib.nullcontext(saved) if saved else tempfile.TemporaryDirectory() as folder:
+            if not saved:
+                b.save(folder)
             _, _, stable = dynamic.replay(folder, rows=pick, processes=s.processes)
         mjx_stable = np.asarray(b.realised["dynamic_stable"])[pick]
         row.update(replay_agree_pct=100.0 * float(np.mean(stable[pick] == mjx_stable)), replayed=int(pick.size),

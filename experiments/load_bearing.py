@@ -40,10 +40,17 @@ def calibrate(folders) -> None:
                 print(f"{folder} grasp {i}: resistance {ri:.3f} held {bool(h)}")
     r, h = np.concatenate(resistance), np.concatenate(held)
     print(f"{r.size} accepted, {int(h.sum())} held")
-    print("threshold  kept  held among kept  holding grasps lost")
-    for t in THRESHOLDS:
-        keep = r >= t
-        print(f"{t:9.3f} {int(keep.sum()):5d} {int(h[keep].sum()):5d} ({100 * h[keep].mean():.0f} %) {int((h & ~keep).sum()):5d}")
+    threshold_table(r, h)
+
+
+def threshold_table(resistance, held, thresholds=THRESHOLDS, indent: str = "") -> None:
+    """For each least force resistance: the grasps kept, how many of them held, and the holding
+    grasps lost."""
+    print(f"{indent}threshold  kept  held among kept  holding grasps lost")
+    for t in thresholds:
+        keep = resistance >= t
+        print(f"{indent}{t:9.3f} {int(keep.sum()):5d} {int(held[keep].sum()):5d} ({100 * held[keep].mean():.1f} %) "
+              f"{int((held & ~keep).sum()):5d}")
 
 
 def torque(folders) -> None:

@@ -21,9 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from fsjax import fingertip
+from load_bearing import threshold_table  # experiments/load_bearing.py: the least-resistance table
 
 LIMITS = (0.5, 0.75, 1.0, 1.25, 1.5)  # in fingertip radii
 HOLD_RATIOS = (0.075, 0.1, 0.125, 0.15)  # RealisationSettings.hold_ratio (0.075) and higher ones
+
+
+def _median(x) -> float:
+    return float(np.median(x)) if x.size else float("nan")
 
 
 def report(folder: Path) -> None:
@@ -37,28 +42,21 @@ def report(folder: Path) -> None:
         poses = np.round(z["hand_pos"][tested], 5)
         settle = 1e3 * np.asarray(z["settle_shift"][tested], float)
         resistance = np.asarray(z["force_resistance"][tested], float)
-    drops = np.unique(poses[~held], axis=0) if (~held).any() else poses[:0]
-    print(f"{folder.name}: {tested.size} tested, {held.sum()} held ({100 * held.mean():.1f} %); "
-          f"largest contact distance / r (median): held {np.median(far[held]):.2f}, "
-          f"dropped {np.median(far[~held]) if (~held).any() else float('nan'):.2f}; "
-          f"{len(drops)} distinct dropped grasps")
     dropped = ~held
-    print(f"  object shift while closing (mm, median): held {np.median(settle[held]):.1f}, dropped "
-          f"{np.median(settle[dropped]) if dropped.any() else float('nan'):.1f}; over 10 mm: "
-          f"{int((settle[dropped] > 10).sum())} of {int(dropped.sum())} dropped, {int((settle[held] > 10).sum())} held")
-    print(f"  force resistance (median): held {np.median(resistance[held]):.3f}, dropped "
-          f"{np.median(resistance[dropped]) if dropped.any() else float('nan'):.3f}")
-    for least in HOLD_RATIOS:
-        keep = resistance >= least
-        print(f"  force resistance >= {least:.3f}: keeps {int(keep.sum())} ({int((held & keep).sum())} held, "
-              f"{100 * held[keep].mean():.2f} %); rejects {int((~keep & ~held).sum())} dropped, "
-              f"{int((~keep & held).sum())} held")
+    print(f"{folder.name}: {tested.size} tested, {held.sum()} held ({100 * held.mean():.1f} %); "
+          f"largest contact distance / r (median): held {_median(far[held]):.2f}, "
+          f"dropped {_median(far[dropped]):.2f}; {len(np.unique(poses[dropped], axis=0))} distinct dropped grasps")
+    print(f"  object shift while closing (mm, median): held {_median(settle[held]):.1f}, dropped "
+          f"{_median(settle[dropped]):.1f}; over 10 mm: {int((settle[dropped] > 10).sum())} of "
+          f"{int(dropped.sum())} dropped, {int((settle[held] > 10).sum())} held")
+    print(f"  force resistance (median): held {_median(resistance[held]):.3f}, dropped "
+          f"{_median(resistance[dropped]):.3f}")
+    threshold_table(resistance, held, HOLD_RATIOS, indent="  ")
     for limit in LIMITS:
         out = far > limit
-        rest = ~out
-        share = 100 * (held & rest).sum() / max(rest.sum(), 1)
-        distinct = len(np.unique(poses[out & ~held], axis=0))
-        print(f"  limit {limit:.2f} r ({1e3 * limit * r:.1f} mm): rejects {int((out & ~held).sum())} dropped "
+        share = 100 * (held & ~out).sum() / max((~out).sum(), 1)
+        distinct = len(np.unique(poses[out & dropped], axis=0))
+        print(f"  limit {limit:.2f} r ({1e3 * limit * r:.1f} mm): rejects {int((out & dropped).sum())} dropped "
               f"({distinct} distinct), {int((out & held).sum())} held; held share of the rest {share:.2f} %")
 
 

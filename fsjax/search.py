@@ -602,6 +602,7 @@ def _lower_run_chains(keys, data, params, settings, num_fingers):
 
 run_chains.lower = _lower_run_chains  # as jax.jit's, for compile-time measurements
 run_chains.traced = _run_chains.traced  # the programs the persistent jit traced (not loaded)
+run_chains.programs = _run_chains.programs  # ... and those it exported or loaded
 
 
 def evaluations_per_chain(settings: SearchSettings, num_levels: int) -> int:

@@ -273,7 +273,7 @@ def test_sweep_is_run_chains_per_params(problem):
     swept = search.Params(zeta=jnp.asarray(zetas, jnp.float32), alpha=jnp.full(n, d.alpha),
                           residual_threshold=jnp.full(n, d.residual_threshold), beta=jnp.full(n, d.beta))
     out, info = search.sweep(keys[:C], problem.data, swept, SETTINGS, problem.num_fingers)
-    programs = search._run_chains.programs()
+    programs = search.run_chains.programs()
     assert out.units.shape == (n, C, problem.num_fingers) and info.theta.shape[:2] == (n, C)
     for i, z in enumerate(zetas):
         single, _ = search.run_chains(keys, problem.data, search.Params.default(zeta=z), SETTINGS,
@@ -284,7 +284,7 @@ def test_sweep_is_run_chains_per_params(problem):
     mixed = dataclasses.replace(d, zeta=jnp.repeat(jnp.asarray(zetas, jnp.float32), C))
     both, _ = search.run_chains(jnp.tile(keys[:C], (n, 1)), problem.data, mixed, SETTINGS, problem.num_fingers)
     np.testing.assert_array_equal(np.asarray(both.units), np.asarray(out.units).reshape(-1, problem.num_fingers))
-    assert search._run_chains.programs() == programs  # one program of 16 chains served them all
+    assert search.run_chains.programs() == programs  # one program of 16 chains served them all
     with pytest.raises(ValueError, match="one value per chain"):
         search.run_chains(keys, problem.data, dataclasses.replace(d, zeta=jnp.ones(3)), SETTINGS,
                           problem.num_fingers)
