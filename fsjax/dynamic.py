@@ -47,6 +47,9 @@ __all__ = [
     "dynamic_test_mujoco",
     "squeeze_mujoco",
     "make_dynamic_kernel",
+    "make_settle_kernel",
+    "settle_check",
+    "settle_mujoco",
     "load_saved",
     "replay",
     "scene_files",
@@ -159,6 +162,33 @@ def _quat_angle(q, q0):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
+def _mjx_closing(m0, d0, qpos0, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, steps,
+                 object_body, hand_adr, hand_body):
+    """One grasp's approach and squeeze in MJX: (the scene placed at the grasp's hand pose, the
+    squeezed data, the object's centre of mass before the approach)."""
+    from mujoco import mjx
+
+    na, ns = steps
+    fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
+    fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
+    # MJX places a mocap body's children from its model pose, not its mocap pose (MuJoCo
+    # uses the mocap pose): the hand's base pose goes into the model too, so both agree.
+    m = m0.replace(body_pos=m0.body_pos.at[hand_body].set(hand_pos),
+                   body_quat=m0.body_quat.at[hand_body].set(hand_quat))
+    d = d0.replace(qpos=qpos0.at[jnp.asarray(hand_adr)].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
+                   mocap_quat=hand_quat[None])
+    d = mjx.forward(m, d)
+    start = d.xipos[object_body]
+    schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
+                                ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
+
+    def drive(d, u):
+        return mjx.step(m, d.replace(ctrl=u)), None
+
+    d, _ = jax.lax.scan(drive, d, schedule)
+    return m, d, start
+
+
 @persistent_jit(name="dynamic.mjx", identity=f"mujoco {mujoco.__version__}",
                 static_argnames=("steps", "object_body", "object_adr", "hand_adr", "hand_body"))
 def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
@@ -168,35 +198,17 @@ def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ct
     from mujoco import mjx  # here, not at import: MJX's import costs ~0.4 s and only this kernel needs it
 
     na, ns, nh = steps
-    m0 = m
     ob, oadr = object_body, object_adr
-    adr = jnp.asarray(hand_adr)
     d0 = mjx.make_data(m)
-    fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
-    fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
 
-    def one(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze):
-        # MJX places a mocap body's children from its model pose, not its mocap pose (MuJoCo
-        # uses the mocap pose): the hand's base pose goes into the model too, so both agree.
-        m = m0.replace(body_pos=m0.body_pos.at[hand_body].set(hand_pos),
-                       body_quat=m0.body_quat.at[hand_body].set(hand_quat))
-        d = d0.replace(qpos=qpos0.at[adr].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
-                       mocap_quat=hand_quat[None])
-        d = mjx.forward(m, d)
-        start = d.xipos[ob]
-        schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
-                                    ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
-
-        def drive(d, u):
-            return mjx.step(m, d.replace(ctrl=u)), None
-
-        d, _ = jax.lax.scan(drive, d, schedule)
+    def one(*grasp):
+        m1, d, start = _mjx_closing(m, d0, qpos0, *grasp, (na, ns), ob, hand_adr, hand_body)
         com0, quat0 = d.xipos[ob], d.qpos[oadr + 3:oadr + 7]
 
         def hold(f):
             def step(carry, _):
                 d, dmax, rmax = carry
-                d = mjx.step(m, d)
+                d = mjx.step(m1, d)
                 disp = jnp.linalg.norm(d.xipos[ob] - com0)
                 rot = _quat_angle(d.qpos[oadr + 3:oadr + 7], quat0)
                 bad = ~(jnp.isfinite(disp) & jnp.isfinite(rot))
@@ -209,6 +221,22 @@ def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ct
 
         dmax, rmax = jax.vmap(hold)(forces)
         return dmax, rmax, jnp.linalg.norm(com0 - start)
+
+    return jax.vmap(one)(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze)
+
+
+@persistent_jit(name="dynamic.mjx_settle", identity=f"mujoco {mujoco.__version__}",
+                static_argnames=("steps", "object_body", "hand_adr", "hand_body"))
+def _settle_batch(m, qpos0, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
+                  steps: tuple, object_body: int, hand_adr: tuple, hand_body: int):
+    """The approach and squeeze of :func:`_dynamic_batch` alone: (C,) settle shifts (m)."""
+    from mujoco import mjx
+
+    d0 = mjx.make_data(m)
+
+    def one(*grasp):
+        _, d, start = _mjx_closing(m, d0, qpos0, *grasp, steps, object_body, hand_adr, hand_body)
+        return jnp.linalg.norm(d.xipos[object_body] - start)
 
     return jax.vmap(one)(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze)
 
@@ -228,10 +256,29 @@ def make_dynamic_kernel(ds: DynamicScene):
     # JAX's default float width (float32; float64 with jax_enable_x64), as put_model's arrays
     m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0),
                                   jnp.asarray(ds.load * DIRECTIONS)))
-    static = dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
-                  object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
-                  hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
+    static = _static(ds)
     return lambda *args: _dynamic_batch(m, qpos0, forces, *args, **static)
+
+
+def _static(ds: DynamicScene) -> dict:
+    """The static arguments of the MJX kernels for scene ``ds``."""
+    return dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
+                object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
+                hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
+
+
+def make_settle_kernel(ds: DynamicScene):
+    """The MJX approach and squeeze alone: ``kernel(hand_pos (C,3), hand_quat (C,4),
+    qpos_pregrasp (C,J), ctrl_pregrasp (C,U), ctrl_grasp (C,U), ctrl_squeeze (C,U)) -> (C,)``,
+    how far closing and squeezing moved the free object (m), the ``settle`` of
+    :func:`make_dynamic_kernel`."""
+    from mujoco import mjx
+
+    m, qpos0 = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0)))
+    static = _static(ds)
+    static["steps"] = static["steps"][:2]
+    del static["object_adr"]
+    return lambda *args: _settle_batch(m, qpos0, *args, **static)
 
 
 def _verdict(settings: DynamicSettings, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:
@@ -285,13 +332,12 @@ def _pack(ds: DynamicScene, d: mujoco.MjData, spec: int) -> np.ndarray:
     return out
 
 
-def _one_grasp(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
-               ctrl_squeeze):
-    """(displacement (6,), rotation (6,), settle) of one grasp: one squeeze rollout, then the six
-    loaded holds forked from its final state (warmstart included, so each equals a re-squeeze)."""
+def _squeeze_rollout(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp,
+                     ctrl_grasp, ctrl_squeeze):
+    """One grasp's approach and squeeze in one rollout: (the FULLPHYSICS start state, the
+    (1, T, .) states after each step, the settle shift (m)); ``d`` is left at the last step."""
     m = ds.model
-    ob, oadr, nq = ds.object_body, ds.object_qpos_adr, m.nq
-    _, _, nh = ds.settings.steps(m.opt.timestep)
+    nq = m.nq
     mujoco.mj_resetData(m, d)
     d.qpos[ds.hand_qpos_adr] = qpos_pregrasp
     d.mocap_pos[0], d.mocap_quat[0] = hand_pos, hand_quat
@@ -302,6 +348,21 @@ def _one_grasp(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pre
         d.ctrl[:] = u
         controls.append(_pack(ds, d, _CONTROL_SPEC))
     squeeze, _ = rollout.rollout(m, d, start, np.stack(controls)[None], control_spec=_CONTROL_SPEC)
+    # After each step, d.xipos is the pose that step started from: the squeezed pose is that of
+    # the last step's start (the approach and squeeze take two steps or more).
+    com0 = _object_com(ds, squeeze[0, -2, 1:1 + nq])
+    return start, squeeze, float(np.linalg.norm(com0 - _object_com(ds, start[1:1 + nq])))
+
+
+def _one_grasp(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+               ctrl_squeeze):
+    """(displacement (6,), rotation (6,), settle) of one grasp: one squeeze rollout, then the six
+    loaded holds forked from its final state (warmstart included, so each equals a re-squeeze)."""
+    m = ds.model
+    ob, oadr, nq = ds.object_body, ds.object_qpos_adr, m.nq
+    _, _, nh = ds.settings.steps(m.opt.timestep)
+    start, squeeze, settle = _squeeze_rollout(ds, d, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp,
+                                              ctrl_grasp, ctrl_squeeze)
     warmstart = d.qacc_warmstart.copy()  # the data is left at the rollout's last step
     squeezed = squeeze[0, -1]
     loads = []
@@ -322,7 +383,13 @@ def _one_grasp(ds: DynamicScene, d: mujoco.MjData, hand_pos, hand_quat, qpos_pre
     bad = ~(np.isfinite(disp) & np.isfinite(rot)).all(axis=1)
     disp, rot = disp.max(axis=1), rot.max(axis=1)
     disp[bad] = rot[bad] = np.inf
-    return disp, rot, float(np.linalg.norm(com0 - _object_com(ds, start[1:1 + nq])))
+    return disp, rot, settle
+
+
+_STATE_KEYS = ("hand_pos", "hand_quat", "qpos_pregrasp", "ctrl_pregrasp", "ctrl_grasp", "ctrl_squeeze")
+
+
+MJX_CHUNK = 256  # grasps per MJX call of the dynamic test (one compiled shape)
 
 
 def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
@@ -337,25 +404,65 @@ def dynamic_test_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ct
     disp = np.zeros((C, len(DIRECTIONS)))
     rot = np.zeros((C, len(DIRECTIONS)))
     settle = np.zeros(C)
+
+    def one(d, c):
+        disp[c], rot[c], settle[c] = _one_grasp(ds, d, *(a[c] for a in args))
+
+    _threaded(ds, C, threads, one)
+    return disp, rot, settle
+
+
+def _threaded(ds: DynamicScene, C: int, threads: int, one) -> None:
+    """``one(d, c)`` for every grasp c < C on ``threads`` worker threads, one MjData each."""
     n = max(1, min(int(threads), C))
 
     def work(t):
         d = mujoco.MjData(ds.model)
         for c in range(t, C, n):
-            disp[c], rot[c], settle[c] = _one_grasp(ds, d, *(a[c] for a in args))
+            one(d, c)
 
     if n == 1:
         work(0)
     else:
         with concurrent.futures.ThreadPoolExecutor(n) as pool:
             list(pool.map(work, range(n)))  # list(): a worker's exception is raised here
-    return disp, rot, settle
 
 
-_STATE_KEYS = ("hand_pos", "hand_quat", "qpos_pregrasp", "ctrl_pregrasp", "ctrl_grasp", "ctrl_squeeze")
+def settle_mujoco(ds: DynamicScene, hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp, ctrl_squeeze,
+                  *, threads: int = MUJOCO_THREADS) -> np.ndarray:
+    """The approach and squeeze of :func:`dynamic_test_mujoco` alone: (C,) settle shifts (m)."""
+    args = [np.asarray(a, np.float64) for a in (hand_pos, hand_quat, qpos_pregrasp, ctrl_pregrasp, ctrl_grasp,
+                                                 ctrl_squeeze)]
+    settle = np.zeros(len(args[0]))
+
+    def one(d, c):
+        settle[c] = _squeeze_rollout(ds, d, *(a[c] for a in args))[2]
+
+    _threaded(ds, len(settle), threads, one)
+    return settle
 
 
-MJX_CHUNK = 256  # grasps per MJX call of the dynamic test (one compiled shape)
+def settle_check(ds: DynamicScene, *, use_mjx: bool, chunk: int = MJX_CHUNK):
+    """How far the free object moves while the hand closes on it, for realisation's verdict.
+
+    Returns ``shift(hand_pos (n,3), hand_quat (n,4) wxyz, hand_qpos (n,J)) -> (n,)`` metres: the
+    dynamic test's approach and squeeze (its ``settle_shift``) from the realised hand, without
+    the loaded holds; MJX (one compiled shape of ``chunk`` grasps) or plain MuJoCo.
+    """
+    kernel = make_settle_kernel(ds) if use_mjx else None
+
+    def shift(hand_pos, hand_quat, hand_qpos) -> np.ndarray:
+        states = ds.targets(hand_qpos)
+        states.update(hand_pos=hand_pos, hand_quat=hand_quat)
+        args = [np.asarray(states[k], np.float64) for k in _STATE_KEYS]
+        if not len(args[0]):
+            return np.zeros(0)
+        if not use_mjx:
+            return settle_mujoco(ds, *args)
+        size = min(chunk, len(args[0])) if jax.default_backend() == "cpu" else chunk
+        return np.asarray(chunked_calls(kernel, args, size), np.float64)
+
+    return shift
 
 
 def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int = MJX_CHUNK):

@@ -36,6 +36,7 @@ FUNNEL_STAGES = (
     ("  realised, pads only", "realised"),
     ("  realised force closed", "realised_force_closed"),
     ("  bears the load", "load_bearing"),
+    ("  stays put while the hand closes", "settled"),
     ("accepted chains", "accepted"),
     ("dynamically stable", "dynamic"),
 )
@@ -66,7 +67,8 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                  dynamic_settings: dynamic.DynamicSettings = dynamic.DynamicSettings(), scene_settings=None,
                  run_dynamic: bool = True, tolerance: bool = False, use_mjx: Optional[bool] = None,
                  mesh=None, progress: bool = False, realiser: Optional[realisation.Realiser] = None,
-                 enough: Optional[int] = None, dynamic_sample: Optional[int] = None) -> PipelineResult:
+                 enough: Optional[int] = None, dynamic_sample: Optional[int] = None,
+                 scene: Optional[dynamic.DynamicScene] = None) -> PipelineResult:
     """Synthesise ``num_chains`` grasps with realisation in the final check, then test them.
 
     ``use_mjx`` picks MJX or plain MuJoCo for the dynamic test (default: MJX on an
@@ -78,6 +80,10 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     (:func:`fsjax.search.synthesize`).  ``dynamic_sample``: run the dynamic test on at most this
     many accepted grasps, spread evenly over them (``funnel["dynamic_tested"]`` says how many;
     the others keep NaN displacements), for rows whose every grasp would cost too long.
+    Realisation's settle check (``RealisationSettings.settle_limit`` > 0) closes the hand on
+    the free object in the dynamic test's scene, with MJX or plain MuJoCo as ``use_mjx`` says;
+    ``scene``: that scene (:class:`fsjax.dynamic.DynamicScene`) to reuse, built from
+    ``scene_settings`` and ``dynamic_settings`` if None.
     """
     times = {}
     t0 = time.perf_counter()
@@ -91,8 +97,18 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
                                  message=problem_text)
         return PipelineResult(problem, batch, rz, times, None)
 
+    if use_mjx is None:
+        use_mjx = jax.default_backend() != "cpu"
+    settle = None
+    if rz.settings.settle_limit > 0 or run_dynamic:
+        t0 = time.perf_counter()
+        scene = scene or dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
+        times["prepare_scene"] = time.perf_counter() - t0
+    if rz.settings.settle_limit > 0:
+        settle = dynamic.settle_check(scene, use_mjx=use_mjx)
+
     def realise(positions, normals):
-        return realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels)
+        return realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels, settle=settle)
 
     batch = search.synthesize(problem, key, num_chains, params, settings, max_rounds=max_rounds,
                               realise=realise, progress=progress, enough=enough,
@@ -107,11 +123,8 @@ def run_pipeline(problem: search.Problem, key, num_chains: int, *, params=None,
     if dynamic_sample is not None and acc.size > dynamic_sample:
         tested = acc[np.linspace(0, acc.size - 1, int(dynamic_sample)).astype(int)]
     if run_dynamic and acc.size:
-        if use_mjx is None:
-            use_mjx = jax.default_backend() != "cpu"
         t0 = time.perf_counter()
-        ds = dynamic.DynamicScene.build(rz, scene_settings, dynamic_settings)
-        sub = dynamic.dynamic_test(_take(batch, tested), rz, ds, use_mjx=use_mjx)
+        sub = dynamic.dynamic_test(_take(batch, tested), rz, scene, use_mjx=use_mjx)
         times["dynamic"] = time.perf_counter() - t0
         batch = _scatter(batch, tested, sub.realised)
         funnel["dynamic"] = int(np.sum(batch.realised["dynamic_stable"]))
@@ -188,7 +201,7 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
     times = {"prepare_realisation": time.perf_counter() - t0}
     if use_mjx is None:
         use_mjx = jax.default_backend() != "cpu"
-    scene = None
+    scene = _dynamic_scene(rz, scene_settings, dynamic_settings) if dynamic or rz.settings.settle_limit > 0 else None
     found, first_s = 0, None
 
     def deliver(b, idx):
@@ -201,7 +214,8 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
 
     while found < n and chains_run < max_chains:
         res = run_pipeline(problem, jax.random.fold_in(key, blocks), block, params=params, settings=settings,
-                           max_rounds=max_rounds, run_dynamic=False, progress=progress, realiser=rz,
+                           max_rounds=max_rounds, run_dynamic=False, progress=progress, realiser=rz, scene=scene,
+                           use_mjx=use_mjx,
                            enough=int(np.ceil((1.1 if dynamic else 1.0) * (n - found))))
         blocks += 1
         chains_run += block
@@ -216,8 +230,6 @@ def synthesize_grasps(problem: search.Problem, key, num_grasps: int, *, dynamic:
         holds = np.asarray(b.accepted)
         if dynamic and holds.any():
             t1 = time.perf_counter()
-            if scene is None:  # (the argument ``dynamic`` hides the module here)
-                scene = _dynamic_scene(rz, scene_settings, dynamic_settings)
             b, held, tested = _dynamic_until(b, np.flatnonzero(holds), n - found, rz, scene, use_mjx, deliver)
             funnel["dynamic"] = funnel.get("dynamic", 0) + int(held.sum())
             funnel["dynamic_tested"] = funnel.get("dynamic_tested", 0) + tested

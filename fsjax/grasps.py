@@ -34,7 +34,8 @@ class Reason(enum.IntEnum):
     NON_PAD = 12  # the object touches the hand somewhere other than the pads
     NOT_FORCE_CLOSED = 13  # realised contacts not force closed (Q <= the margin)
     WEAK = 14  # realised contacts force closed but resist too small a load for their grip
-    DROPPED = 15  # the dynamic test: the object moved or turned past the limits
+    PUSHED = 15  # closing the hand on the free object moves it past realisation's settle limit
+    DROPPED = 16  # the dynamic test: the object moved or turned past the limits
 
 
 REASONS = {
@@ -53,14 +54,16 @@ REASONS = {
     Reason.NON_PAD: "contact other than at the fingertip pads",
     Reason.NOT_FORCE_CLOSED: "realised contacts not force closed",
     Reason.WEAK: "realised contacts bear too little load",
+    Reason.PUSHED: "closing the hand pushes the free object away",
     Reason.DROPPED: "dropped in the dynamic test",
 }
 
 
 # Realised verdicts, by what they certify: the hand touches the object with its pads only
 # (collision free), and the realised contacts are also force closed (the paper's "Stable").
-CLEAN = (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK)
-FORCE_CLOSED = (Reason.ACCEPTED, Reason.WEAK)
+CLEAN = (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.PUSHED)
+FORCE_CLOSED = (Reason.ACCEPTED, Reason.WEAK, Reason.PUSHED)
+LOAD_BEARING = (Reason.ACCEPTED, Reason.PUSHED)
 
 @dataclasses.dataclass(frozen=True)
 class GraspBatch:

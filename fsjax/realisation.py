@@ -37,7 +37,7 @@ the hand frame is the frame of the hand's MJCF world (its base fixed at the orig
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls
 from fsjax._cache import array_digest, cache_key, persistent_jit
-from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
+from fsjax.grasps import CLEAN, FORCE_CLOSED, LOAD_BEARING, Reason
 from fsjax.hand import GEOM_SDF, MIN_CONDITION, aligned_clearance, kabsch
 from fsjax.scene import ObjectModel
 
@@ -68,9 +68,9 @@ __all__ = [
 ]
 
 # The verdicts realisation gives (fsjax.grasps.Reason); the first failing check wins.
-OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, WEAK, COLLIDING = (
+OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, WEAK, PUSHED, COLLIDING = (
     Reason.ACCEPTED, Reason.OFF_OBJECT, Reason.ALIGN_FAILED, Reason.PALM, Reason.BLOCKED, Reason.MISSED,
-    Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.COLLIDING)
+    Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.PUSHED, Reason.COLLIDING)
 
 # geom roles in the hand
 _PAD, _DISTAL, _PROXIMAL, _PALM = 0, 1, 2, 3
@@ -109,6 +109,10 @@ class RealisationSettings:
     # weight (0.98 N for 100 g) along six axes on a squeeze of 6-10 N in all; calibrated there
     # (experiments/results/load_bearing.md).
     hold_ratio: float = 0.075
+    # Settling: closing and squeezing the hand on the free object (the dynamic test's approach
+    # and squeeze, ``realise``'s ``settle``) may move it at most this far (m).  A hand that
+    # pushes the object away grips it elsewhere than realised (experiments/results/settle_check/).
+    settle_limit: float = 0.015
 
 
 # What fsjax.synthesize realises with: no contact optimisation.  A hypothesis none of whose
@@ -895,7 +899,7 @@ def _realised_quality(rz: Realiser, positions: np.ndarray, normals: np.ndarray) 
 
 
 def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | None = None,
-            chunk: int = 1024) -> dict:
+            chunk: int = 1024, settle: Optional[Callable] = None) -> dict:
     """Realise planned contacts (Sec. IV-D) and give the paper's verdict, several candidates each.
 
     Per hypothesis: the :func:`candidates`, restart rule (c) on each one's aligned hand
@@ -904,7 +908,10 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     (:func:`realise_one`) only for the hypotheses none of whose plain closures passes
     (``settings.optimise_all`` optimises every one), and the one with the best verdict is
     kept: clean, force closed and bearing the load (``settings.hold_ratio``) with the largest
-    force resistance, else the one that got furthest.
+    force resistance, else the one that got furthest.  With ``settle``, a candidate bearing
+    the load must also stay put while the hand closes on the free object: the candidates are
+    tried in that order until one moves it at most ``settings.settle_limit`` (else
+    ``Reason.PUSHED``).
 
     Args:
         rz: the prepared hand + object (:func:`for_problem`).
@@ -912,16 +919,20 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         positions, normals: (n, K, 3) planned contacts C_g* and inward normals (object frame).
         kernels: compiled :class:`Kernels` to reuse (built if None).
         chunk: grasps per device call (one compiled size).
+        settle: ``settle(hand_pos (m,3), hand_quat (m,4) wxyz, hand_qpos (m,J)) -> (m,)``, how far
+            (m) closing the hand moves the free object (:func:`fsjax.dynamic.settle_check`);
+            None skips the check.
 
     Returns:
-        named (n, ...) arrays: ``ok`` (realised cleanly and force closed), ``reason``
+        named (n, ...) arrays: ``ok`` (passed every verdict: reason ``ACCEPTED``), ``reason``
         (:class:`fsjax.grasps.Reason`), the chosen candidate's ``perm (n, K)`` (finger f took
         contact perm[f]), ``sample``, ``joints (n, A)``, ``residual``, and its realisation:
         ``hand_pos``, ``hand_quat`` (wxyz), ``hand_rot``, ``hand_q``, ``hand_qpos``,
         ``contacts``, ``contact_normals``, ``on_pad``, ``breakaway``, ``rho_init``, ``rho``,
         ``align_rms``, ``surface_dist``, ``quality`` (realised Q, NaN unless clean),
-        ``force_resistance`` (NaN unless force closed), and the funnel of the candidates:
-        ``any_free``, ``any_clean``, ``any_force_closed`` (n,) bool.
+        ``force_resistance`` (NaN unless force closed), ``closing_shift`` (the ``settle``
+        shift, NaN unless measured), and the funnel of the candidates: ``any_free``,
+        ``any_clean``, ``any_force_closed``, ``any_load_bearing`` (n,) bool.
 
     Bad rows (non-finite contacts) get a reason code, not an error; inconsistent shapes raise.
     """
@@ -990,9 +1001,12 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
             o2, reason2, quality2, resistance2 = judged(kernels.realise, again)
             o = jax.tree_util.tree_map(lambda a, b: _scatter_rows(a, again, b), o, o2)
             reason[again], quality[again], resistance[again] = reason2, quality2, resistance2
+    merit = resistance if s.hold_ratio > 0 else quality
+    shift = np.full((n, M), np.nan)
+    if settle is not None and s.settle_limit > 0:
+        reason, shift = _settled(settle, s.settle_limit, o, reason, merit)
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
     # how far they got.
-    merit = resistance if s.hold_ratio > 0 else quality
     score = np.where(reason == OK, 1e6 + np.nan_to_num(merit, nan=0.0), reason.astype(np.float64))
     best = np.argmax(score, axis=1)
 
@@ -1022,11 +1036,38 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         surface_dist=chosen(o.surface_dist).astype(np.float64),
         quality=chosen(quality),
         force_resistance=chosen(resistance),
+        closing_shift=chosen(shift),
         any_free=np.any(free, axis=1) & ~bad,
         any_clean=np.any(np.isin(reason, CLEAN), axis=1),
         any_force_closed=np.any(np.isin(reason, FORCE_CLOSED), axis=1),
+        any_load_bearing=np.any(np.isin(reason, LOAD_BEARING), axis=1),
     )
     return out
+
+
+def _settled(settle: Callable, limit: float, o: "Outcome", reason: np.ndarray, merit: np.ndarray):
+    """The settle check on the accepted candidates (n, M) of ``reason``, best ``merit`` first: each
+    pass tries every hypothesis's next one until one of them stays within ``limit``.  Returns
+    the reasons with ``PUSHED`` where a tried candidate moved the object, and the shifts (NaN
+    where not tried)."""
+    n, M = reason.shape
+    reason = reason.copy()
+    shift = np.full((n, M), np.nan)
+    accepted = reason == OK
+    rank = np.argsort(-np.where(accepted, np.nan_to_num(merit, nan=0.0), -np.inf), axis=1, kind="stable")
+    for j in range(M):
+        col = rank[:, j]
+        done = np.any(accepted & np.isfinite(shift) & (reason == OK), axis=1)
+        rows = np.flatnonzero(accepted[np.arange(n), col] & ~done)
+        if not rows.size:
+            break
+        c = col[rows]
+        got = np.asarray(settle(o.trans[rows, c].astype(np.float64), _mat_to_quat(o.rot[rows, c].astype(np.float64)),
+                                o.qpos[rows, c].astype(np.float64)), np.float64)
+        shift[rows, c] = got
+        # a non-finite shift (the simulation failed) does not pass
+        reason[rows[~(got <= limit)], c[~(got <= limit)]] = PUSHED
+    return reason, shift
 
 
 def _unrealised(targets: np.ndarray, q: np.ndarray, num_joints: int) -> "Outcome":

@@ -881,7 +881,7 @@ def final_check(problem: Problem, units: np.ndarray, params: Params, quality: Op
 
 
 FUNNEL = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed",
-          "load_bearing")
+          "load_bearing", "settled")
 
 
 def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] = None,
@@ -895,7 +895,8 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
     (b) its exact residual is under ``params.residual_threshold``, and (c) ``realise``
     (if given: ``realise(positions (n,K,3), normals (n,K,3)) -> dict``, see
     :func:`fsjax.realisation.realise`) realises it cleanly, with force-closed contacts that
-    bear the load; so with ``realise`` an accepted grasp is a realised one.  Chains that fail
+    bear the load (and a hand that does not push the free object away, if ``realise`` checks
+    it); so with ``realise`` an accepted grasp is a realised one.  Chains that fail
     take the next round's result, up to ``max_rounds`` runs.  ``GraspBatch.rounds`` counts runs per chain
     (Fig. 6's "Rounds"); chains that never pass keep their last hypothesis with
     ``accepted = False`` and the ``reason`` of its failure (:class:`fsjax.grasps.Reason`).
@@ -958,7 +959,8 @@ def synthesize(problem: Problem, key, num_chains: int, params: Optional[Params] 
             first = r["any_free"] & (paper_round[pending[passed]] == 0)
             paper_round[pending[passed[first]]] = round_index + 1
             paper_stable[pending[passed[first]]] = any_fc[first]
-            funnel["load_bearing"] += int(np.sum(r["ok"]))
+            funnel["load_bearing"] += int(np.sum(r.pop("any_load_bearing", r["ok"])))
+            funnel["settled"] += int(np.sum(r["ok"]))
             checked["reason"][passed] = np.where(r["ok"], Reason.ACCEPTED, r["reason"])
             perm = r.pop("perm")
             for name in ("positions", "normals", "units"):  # finger f took contact perm[f]

@@ -41,7 +41,8 @@ def test_demo_asks_for_grasps_that_hold(tmp_path, capsys, small_manifold_setting
         assert np.all(z["force_resistance"] >= RealisationSettings().hold_ratio)
         # the funnel of every chain run is stored with the batch, each stage no larger than the one before
         f = [int(z[f"funnel_{k}"]) for k in ("hypotheses", "force_closed", "reachable", "collision_free",
-                                               "realised", "realised_force_closed", "load_bearing", "accepted")]
+                                               "realised", "realised_force_closed", "load_bearing", "settled",
+                                               "accepted")]
         assert all(a >= b for a, b in zip(f, f[1:])) and f[-1] >= 3
         assert 3 <= int(z["funnel_dynamic"]) <= int(z["funnel_dynamic_tested"]) <= f[-1]
         assert float(z["friction"]) == 0.5

@@ -54,3 +54,10 @@ def test_threads_do_not_change_results(case):
     two = D.dynamic_test_mujoco(ds, *args, threads=2)
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a, b)
+
+
+def test_settle_is_the_tests_approach_and_squeeze(case):
+    ds, args = case
+    _, _, settle = D.dynamic_test_mujoco(ds, *args, threads=2)
+    np.testing.assert_array_equal(D.settle_mujoco(ds, *args, threads=2), settle)
+    assert settle[1] == 0.0 < settle[0]  # the open hand never touches the block; the grasp moves it a little

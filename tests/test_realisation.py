@@ -236,6 +236,54 @@ def test_load_bearing_is_the_exact_reference_and_gates_the_verdict(ball_rz, ball
             assert again["force_resistance"][0] >= ratio
 
 
+def test_settle_check_tries_the_load_bearing_candidates_best_first(ball_rz, ball_realised, consistent):
+    _, man, targets = ball_realised
+    kernels = R.Kernels.build(ball_rz)
+    # every force-closed candidate bears the load here (the load check has its own test)
+    ball_rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0))
+    pos, nrm = targets[None], consistent[1][None]
+    plain = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4)
+    assert plain["reason"][0] == Reason.ACCEPTED and np.isnan(plain["closing_shift"][0])
+    limit = ball_rz.settings.settle_limit
+
+    def fake(shifts):  # a settle check returning the given shifts for its successive calls
+        calls = []
+
+        def settle(hand_pos, hand_quat, hand_qpos):
+            assert hand_pos.shape == (len(hand_qpos), 3) and hand_quat.shape == (len(hand_qpos), 4)
+            calls.append((hand_pos.copy(), hand_qpos.copy()))
+            return np.full(len(hand_pos), shifts[min(len(calls), len(shifts)) - 1])
+
+        return settle, calls
+
+    # staying put: the best-bearing candidate, tried first and alone, is kept as before
+    settle, calls = fake([0.5 * limit])
+    kept = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
+    assert len(calls) == 1 and kept["reason"][0] == Reason.ACCEPTED and kept["closing_shift"][0] == 0.5 * limit
+    np.testing.assert_array_equal(calls[0][0][0], plain["hand_pos"][0])
+    np.testing.assert_array_equal(kept["hand_qpos"], plain["hand_qpos"])
+    # every candidate pushes the object: each accepted one is tried once, then the verdict is PUSHED
+    settle, calls = fake([2 * limit])
+    pushed = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
+    tried = len(calls)
+    assert 1 <= tried <= ball_rz.settings.realised and all(len(c[0]) == 1 for c in calls)
+    assert len({c[1].tobytes() for c in calls}) == tried  # a different candidate each pass
+    assert pushed["reason"][0] == Reason.PUSHED and not pushed["ok"][0]
+    assert pushed["any_load_bearing"][0] and pushed["any_force_closed"][0] and pushed["any_clean"][0]
+    assert pushed["closing_shift"][0] == 2 * limit
+    # only the best one pushes: the next best is kept if there is one
+    settle, calls = fake([2 * limit, 0.0])
+    second = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
+    assert second["reason"][0] == (Reason.ACCEPTED if tried > 1 else Reason.PUSHED)
+    assert len(calls) == min(tried, 2)
+    # a failed simulation (NaN) does not pass; a limit of 0 switches the check off
+    settle, calls = fake([np.nan])
+    assert R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)["reason"][0] == Reason.PUSHED
+    off = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, settle_limit=0.0))
+    settle, calls = fake([1.0])
+    assert R.realise(off, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)["ok"][0] and not calls
+
+
 def test_optimisation_runs_only_where_the_plain_closure_is_not_accepted(ball_rz, ball_realised, consistent):
     _, man, _ = ball_realised
     targets, normals, *_ = consistent
@@ -357,6 +405,12 @@ def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     # MJX forks the six loads from one closing, MuJoCo closes again for each: the same states
     np.testing.assert_allclose(mx["displacement"][0], mj["displacement"][0], atol=3e-3)
     np.testing.assert_allclose(mx["settle_shift"][0], mj["settle_shift"][0], atol=3e-3)
+    # realisation's settle check is the same approach and squeeze, without the holds
+    r = b.realised
+    for use_mjx, full in ((False, mj), (True, mx)):
+        shift = D.settle_check(ds, use_mjx=use_mjx, chunk=DYNAMIC_ROWS)(r["hand_pos"], r["hand_quat"], r["hand_qpos"])
+        run = np.isfinite(full["settle_shift"])
+        np.testing.assert_allclose(shift[run], full["settle_shift"][run], rtol=0, atol=1e-6 if use_mjx else 0)
     saved = dataclasses.replace(b, realised=mj)
     saved.save(tmp_path)
     assert (tmp_path / "scene.xml").exists() and (tmp_path / "object.obj").exists()
