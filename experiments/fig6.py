@@ -66,6 +66,7 @@ class Fig6Settings:
     neighbours: int | None = None
     realised: int | None = None
     beta: float | None = None  # β of θ's penetration term (None: Params.default's)
+    settle_limit: float | None = None  # m, realisation's settle check (0: off; None: RealisationSettings')
 
 
 QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
@@ -82,7 +83,8 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings, save: Path | None
         return dict(row, units=0, accepted=0, note=str(error), wall_s=time.perf_counter() - t0)
     units = len(problem.space)
     settings = search.SearchSettings(max_iter=s.max_iter)
-    width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised).items() if v is not None}
+    width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised,
+                                   settle_limit=s.settle_limit).items() if v is not None}
     rsettings = dataclasses.replace(realisation.RealisationSettings(), **width)
     params = None if s.beta is None else search.Params.default(beta=s.beta)
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, params=params, settings=settings,
@@ -149,13 +151,14 @@ def table(result: dict, mu: float) -> str:
                      f"{r['rounds']:.2f} ({rounds}) | {r['time_per_round_s']:.1f}, {r['time_per_round_s'] / chains:.3f} ({seconds}) | "
                      f"{', '.join(missed) or '–'} |")
     lines += ["", "| object | r | hypotheses (all rounds) | force closed | reachable | aligned hand free | realised, pads "
-              "only | realised force closed | bears the load = accepted | held |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "only | realised force closed | bears the load | stays put while closing = accepted | held |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         f = r.get("funnel")
         if not f:
             continue
         stages = ("hypotheses", "force_closed", "reachable", "collision_free", "realised", "realised_force_closed",
-                  "load_bearing")
+                  "load_bearing", "settled")
         lines.append(f"| {r['object']} | {r['radius']} | " + " | ".join(str(f.get(k, "–")) for k in stages)
                      + f" | {f.get('dynamic', '–')} of {r.get('dynamic_tested', '–')} |")
     checked = [r for r in rows if r.get("paper_check")]
@@ -185,6 +188,9 @@ def main(argv=None):
                          "(written to fig6_candNBxM.*)")
     ap.add_argument("--beta", type=float, default=None,
                     help="β of θ's penetration term (0: the paper's θ; written to fig6_betaB.*)")
+    ap.add_argument("--settle-limit", type=float, default=None,
+                    help="m the free object may move while the hand closes (0: no settle check; "
+                         "written to fig6_settleL.*)")
     ap.add_argument("--save", type=Path, default=None,
                     help="save each row's batch under this folder (OBJECT_RADIUS_muMU/grasps.npz, scene)")
     ap.add_argument("--table", type=Path, default=None,
@@ -208,12 +214,15 @@ def main(argv=None):
         s = dataclasses.replace(s, neighbours=nb, realised=m)
     if args.beta is not None:
         s = dataclasses.replace(s, beta=args.beta)
+    if args.settle_limit is not None:
+        s = dataclasses.replace(s, settle_limit=args.settle_limit)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]
     args.out.mkdir(parents=True, exist_ok=True)
     stem = ("fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
-            + (f"_beta{s.beta:g}" if args.beta is not None else ""))
+            + (f"_beta{s.beta:g}" if args.beta is not None else "")
+            + (f"_settle{s.settle_limit:g}" if args.settle_limit is not None else ""))
     json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
     result = json.loads(json_path.read_text()) if json_path.exists() else dict(rows=[])
     result.update(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),

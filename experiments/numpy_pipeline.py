@@ -23,7 +23,9 @@ MuJoCo (the host counterpart of the library's kernels):
   them, it aligns the hand (Kabsch), opens the colliding fingers, closes every finger until
   contact with breakaway (the same multisection), reads the contacts and gives the geometric
   verdict, then the realised contacts' qhull Q and their load bearing
-  (``force_resistance_exact``).  Forward kinematics is ``mujoco.mj_kinematics``; the signed
+  (``force_resistance_exact``), then the settle check (the load-bearing candidates, best
+  first, closed on the free object in plain MuJoCo, ``fsjax.dynamic.settle_mujoco``, until
+  one moves it at most ``settle_limit``).  Forward kinematics is ``mujoco.mj_kinematics``; the signed
   distances of the hand's boxes and capsules to the object's spheres are numpy.  A check whose
   outcome is already decided is skipped (an aligned hand that failed, a finger that is free).
 * The dynamic test of every accepted grasp in plain MuJoCo (``fsjax.dynamic.dynamic_test_mujoco``,
@@ -69,7 +71,7 @@ import search_reference  # the numpy Alg. 1 of the tests
 
 import fsjax
 from fsjax import dynamic, evaluation, quality, realisation, reachability, search
-from fsjax.grasps import Reason
+from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
 from fsjax.hand import MIN_CONDITION
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -280,8 +282,9 @@ def kabsch_np(src: np.ndarray, dst: np.ndarray):
 class SequentialRealiser:
     """One hypothesis at a time, the steps and settings of ``fsjax.realisation.realise``."""
 
-    def __init__(self, rz: realisation.Realiser, manifold):
+    def __init__(self, rz: realisation.Realiser, manifold, ds: dynamic.DynamicScene | None = None):
         self.rz = rz
+        self.ds = ds  # the dynamic test's scene, for the settle check (None: no check)
         self.s = s = rz.settings
         if s.opt_steps > 0:
             raise ValueError("the sequential realisation has no contact optimisation: use opt_steps=0")
@@ -514,6 +517,23 @@ class SequentialRealiser:
             reasons.append(int(reason))
             merit.append(resistance if s.hold_ratio > 0 else o.get("quality", np.nan))
         reasons = np.asarray(reasons)
+        load_bearing = bool(np.any(reasons == Reason.ACCEPTED))
+        if self.ds is not None and s.settle_limit > 0:
+            # the load-bearing candidates, best first, until one stays put while the hand closes
+            merit_ = np.where(reasons == Reason.ACCEPTED, np.nan_to_num(np.asarray(merit, float), nan=0.0), -np.inf)
+            for j in np.argsort(-merit_, kind="stable"):
+                if reasons[j] != Reason.ACCEPTED:
+                    break
+                o = outs[j]
+                quat = np.zeros(4)
+                mujoco.mju_mat2Quat(quat, np.ascontiguousarray(o["rot"], np.float64).reshape(9))
+                st = self.ds.targets(np.asarray(o["qpos"], np.float64)[None])
+                shift = dynamic.settle_mujoco(self.ds, np.asarray(o["trans"], np.float64)[None], quat[None],
+                                              st["qpos_pregrasp"], st["ctrl_pregrasp"], st["ctrl_grasp"],
+                                              st["ctrl_squeeze"], threads=1)[0]
+                if shift <= s.settle_limit:
+                    break
+                reasons[j] = Reason.PUSHED
         score = np.where(reasons == Reason.ACCEPTED, 1e6 + np.nan_to_num(np.asarray(merit, float), nan=0.0),
                          reasons.astype(np.float64))
         best = int(np.argmax(score))
@@ -522,8 +542,8 @@ class SequentialRealiser:
                     geometric=np.asarray(geometric), reasons=reasons, sample=int(sample[order[best]]),
                     perm=perms[order[best]], realisation=chosen, outcomes=outs,
                     any_free=bool(free.any()),
-                    any_clean=bool(np.isin(reasons, (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK)).any()),
-                    any_force_closed=bool(np.isin(reasons, (Reason.ACCEPTED, Reason.WEAK)).any()),
+                    any_clean=bool(np.isin(reasons, CLEAN).any()),
+                    any_force_closed=bool(np.isin(reasons, FORCE_CLOSED).any()), any_load_bearing=load_bearing,
                     targets=targets, tips=tips, q0=q0)
 
 
@@ -551,7 +571,7 @@ def run_numpy(problem, s: PipelineSettings, rz, ds, progress=print) -> tuple[dic
     t0 = time.perf_counter()
     oracle = ThetaOracle(problem, params, s.theta_cache)
     tree = realisation._code_tree(problem.manifold)  # the library's host tree of the codes
-    seq = SequentialRealiser(rz, problem.manifold)
+    seq = SequentialRealiser(rz, problem.manifold, ds)
     d = problem.data
     data = SimpleNamespace(**{k: np.asarray(getattr(d, k)) for k in
                               ("size", "child_start", "child_count", "nbr_start", "nbr_count")})
@@ -560,7 +580,7 @@ def run_numpy(problem, s: PipelineSettings, rz, ds, progress=print) -> tuple[dic
     K, L, zeta, threshold = problem.num_fingers, d.num_levels, float(params.zeta), float(params.residual_threshold)
     times = dict.fromkeys(STAGES, 0.0)
     funnel = dict(chains=0, hypotheses=0, force_closed=0, reachable=0, collision_free=0, realised=0,
-                  realised_force_closed=0, load_bearing=0, accepted=0, dynamic=0)
+                  realised_force_closed=0, load_bearing=0, settled=0, accepted=0, dynamic=0)
     rounds, realised = [], []
     start = time.perf_counter()
     stopped_by = "grasps"
@@ -588,9 +608,10 @@ def run_numpy(problem, s: PipelineSettings, rz, ds, progress=print) -> tuple[dic
             for key in ("collision_free", "realised", "realised_force_closed"):
                 funnel[key] += out[{"collision_free": "any_free", "realised": "any_clean",
                                     "realised_force_closed": "any_force_closed"}[key]]
+            funnel["load_bearing"] += out["any_load_bearing"]
             if not out["ok"]:
                 continue
-            funnel["load_bearing"] += 1
+            funnel["settled"] += 1
             funnel["accepted"] += 1
             rounds.append(r + 1)
             if s.dynamic:
@@ -668,7 +689,7 @@ def run_library(problem, s: PipelineSettings, warm_up: bool = True, dynamic_too:
     return rec
 
 
-def agreement(rz, manifold, realised: list, count: int) -> dict:
+def agreement(rz, manifold, realised: list, count: int, ds: dynamic.DynamicScene | None = None) -> dict:
     """The library's batched realisation on the sequential side's first ``count`` hypotheses.
 
     Compares each candidate's collision check (``Kernels.check``), the geometric verdict of each
@@ -704,7 +725,8 @@ def agreement(rz, manifold, realised: list, count: int) -> dict:
     diff = [float(np.max(np.linalg.norm(lib_contacts[i, j] - rows[i]["out"]["outcomes"][j]["contacts"], axis=-1)))
             for i, j in both]
     lib = realisation.realise(rz, manifold, np.stack([r["positions"] for r in rows]),
-                              np.stack([r["normals"] for r in rows]), kernels=kernels)
+                              np.stack([r["normals"] for r in rows]), kernels=kernels,
+                              settle=None if ds is None else dynamic.settle_check(ds, use_mjx=False))
     reason_np = np.array([r["out"]["reason"] for r in rows])
     return dict(
         hypotheses=n, candidates=int(n * P), collision_check_agree=int(np.sum(free == free_np)),
@@ -822,7 +844,7 @@ def main(argv=None):
     result["library_after"] = run_library(problem, s, warm_up=False, dynamic_too=s.dynamic_after)
     result["ratio_after"] = ratios(result["library_after"], seq)
     provenance.write_json(args.out, name + ".json", result)
-    result["agreement"] = agreement(rz, problem.manifold, realised, s.agreement)
+    result["agreement"] = agreement(rz, problem.manifold, realised, s.agreement, ds)
     provenance.write_json(args.out, name + ".json", result)
     print("ratio:", result["ratio"])
     print("ratio, library run after:", result["ratio_after"])

@@ -63,7 +63,6 @@ REASONS = {
 # (collision free), and the realised contacts are also force closed (the paper's "Stable").
 CLEAN = (Reason.ACCEPTED, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.PUSHED)
 FORCE_CLOSED = (Reason.ACCEPTED, Reason.WEAK, Reason.PUSHED)
-LOAD_BEARING = (Reason.ACCEPTED, Reason.PUSHED)
 
 @dataclasses.dataclass(frozen=True)
 class GraspBatch:

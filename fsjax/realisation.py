@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from fsjax import quality as _quality
 from fsjax._batch import chunked_calls
 from fsjax._cache import array_digest, cache_key, persistent_jit
-from fsjax.grasps import CLEAN, FORCE_CLOSED, LOAD_BEARING, Reason
+from fsjax.grasps import CLEAN, FORCE_CLOSED, Reason
 from fsjax.hand import GEOM_SDF, MIN_CONDITION, aligned_clearance, kabsch
 from fsjax.scene import ObjectModel
 
@@ -905,13 +905,13 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     Per hypothesis: the :func:`candidates`, restart rule (c) on each one's aligned hand
     (:func:`make_collision_check`), then the ``settings.realised`` best (collision free
     first, then nearest) and collision free are aligned and closed, then optimised
-    (:func:`realise_one`) only for the hypotheses none of whose plain closures passes
-    (``settings.optimise_all`` optimises every one), and the one with the best verdict is
-    kept: clean, force closed and bearing the load (``settings.hold_ratio``) with the largest
-    force resistance, else the one that got furthest.  With ``settle``, a candidate bearing
-    the load must also stay put while the hand closes on the free object: the candidates are
-    tried in that order until one moves it at most ``settings.settle_limit`` (else
-    ``Reason.PUSHED``).
+    (:func:`realise_one`) only for the hypotheses none of whose plain closures passes every
+    verdict (``settings.optimise_all`` optimises every one), and the one with the best verdict
+    is kept: clean, force closed and bearing the load (``settings.hold_ratio``) with the
+    largest force resistance, else the one that got furthest.  With ``settle``, a candidate
+    bearing the load must also stay put while the hand closes on the free object: the
+    candidates are tried in that order until one moves it at most ``settings.settle_limit``
+    (else ``Reason.PUSHED``).
 
     Args:
         rz: the prepared hand + object (:func:`for_problem`).
@@ -992,19 +992,26 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
             reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
         return o, reason, quality, resistance
 
+    def settled(o, reason, resistance, quality):
+        """The settle check (if any) on the load-bearing candidates: reason, shift (r, M)."""
+        if settle is None or s.settle_limit <= 0:
+            return reason, np.full(reason.shape, np.nan)
+        return _settled(settle, s.settle_limit, o, reason, resistance if s.hold_ratio > 0 else quality)
+
     # The plain align-and-close first; the optimisation only where no candidate passed it.
     rows = np.arange(n)
     o, reason, quality, resistance = judged(kernels.realise if s.optimise_all else kernels.plain, rows)
+    load_bearing = np.any(reason == OK, axis=1)
+    reason, shift = settled(o, reason, resistance, quality)
     if s.opt_steps > 0 and not s.optimise_all:
         again = rows[~np.any(reason == OK, axis=1) & np.any(free_m, axis=1) & ~bad]
         if again.size:
             o2, reason2, quality2, resistance2 = judged(kernels.realise, again)
+            load_bearing[again] |= np.any(reason2 == OK, axis=1)
+            reason2, shift2 = settled(o2, reason2, resistance2, quality2)
             o = jax.tree_util.tree_map(lambda a, b: _scatter_rows(a, again, b), o, o2)
-            reason[again], quality[again], resistance[again] = reason2, quality2, resistance2
+            reason[again], quality[again], resistance[again], shift[again] = reason2, quality2, resistance2, shift2
     merit = resistance if s.hold_ratio > 0 else quality
-    shift = np.full((n, M), np.nan)
-    if settle is not None and s.settle_limit > 0:
-        reason, shift = _settled(settle, s.settle_limit, o, reason, merit)
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
     # how far they got.
     score = np.where(reason == OK, 1e6 + np.nan_to_num(merit, nan=0.0), reason.astype(np.float64))
@@ -1040,7 +1047,7 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
         any_free=np.any(free, axis=1) & ~bad,
         any_clean=np.any(np.isin(reason, CLEAN), axis=1),
         any_force_closed=np.any(np.isin(reason, FORCE_CLOSED), axis=1),
-        any_load_bearing=np.any(np.isin(reason, LOAD_BEARING), axis=1),
+        any_load_bearing=load_bearing,
     )
     return out
 

@@ -262,18 +262,24 @@ def test_settle_check_tries_the_load_bearing_candidates_best_first(ball_rz, ball
     assert len(calls) == 1 and kept["reason"][0] == Reason.ACCEPTED and kept["closing_shift"][0] == 0.5 * limit
     np.testing.assert_array_equal(calls[0][0][0], plain["hand_pos"][0])
     np.testing.assert_array_equal(kept["hand_qpos"], plain["hand_qpos"])
-    # every candidate pushes the object: each accepted one is tried once, then the verdict is PUSHED
+    # every candidate pushes the object: each accepted plain closure is tried once, then PUSHED
+    plain_only = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, opt_steps=0))
     settle, calls = fake([2 * limit])
-    pushed = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
+    pushed = R.realise(plain_only, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
     tried = len(calls)
     assert 1 <= tried <= ball_rz.settings.realised and all(len(c[0]) == 1 for c in calls)
     assert len({c[1].tobytes() for c in calls}) == tried  # a different candidate each pass
     assert pushed["reason"][0] == Reason.PUSHED and not pushed["ok"][0]
     assert pushed["any_load_bearing"][0] and pushed["any_force_closed"][0] and pushed["any_clean"][0]
     assert pushed["closing_shift"][0] == 2 * limit
+    # with the contact optimisation, a hypothesis whose plain closures all push gets the
+    # optimised ones tried as well
+    settle, calls = fake([2 * limit])
+    assert R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)["reason"][0] == Reason.PUSHED
+    assert tried < len(calls) <= 2 * ball_rz.settings.realised
     # only the best one pushes: the next best is kept if there is one
     settle, calls = fake([2 * limit, 0.0])
-    second = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
+    second = R.realise(plain_only, man, pos, nrm, kernels=kernels, chunk=4, settle=settle)
     assert second["reason"][0] == (Reason.ACCEPTED if tried > 1 else Reason.PUSHED)
     assert len(calls) == min(tried, 2)
     # a failed simulation (NaN) does not pass; a limit of 0 switches the check off
