@@ -67,6 +67,7 @@ class Fig6Settings:
     realised: int | None = None
     beta: float | None = None  # β of θ's penetration term (None: Params.default's)
     settle_limit: float | None = None  # m, realisation's settle check (0: off; None: RealisationSettings')
+    tiers: int | None = None  # realisation's candidate tiers (None: RealisationSettings')
 
 
 QUICK = Fig6Settings(chains=16, max_rounds=2, max_iter=20, pad_units=2048, replay=4, processes=1)
@@ -84,7 +85,7 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings, save: Path | None
     units = len(problem.space)
     settings = search.SearchSettings(max_iter=s.max_iter)
     width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised,
-                                   settle_limit=s.settle_limit).items() if v is not None}
+                                   settle_limit=s.settle_limit, tiers=s.tiers).items() if v is not None}
     rsettings = dataclasses.replace(realisation.RealisationSettings(), **width)
     params = None if s.beta is None else search.Params.default(beta=s.beta)
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, params=params, settings=settings,
@@ -191,6 +192,8 @@ def main(argv=None):
     ap.add_argument("--settle-limit", type=float, default=None,
                     help="m the free object may move while the hand closes (0: no settle check; "
                          "written to fig6_settleL.*)")
+    ap.add_argument("--tiers", type=int, default=None,
+                    help="realisation's candidate tiers (written to fig6_tiersT.*)")
     ap.add_argument("--save", type=Path, default=None,
                     help="save each row's batch under this folder (OBJECT_RADIUS_muMU/grasps.npz, scene)")
     ap.add_argument("--table", type=Path, default=None,
@@ -216,13 +219,16 @@ def main(argv=None):
         s = dataclasses.replace(s, beta=args.beta)
     if args.settle_limit is not None:
         s = dataclasses.replace(s, settle_limit=args.settle_limit)
+    if args.tiers is not None:
+        s = dataclasses.replace(s, tiers=args.tiers)
     cases = ([tuple(c.split(":")) for c in args.cases.split(",")] if args.cases
              else [(o, r) for o in fsjax.OBJECTS for r in ("r1", "r2")])
     device = jax.devices()[0]
     args.out.mkdir(parents=True, exist_ok=True)
     stem = ("fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
             + (f"_beta{s.beta:g}" if args.beta is not None else "")
-            + (f"_settle{s.settle_limit:g}" if args.settle_limit is not None else ""))
+            + (f"_settle{s.settle_limit:g}" if args.settle_limit is not None else "")
+            + (f"_tiers{s.tiers}" if args.tiers is not None else ""))
     json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
     result = json.loads(json_path.read_text()) if json_path.exists() else dict(rows=[])
     result.update(experiment="fig6", date=time.strftime("%Y-%m-%d"), commit=provenance.commit(),

@@ -68,6 +68,7 @@ __all__ = [
 ]
 
 # The verdicts realisation gives (fsjax.grasps.Reason); the first failing check wins.
+NOT_RUN = Reason.NOT_RUN  # a candidate of a later tier that was not needed
 OK, OFF_OBJECT, ALIGN_FAILED, PALM, BLOCKED, MISSED, NON_PAD, NOT_FC, WEAK, PUSHED, COLLIDING = (
     Reason.ACCEPTED, Reason.OFF_OBJECT, Reason.ALIGN_FAILED, Reason.PALM, Reason.BLOCKED, Reason.MISSED,
     Reason.NON_PAD, Reason.NOT_FORCE_CLOSED, Reason.WEAK, Reason.PUSHED, Reason.COLLIDING)
@@ -99,6 +100,9 @@ class RealisationSettings:
     # first, then by residual) are realised and the one whose verdict is best is kept.
     neighbours: int = 4
     realised: int = 4
+    # A hypothesis none of whose `realised` candidates passes every verdict realises the next
+    # `realised` (by the same order), up to `tiers` groups in all.
+    tiers: int = 1
     # The contact optimisation (most of realisation's cost) runs only for the
     # hypotheses none of whose candidates the plain align-and-close already accepts; True
     # optimises every candidate.
@@ -960,57 +964,87 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     free = _padded_calls(kernels.check, [targets.reshape(-1, K, 3), tips.reshape(-1, K, 3),
                                          q0.reshape(-1, q0.shape[-1])], chunk).reshape(n, P)
     M = int(min(max(s.realised, 1), P))
-    order = np.argsort(np.where(free, 0.0, 1e3) + resid, axis=1, kind="stable")[:, :M]  # (n, M)
+    Me = int(min(M * max(s.tiers, 1), P))  # every tier's candidates, tier t in columns [tM, (t+1)M)
+    order = np.argsort(np.where(free, 0.0, 1e3) + resid, axis=1, kind="stable")[:, :Me]  # (n, Me)
+    tier_of = np.arange(Me) // M
 
     def pick(a):
         return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
 
     t_m, tips_m, q_m, free_m = pick(targets), pick(tips), pick(q0), pick(free)
 
-    def judged(kernel, rows):
-        """Realise the collision-free candidates of hypotheses ``rows`` with ``kernel``: outcomes
-        (r, M, ...), reason, realised Q and force resistance (r, M).  A colliding candidate is
-        not realised: it keeps its aligned targets and NaN measures."""
-        run = free_m[rows] & ~bad[rows, None]
+    def judged(kernel, rows, tier):
+        """Realise the collision-free candidates of tier ``tier`` of hypotheses ``rows`` with
+        ``kernel``: outcomes (r, Me, ...), reason, realised Q and force resistance (r, Me).  A
+        colliding candidate is not realised: it keeps its aligned targets and NaN measures;
+        the other tiers' candidates are ``NOT_RUN``."""
+        cols = tier_of == tier
+        run = free_m[rows] & ~bad[rows, None] & cols
         o = _unrealised(t_m[rows], q_m[rows], hand.num_joints)
         if run.any():
             got = _padded_calls(kernel, [t_m[rows][run], tips_m[rows][run], q_m[rows][run]], chunk)
             o = Outcome(*[_scatter_mask(a, run, np.asarray(b)) for a, b in zip(o, got)])
-        reason = np.where(run, o.reason, COLLIDING).astype(np.int64)
+        reason = np.where(run, o.reason, np.where(cols, COLLIDING, NOT_RUN)).astype(np.int64)
         reason[bad[rows]] = OFF_OBJECT
         clean = reason == OK
-        quality = np.full((len(rows), M), np.nan)
+        quality = np.full((len(rows), Me), np.nan)
         quality[clean] = _realised_quality(rz, o.positions[clean].astype(np.float64),
                                            o.normals[clean].astype(np.float64))
         reason[clean & ~_quality.force_closed(quality)] = NOT_FC
-        resistance = np.full((len(rows), M), np.nan)
+        resistance = np.full((len(rows), Me), np.nan)
         closed = reason == OK
         if s.hold_ratio > 0 and closed.any():
             resistance[closed] = _quality.force_resistance_exact(
                 o.positions[closed].astype(np.float64), o.normals[closed].astype(np.float64),
                 center=rz.obj.com, mu=rz.obj.mu)
             reason[closed & ~(resistance >= s.hold_ratio)] = WEAK
-        return o, reason, quality, resistance
+        shift = np.full((len(rows), Me), np.nan)
+        return [o, reason, quality, resistance, shift]
 
-    def settled(o, reason, resistance, quality):
-        """The settle check (if any) on the load-bearing candidates: reason, shift (r, M)."""
-        if settle is None or s.settle_limit <= 0:
-            return reason, np.full(reason.shape, np.nan)
-        return _settled(settle, s.settle_limit, o, reason, resistance if s.hold_ratio > 0 else quality)
+    def settled(part):
+        """The settle check (if any) on a part's load-bearing candidates."""
+        o, reason, quality, resistance, _ = part
+        if settle is not None and s.settle_limit > 0:
+            part[1], part[4] = _settled(settle, s.settle_limit, o, reason, resistance if s.hold_ratio > 0 else quality)
+        return part
 
-    # The plain align-and-close first; the optimisation only where no candidate passed it.
+    def merged(full, rows, tier, part):
+        """``full`` with tier ``tier``'s columns of hypotheses ``rows`` taken from ``part``."""
+        cols = np.flatnonzero(tier_of == tier)
+
+        def one(a, b):
+            a = np.array(a, copy=True)
+            a[rows[:, None], cols[None]] = np.asarray(b)[:, cols]
+            return a
+
+        return [jax.tree_util.tree_map(one, full[0], part[0])] + [one(a, b) for a, b in zip(full[1:], part[1:])]
+
+    # The plain align-and-close of the first tier; the next tier only for the hypotheses none
+    # of whose candidates passed every verdict, and then the optimisation of the first tier for
+    # those none of whose candidates passed.
     rows = np.arange(n)
-    o, reason, quality, resistance = judged(kernels.realise if s.optimise_all else kernels.plain, rows)
-    load_bearing = np.any(reason == OK, axis=1)
-    reason, shift = settled(o, reason, resistance, quality)
-    if s.opt_steps > 0 and not s.optimise_all:
-        again = rows[~np.any(reason == OK, axis=1) & np.any(free_m, axis=1) & ~bad]
+    full = judged(kernels.realise if s.optimise_all else kernels.plain, rows, 0)
+    load_bearing = np.any(full[1] == OK, axis=1)
+    full = settled(full)
+
+    def failing():
+        return rows[~np.any(full[1] == OK, axis=1) & ~bad]
+
+    for tier in range(1, int(tier_of[-1]) + 1):
+        again = failing()
+        again = again[np.any(free_m[again] & (tier_of == tier), axis=1)]
         if again.size:
-            o2, reason2, quality2, resistance2 = judged(kernels.realise, again)
-            load_bearing[again] |= np.any(reason2 == OK, axis=1)
-            reason2, shift2 = settled(o2, reason2, resistance2, quality2)
-            o = jax.tree_util.tree_map(lambda a, b: _scatter_rows(a, again, b), o, o2)
-            reason[again], quality[again], resistance[again], shift[again] = reason2, quality2, resistance2, shift2
+            part = judged(kernels.realise if s.optimise_all else kernels.plain, again, tier)
+            load_bearing[again] |= np.any(part[1] == OK, axis=1)
+            full = merged(full, again, tier, settled(part))
+    if s.opt_steps > 0 and not s.optimise_all:
+        again = failing()
+        again = again[np.any(free_m[again] & (tier_of == 0), axis=1)]
+        if again.size:
+            part = judged(kernels.realise, again, 0)
+            load_bearing[again] |= np.any(part[1] == OK, axis=1)
+            full = merged(full, again, 0, settled(part))
+    o, reason, quality, resistance, shift = full
     merit = resistance if s.hold_ratio > 0 else quality
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
     # how far they got.
@@ -1093,12 +1127,6 @@ def _scatter_mask(a: np.ndarray, mask: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a`` (n, M, ...) with the entries where ``mask`` (n, M) holds set to ``b`` (mask.sum(), ...)."""
     out = np.array(a, dtype=np.result_type(a.dtype, b.dtype), copy=True)
     out[mask] = b
-    return out
-
-
-def _scatter_rows(a: np.ndarray, rows: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.array(a, copy=True)
-    out[rows] = b
     return out
 
 

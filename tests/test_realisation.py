@@ -324,6 +324,59 @@ def test_optimisation_runs_only_where_the_plain_closure_is_not_accepted(ball_rz,
         np.testing.assert_array_equal(r[key][0], ref[key][0])
 
 
+def test_the_next_tier_is_realised_only_for_hypotheses_the_first_fails(ball_rz, ball_realised, consistent):
+    _, man, _ = ball_realised
+    targets, normals, *_ = consistent
+    k = R.Kernels.build(ball_rz)
+    rows = []
+
+    def plain(a, b, q):  # counts the candidates realised (chunks of 4 rows)
+        rows.append(len(a))
+        return k.plain(a, b, q)
+
+    kernels = R.Kernels(check=k.check, realise=k.realise, plain=plain)
+    base = dataclasses.replace(ball_rz.settings, hold_ratio=0.0, opt_steps=0)
+    one, two = (dataclasses.replace(ball_rz, settings=dataclasses.replace(base, tiers=t)) for t in (1, 2))
+    pos, nrm = targets[None], normals[None]
+    limit = base.settle_limit
+    tried = []
+
+    def settle(shift):
+        def f(hand_pos, hand_quat, hand_qpos):
+            tried.append(hand_qpos.copy())
+            return np.full(len(hand_pos), shift)
+        return f
+
+    # accepted in the first tier: the second is never realised, and the grasp is the same
+    r1 = R.realise(one, man, pos, nrm, kernels=kernels, chunk=4, settle=settle(0.0))
+    calls = len(rows)
+    r2 = R.realise(two, man, pos, nrm, kernels=kernels, chunk=4, settle=settle(0.0))
+    assert r1["ok"][0] and len(rows) == 2 * calls
+    for key in ("reason", "sample", "perm", "hand_pos", "hand_qpos", "contacts", "quality"):
+        np.testing.assert_array_equal(r1[key], r2[key])
+    # every candidate pushes the object: the second tier is realised and its load-bearing
+    # candidates are tried too, each different from the first tier's
+    tried.clear()
+    assert R.realise(one, man, pos, nrm, kernels=kernels, chunk=4, settle=settle(2 * limit))["reason"][0] == Reason.PUSHED
+    first = [q.tobytes() for q in np.concatenate(tried)]
+    tried.clear()
+    rows.clear()
+    pushed = R.realise(two, man, pos, nrm, kernels=kernels, chunk=4, settle=settle(2 * limit))
+    assert pushed["reason"][0] == Reason.PUSHED and len(rows) == 2
+    every = [q.tobytes() for q in np.concatenate(tried)]
+    assert every[:len(first)] == first and len(every) > len(first) and not set(every[len(first):]) & set(first)
+    # only the first tier pushes: a second-tier candidate is kept
+    tried.clear()
+    shifts = iter([2 * limit] * len(first) + [0.0] * len(every))
+
+    def first_tier_pushes(hand_pos, hand_quat, hand_qpos):
+        tried.append(hand_qpos.copy())
+        return np.array([next(shifts) for _ in hand_pos])
+
+    kept = R.realise(two, man, pos, nrm, kernels=kernels, chunk=4, settle=first_tier_pushes)
+    assert kept["ok"][0] and kept["hand_qpos"][0].tobytes() in set(every[len(first):])
+
+
 def test_colliding_candidates_are_not_realised(ball_rz, ball_realised, consistent):
     _, man, _ = ball_realised
     targets, normals, *_ = consistent
