@@ -101,8 +101,9 @@ class RealisationSettings:
     neighbours: int = 4
     realised: int = 4
     # A hypothesis none of whose `realised` candidates passes every verdict realises the next
-    # `realised` (by the same order), up to `tiers` groups in all.
-    tiers: int = 1
+    # `realised` (by the same order), up to `tiers` groups in all: fewer restarts for the
+    # price of closing the failing ones again (experiments/results/settle_check/).
+    tiers: int = 2
     # The contact optimisation (most of realisation's cost) runs only for the
     # hypotheses none of whose candidates the plain align-and-close already accepts; True
     # optimises every candidate.
