@@ -496,50 +496,58 @@ class SequentialRealiser:
         tips, q0 = self.tips[sample], self.joints[sample]
         free = np.array([self.collision_free(targets[p], tips[p], q0[p]) for p in range(len(sample))])
         M = int(min(max(s.realised, 1), len(sample)))
-        order = np.argsort(np.where(free, 0.0, 1e3) + resid, kind="stable")[:M]
-        outs, geometric, reasons, merit = [], [], [], []
-        for p in order:
-            o = self.realise_candidate(targets[p], tips[p], q0[p]) if free[p] else dict(reason=int(Reason.COLLIDING))
-            geometric.append(o["reason"])
-            reason, resistance = o["reason"], np.nan
-            if reason == Reason.ACCEPTED:
-                n = o["contact_normals"] / np.linalg.norm(o["contact_normals"], axis=-1, keepdims=True)
-                o["quality"] = float(quality.l1_quality_exact(o["contacts"][None], n[None], center=rz.obj.com,
-                                                              mu=rz.obj.mu, radius=rz.obj.radius)[0])
-                if not quality.force_closed(o["quality"]):
-                    reason = Reason.NOT_FORCE_CLOSED
-                elif s.hold_ratio > 0:
-                    resistance = float(quality.force_resistance_exact(o["contacts"][None], o["contact_normals"][None],
-                                                                      center=rz.obj.com, mu=rz.obj.mu)[0])
-                    if not resistance >= s.hold_ratio:
-                        reason = Reason.WEAK
-            outs.append(o)
-            reasons.append(int(reason))
-            merit.append(resistance if s.hold_ratio > 0 else o.get("quality", np.nan))
-        reasons = np.asarray(reasons)
-        load_bearing = bool(np.any(reasons == Reason.ACCEPTED))
-        if self.ds is not None and s.settle_limit > 0:
-            # the load-bearing candidates, best first, until one stays put while the hand closes
-            merit_ = np.where(reasons == Reason.ACCEPTED, np.nan_to_num(np.asarray(merit, float), nan=0.0), -np.inf)
-            for j in np.argsort(-merit_, kind="stable"):
-                if reasons[j] != Reason.ACCEPTED:
-                    break
-                o = outs[j]
-                quat = np.zeros(4)
-                mujoco.mju_mat2Quat(quat, np.ascontiguousarray(o["rot"], np.float64).reshape(9))
-                st = self.ds.targets(np.asarray(o["qpos"], np.float64)[None])
-                shift = dynamic.settle_mujoco(self.ds, np.asarray(o["trans"], np.float64)[None], quat[None],
-                                              st["qpos_pregrasp"], st["ctrl_pregrasp"], st["ctrl_grasp"],
-                                              st["ctrl_squeeze"], threads=1)[0]
-                if shift <= s.settle_limit:
-                    break
-                reasons[j] = Reason.PUSHED
-        score = np.where(reasons == Reason.ACCEPTED, 1e6 + np.nan_to_num(np.asarray(merit, float), nan=0.0),
-                         reasons.astype(np.float64))
+        Me = int(min(M * max(s.tiers, 1), len(sample)))
+        order = np.argsort(np.where(free, 0.0, 1e3) + resid, kind="stable")[:Me]
+        outs = [dict(reason=int(Reason.NOT_RUN))] * Me
+        geometric = np.full(Me, int(Reason.NOT_RUN))
+        reasons = np.full(Me, int(Reason.NOT_RUN))
+        merit = np.full(Me, np.nan)
+        load_bearing = False
+        for start in range(0, Me, M):  # a tier at a time, until one of its candidates passes
+            tier = range(start, min(start + M, Me))
+            for j in tier:
+                p = order[j]
+                o = self.realise_candidate(targets[p], tips[p], q0[p]) if free[p] else dict(reason=int(Reason.COLLIDING))
+                geometric[j] = o["reason"]
+                reason, resistance = o["reason"], np.nan
+                if reason == Reason.ACCEPTED:
+                    n = o["contact_normals"] / np.linalg.norm(o["contact_normals"], axis=-1, keepdims=True)
+                    o["quality"] = float(quality.l1_quality_exact(o["contacts"][None], n[None], center=rz.obj.com,
+                                                                  mu=rz.obj.mu, radius=rz.obj.radius)[0])
+                    if not quality.force_closed(o["quality"]):
+                        reason = Reason.NOT_FORCE_CLOSED
+                    elif s.hold_ratio > 0:
+                        resistance = float(quality.force_resistance_exact(
+                            o["contacts"][None], o["contact_normals"][None], center=rz.obj.com, mu=rz.obj.mu)[0])
+                        if not resistance >= s.hold_ratio:
+                            reason = Reason.WEAK
+                outs[j] = o
+                reasons[j] = int(reason)
+                merit[j] = resistance if s.hold_ratio > 0 else o.get("quality", np.nan)
+            load_bearing |= bool(np.any(reasons[list(tier)] == Reason.ACCEPTED))
+            if self.ds is not None and s.settle_limit > 0:
+                # the tier's load-bearing candidates, best first, until one stays put while the hand closes
+                merit_ = np.where(reasons == Reason.ACCEPTED, np.nan_to_num(merit, nan=0.0), -np.inf)
+                for j in np.argsort(-merit_, kind="stable"):
+                    if reasons[j] != Reason.ACCEPTED:
+                        break
+                    o = outs[j]
+                    quat = np.zeros(4)
+                    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(o["rot"], np.float64).reshape(9))
+                    st = self.ds.targets(np.asarray(o["qpos"], np.float64)[None])
+                    shift = dynamic.settle_mujoco(self.ds, np.asarray(o["trans"], np.float64)[None], quat[None],
+                                                  st["qpos_pregrasp"], st["ctrl_pregrasp"], st["ctrl_grasp"],
+                                                  st["ctrl_squeeze"], threads=1)[0]
+                    if shift <= s.settle_limit:
+                        break
+                    reasons[j] = Reason.PUSHED
+            if np.any(reasons == Reason.ACCEPTED):
+                break
+        score = np.where(reasons == Reason.ACCEPTED, 1e6 + np.nan_to_num(merit, nan=0.0), reasons.astype(np.float64))
         best = int(np.argmax(score))
         chosen = outs[best]
         return dict(ok=bool(reasons[best] == Reason.ACCEPTED), reason=int(reasons[best]), free=free, order=order,
-                    geometric=np.asarray(geometric), reasons=reasons, sample=int(sample[order[best]]),
+                    geometric=geometric, reasons=reasons, sample=int(sample[order[best]]),
                     perm=perms[order[best]], realisation=chosen, outcomes=outs,
                     any_free=bool(free.any()),
                     any_clean=bool(np.isin(reasons, CLEAN).any()),
@@ -714,11 +722,11 @@ def agreement(rz, manifold, realised: list, count: int, ds: dynamic.DynamicScene
     def pick(a):
         return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
 
-    run = pick(free_np)
+    geo_np = np.stack([r["out"]["geometric"] for r in rows])
+    run = pick(free_np) & (geo_np != Reason.NOT_RUN)  # a later tier is realised only where needed
     o = realisation._padded_calls(kernels.plain, [pick(targets)[run], pick(tips)[run], pick(q0)[run]], chunk)
     geo_lib = np.full(order.shape, int(Reason.COLLIDING))
     geo_lib[run] = np.asarray(o.reason)
-    geo_np = np.stack([r["out"]["geometric"] for r in rows])
     lib_contacts = np.full(order.shape + (K, 3), np.nan)
     lib_contacts[run] = np.asarray(o.positions)
     both = np.argwhere((geo_lib == Reason.ACCEPTED) & (geo_np == Reason.ACCEPTED))
