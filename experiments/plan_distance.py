@@ -10,7 +10,8 @@ among the drops, and for a few limits how many dropped and held grasps a rule "n
 contact farther than that from its planned one" would reject, with the held share of the rest;
 and how far the object moved while the dynamic test's hand closed (``settle_shift``) and the
 realised contacts' force resistance, for the held and the dropped grasps, and what a higher
-least force resistance (``RealisationSettings.hold_ratio``) would have kept.
+least force resistance (``RealisationSettings.hold_ratio``) would have kept, and what a limit on
+that shift (``RealisationSettings.settle_limit``) would have rejected.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from load_bearing import threshold_table  # experiments/load_bearing.py: the lea
 
 LIMITS = (0.5, 0.75, 1.0, 1.25, 1.5)  # in fingertip radii
 HOLD_RATIOS = (0.075, 0.1, 0.125, 0.15)  # RealisationSettings.hold_ratio (0.075) and higher ones
+SETTLE_LIMITS = (5.0, 10.0, 12.5, 15.0, 20.0)  # mm, candidates for RealisationSettings.settle_limit
 
 
 def _median(x) -> float:
@@ -52,6 +54,11 @@ def report(folder: Path) -> None:
     print(f"  force resistance (median): held {_median(resistance[held]):.3f}, dropped "
           f"{_median(resistance[dropped]):.3f}")
     threshold_table(resistance, held, HOLD_RATIOS, indent="  ")
+    for limit in SETTLE_LIMITS:
+        out = ~(settle <= limit)
+        share = 100 * (held & ~out).sum() / max((~out).sum(), 1)
+        print(f"  settle limit {limit:4.1f} mm: rejects {int((out & dropped).sum())} dropped, {int((out & held).sum())} "
+              f"held; held share of the rest {share:.1f} %")
     for limit in LIMITS:
         out = far > limit
         share = 100 * (held & ~out).sum() / max((~out).sum(), 1)

@@ -239,8 +239,9 @@ def test_load_bearing_is_the_exact_reference_and_gates_the_verdict(ball_rz, ball
 def test_settle_check_tries_the_load_bearing_candidates_best_first(ball_rz, ball_realised, consistent):
     _, man, targets = ball_realised
     kernels = R.Kernels.build(ball_rz)
-    # every force-closed candidate bears the load here (the load check has its own test)
-    ball_rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0))
+    # every force-closed candidate bears the load here (the load check has its own test), and
+    # one tier of candidates (the tiers have theirs)
+    ball_rz = dataclasses.replace(ball_rz, settings=dataclasses.replace(ball_rz.settings, hold_ratio=0.0, tiers=1))
     pos, nrm = targets[None], consistent[1][None]
     plain = R.realise(ball_rz, man, pos, nrm, kernels=kernels, chunk=4)
     assert plain["reason"][0] == Reason.ACCEPTED and np.isnan(plain["closing_shift"][0])
