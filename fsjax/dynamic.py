@@ -162,81 +162,57 @@ def _quat_angle(q, q0):
     return 2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0))
 
 
-def _mjx_closing(m0, d0, qpos0, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, steps,
-                 object_body, hand_adr, hand_body):
-    """One grasp's approach and squeeze in MJX: (the scene placed at the grasp's hand pose, the
-    squeezed data, the object's centre of mass before the approach)."""
-    from mujoco import mjx
-
-    na, ns = steps
-    fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
-    fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
-    # MJX places a mocap body's children from its model pose, not its mocap pose (MuJoCo
-    # uses the mocap pose): the hand's base pose goes into the model too, so both agree.
-    m = m0.replace(body_pos=m0.body_pos.at[hand_body].set(hand_pos),
-                   body_quat=m0.body_quat.at[hand_body].set(hand_quat))
-    d = d0.replace(qpos=qpos0.at[jnp.asarray(hand_adr)].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
-                   mocap_quat=hand_quat[None])
-    d = mjx.forward(m, d)
-    start = d.xipos[object_body]
-    schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
-                                ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
-
-    def drive(d, u):
-        return mjx.step(m, d.replace(ctrl=u)), None
-
-    d, _ = jax.lax.scan(drive, d, schedule)
-    return m, d, start
-
-
 @persistent_jit(name="dynamic.mjx", identity=f"mujoco {mujoco.__version__}",
                 static_argnames=("steps", "object_body", "object_adr", "hand_adr", "hand_body"))
-def _dynamic_batch(m, qpos0, forces, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
+def _dynamic_batch(m, qpos0, forces, hold_steps, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
                    steps: tuple, object_body: int, object_adr: int, hand_adr: tuple, hand_body: int):
     """The MJX test of a batch of grasps in scene ``m`` (an ``mjx.Model``, an argument so that
-    every scene of the same structure shares the compile); see :func:`make_dynamic_kernel`."""
+    every scene of the same structure shares the compile); see :func:`make_dynamic_kernel`.
+    ``hold_steps`` is traced, so the closing alone (0 steps, the settle check) is this program too."""
     from mujoco import mjx  # here, not at import: MJX's import costs ~0.4 s and only this kernel needs it
 
-    na, ns, nh = steps
+    na, ns = steps
+    m0 = m
     ob, oadr = object_body, object_adr
+    adr = jnp.asarray(hand_adr)
     d0 = mjx.make_data(m)
+    fa = ((jnp.arange(na, dtype=jnp.float32) + 1) / na)[:, None]
+    fs = ((jnp.arange(ns, dtype=jnp.float32) + 1) / ns)[:, None]
 
-    def one(*grasp):
-        m1, d, start = _mjx_closing(m, d0, qpos0, *grasp, (na, ns), ob, hand_adr, hand_body)
+    def one(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze):
+        # MJX places a mocap body's children from its model pose, not its mocap pose (MuJoCo
+        # uses the mocap pose): the hand's base pose goes into the model too, so both agree.
+        m = m0.replace(body_pos=m0.body_pos.at[hand_body].set(hand_pos),
+                       body_quat=m0.body_quat.at[hand_body].set(hand_quat))
+        d = d0.replace(qpos=qpos0.at[adr].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
+                       mocap_quat=hand_quat[None])
+        d = mjx.forward(m, d)
+        start = d.xipos[ob]
+        schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
+                                    ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
+
+        def drive(d, u):
+            return mjx.step(m, d.replace(ctrl=u)), None
+
+        d, _ = jax.lax.scan(drive, d, schedule)
         com0, quat0 = d.xipos[ob], d.qpos[oadr + 3:oadr + 7]
 
         def hold(f):
-            def step(carry, _):
+            def step(_, carry):
                 d, dmax, rmax = carry
-                d = mjx.step(m1, d)
+                d = mjx.step(m, d)
                 disp = jnp.linalg.norm(d.xipos[ob] - com0)
                 rot = _quat_angle(d.qpos[oadr + 3:oadr + 7], quat0)
                 bad = ~(jnp.isfinite(disp) & jnp.isfinite(rot))
                 return (d, jnp.where(bad, jnp.inf, jnp.maximum(dmax, disp)),
-                        jnp.where(bad, jnp.inf, jnp.maximum(rmax, rot))), None
+                        jnp.where(bad, jnp.inf, jnp.maximum(rmax, rot)))
 
             loaded = d.replace(xfrc_applied=d.xfrc_applied.at[ob, :3].set(f))
-            (_, dmax, rmax), _ = jax.lax.scan(step, (loaded, jnp.zeros(()), jnp.zeros(())), None, length=nh)
+            _, dmax, rmax = jax.lax.fori_loop(0, hold_steps, step, (loaded, jnp.zeros(()), jnp.zeros(())))
             return dmax, rmax
 
         dmax, rmax = jax.vmap(hold)(forces)
         return dmax, rmax, jnp.linalg.norm(com0 - start)
-
-    return jax.vmap(one)(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze)
-
-
-@persistent_jit(name="dynamic.mjx_settle", identity=f"mujoco {mujoco.__version__}",
-                static_argnames=("steps", "object_body", "hand_adr", "hand_body"))
-def _settle_batch(m, qpos0, hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze, *,
-                  steps: tuple, object_body: int, hand_adr: tuple, hand_body: int):
-    """The approach and squeeze of :func:`_dynamic_batch` alone: (C,) settle shifts (m)."""
-    from mujoco import mjx
-
-    d0 = mjx.make_data(m)
-
-    def one(*grasp):
-        _, d, start = _mjx_closing(m, d0, qpos0, *grasp, steps, object_body, hand_adr, hand_body)
-        return jnp.linalg.norm(d.xipos[object_body] - start)
 
     return jax.vmap(one)(hand_pos, hand_quat, qpos_pre, ctrl_pre, ctrl_grasp, ctrl_squeeze)
 
@@ -251,34 +227,34 @@ def make_dynamic_kernel(ds: DynamicScene):
     squeezing moved it (m).  The six directions fork from one closing: the simulation is
     deterministic, so this equals resetting and closing again for each.
     """
+    m, qpos0, forces, hold, static = _kernel_args(ds)
+    return lambda *args: _dynamic_batch(m, qpos0, forces, hold, *args, **static)
+
+
+def _kernel_args(ds: DynamicScene, hold_steps: int | None = None):
+    """The arguments of :func:`_dynamic_batch` for scene ``ds`` but the grasps: the model,
+    its qpos0, the six loads and the hold's steps (the protocol's if None), and the statics."""
     from mujoco import mjx
 
-    # JAX's default float width (float32; float64 with jax_enable_x64), as put_model's arrays
-    m, qpos0, forces = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0),
-                                  jnp.asarray(ds.load * DIRECTIONS)))
-    static = _static(ds)
-    return lambda *args: _dynamic_batch(m, qpos0, forces, *args, **static)
-
-
-def _static(ds: DynamicScene) -> dict:
-    """The static arguments of the MJX kernels for scene ``ds``."""
-    return dict(steps=ds.settings.steps(ds.model.opt.timestep), object_body=int(ds.object_body),
-                object_adr=int(ds.object_qpos_adr), hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
-                hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
+    na, ns, nh = ds.settings.steps(ds.model.opt.timestep)
+    # JAX's default float width (float32; float64 with jax_enable_x64), as put_model's arrays;
+    # the steps an int32 array, so that every length is one program
+    m, qpos0, forces, hold = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0),
+                                        jnp.asarray(ds.load * DIRECTIONS),
+                                        jnp.asarray(nh if hold_steps is None else hold_steps, jnp.int32)))
+    static = dict(steps=(na, ns), object_body=int(ds.object_body), object_adr=int(ds.object_qpos_adr),
+                  hand_adr=tuple(int(a) for a in ds.hand_qpos_adr),
+                  hand_body=int(np.flatnonzero(ds.model.body_mocapid >= 0)[0]))
+    return m, qpos0, forces, hold, static
 
 
 def make_settle_kernel(ds: DynamicScene):
     """The MJX approach and squeeze alone: ``kernel(hand_pos (C,3), hand_quat (C,4),
     qpos_pregrasp (C,J), ctrl_pregrasp (C,U), ctrl_grasp (C,U), ctrl_squeeze (C,U)) -> (C,)``,
     how far closing and squeezing moved the free object (m), the ``settle`` of
-    :func:`make_dynamic_kernel`."""
-    from mujoco import mjx
-
-    m, qpos0 = replicate((mjx.put_model(ds.model), jnp.asarray(ds.model.qpos0)))
-    static = _static(ds)
-    static["steps"] = static["steps"][:2]
-    del static["object_adr"]
-    return lambda *args: _settle_batch(m, qpos0, *args, **static)
+    :func:`make_dynamic_kernel`: its program with holds of no step."""
+    m, qpos0, forces, hold, static = _kernel_args(ds, hold_steps=0)
+    return lambda *args: _dynamic_batch(m, qpos0, forces, hold, *args, **static)[2]
 
 
 def _verdict(settings: DynamicSettings, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:

@@ -465,12 +465,15 @@ def test_dynamic_verdicts_mjx_equal_mujoco_and_replay(dynamic_case, tmp_path):
     # MJX forks the six loads from one closing, MuJoCo closes again for each: the same states
     np.testing.assert_allclose(mx["displacement"][0], mj["displacement"][0], atol=3e-3)
     np.testing.assert_allclose(mx["settle_shift"][0], mj["settle_shift"][0], atol=3e-3)
-    # realisation's settle check is the same approach and squeeze, without the holds
+    # realisation's settle check is the same approach and squeeze, without the holds; in MJX the
+    # test's own program (holds of no step), not a compile of its own
     r = b.realised
+    programs = D._dynamic_batch.programs()
     for use_mjx, full in ((False, mj), (True, mx)):
         shift = D.settle_check(ds, use_mjx=use_mjx, chunk=DYNAMIC_ROWS)(r["hand_pos"], r["hand_quat"], r["hand_qpos"])
         run = np.isfinite(full["settle_shift"])
         np.testing.assert_allclose(shift[run], full["settle_shift"][run], rtol=0, atol=1e-6 if use_mjx else 0)
+    assert D._dynamic_batch.programs() == programs
     saved = dataclasses.replace(b, realised=mj)
     saved.save(tmp_path)
     assert (tmp_path / "scene.xml").exists() and (tmp_path / "object.obj").exists()
