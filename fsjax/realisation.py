@@ -120,10 +120,12 @@ class RealisationSettings:
     settle_limit: float = 0.015
 
 
-# What fsjax.synthesize realises with: no contact optimisation.  A hypothesis none of whose
-# plain closures passes restarts its chain instead, which costs about an eighth as much per
-# accepted grasp; the share that then holds is the same (experiments/results/throughput.md).
-THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0)
+# What fsjax.synthesize realises with: no contact optimisation and one tier of candidates.  A
+# hypothesis none of whose plain closures passes restarts its chain instead, which costs about
+# an eighth as much per accepted grasp; the share that then holds is the same
+# (experiments/results/throughput.md); a second tier cost 25 % more for no grasp more
+# (experiments/results/settle_check/).
+THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0, tiers=1)
 
 
 # ----------------------------------------------------------------------------------------
