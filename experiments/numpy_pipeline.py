@@ -532,8 +532,7 @@ class SequentialRealiser:
                     if reasons[j] != Reason.ACCEPTED:
                         break
                     o = outs[j]
-                    quat = np.zeros(4)
-                    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(o["rot"], np.float64).reshape(9))
+                    quat = realisation._mat_to_quat(np.asarray(o["rot"], np.float64))
                     st = self.ds.targets(np.asarray(o["qpos"], np.float64)[None])
                     shift = dynamic.settle_mujoco(self.ds, np.asarray(o["trans"], np.float64)[None], quat[None],
                                                   st["qpos_pregrasp"], st["ctrl_pregrasp"], st["ctrl_grasp"],
@@ -557,8 +556,7 @@ class SequentialRealiser:
 
 def dynamic_holds(ds: dynamic.DynamicScene, rot, trans, qpos) -> bool:
     """The dynamic test of one realised grasp in plain MuJoCo."""
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot, np.float64).reshape(9))
+    quat = realisation._mat_to_quat(np.asarray(rot, np.float64))
     st = ds.targets(np.asarray(qpos, np.float64)[None])
     disp, rot_, _ = dynamic.dynamic_test_mujoco(ds, np.asarray(trans)[None], quat[None], st["qpos_pregrasp"],
                                                 st["ctrl_pregrasp"], st["ctrl_grasp"], st["ctrl_squeeze"])

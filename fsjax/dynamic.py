@@ -435,8 +435,7 @@ def settle_check(ds: DynamicScene, *, use_mjx: bool, chunk: int = MJX_CHUNK):
             return np.zeros(0)
         if not use_mjx:
             return settle_mujoco(ds, *args)
-        size = min(chunk, len(args[0])) if jax.default_backend() == "cpu" else chunk
-        return np.asarray(chunked_calls(kernel, args, size), np.float64)
+        return np.asarray(chunked_calls(kernel, args, _mjx_chunk(len(args[0]), chunk)), np.float64)
 
     return shift
 
@@ -448,10 +447,14 @@ def _run(ds: DynamicScene, states: dict, use_mjx: bool, kernel=None, chunk: int 
     if not use_mjx:
         return dynamic_test_mujoco(ds, *args)
     kernel = make_dynamic_kernel(ds) if kernel is None else kernel
-    # One compiled shape: the last chunk is padded with its first grasp (on a CPU, a small
-    # batch is not padded up to the chunk, whose cost there grows with its size).
-    size = min(chunk, n) if jax.default_backend() == "cpu" else chunk
-    return tuple(np.asarray(x, np.float64) for x in chunked_calls(kernel, args, size))
+    return tuple(np.asarray(x, np.float64) for x in chunked_calls(kernel, args, _mjx_chunk(n, chunk)))
+
+
+def _mjx_chunk(n: int, chunk: int) -> int:
+    """Rows per MJX call for n grasps: one compiled shape, the last chunk padded with its first
+    grasp (on a CPU, a small batch is not padded up to the chunk, whose cost there grows with
+    its size)."""
+    return min(chunk, n) if jax.default_backend() == "cpu" else chunk
 
 
 def dynamic_test(batch, rz, ds: DynamicScene, *, kernel=None, use_mjx: bool = True, chunk: int = MJX_CHUNK):

@@ -1030,23 +1030,21 @@ def realise(rz: Realiser, manifold, positions, normals, *, kernels: Kernels | No
     load_bearing = np.any(full[1] == OK, axis=1)
     full = settled(full)
 
-    def failing():
-        return rows[~np.any(full[1] == OK, axis=1) & ~bad]
+    def retry(full, kernel, tier):
+        """Tier ``tier`` again with ``kernel`` for the hypotheses none of whose candidates passed
+        and which have a collision-free candidate there."""
+        again = rows[~np.any(full[1] == OK, axis=1) & ~bad]
+        again = again[np.any(free_m[again] & (tier_of == tier), axis=1)]
+        if not again.size:
+            return full
+        part = judged(kernel, again, tier)
+        load_bearing[again] |= np.any(part[1] == OK, axis=1)
+        return merged(full, again, tier, settled(part))
 
     for tier in range(1, int(tier_of[-1]) + 1):
-        again = failing()
-        again = again[np.any(free_m[again] & (tier_of == tier), axis=1)]
-        if again.size:
-            part = judged(kernels.realise if s.optimise_all else kernels.plain, again, tier)
-            load_bearing[again] |= np.any(part[1] == OK, axis=1)
-            full = merged(full, again, tier, settled(part))
+        full = retry(full, kernels.realise if s.optimise_all else kernels.plain, tier)
     if s.opt_steps > 0 and not s.optimise_all:
-        again = failing()
-        again = again[np.any(free_m[again] & (tier_of == 0), axis=1)]
-        if again.size:
-            part = judged(kernels.realise, again, 0)
-            load_bearing[again] |= np.any(part[1] == OK, axis=1)
-            full = merged(full, again, 0, settled(part))
+        full = retry(full, kernels.realise, 0)
     o, reason, quality, resistance, shift = full
     merit = resistance if s.hold_ratio > 0 else quality
     # The best candidate: accepted ones by the load they bear (else realised Q), the others by
@@ -1101,7 +1099,7 @@ def _settled(settle: Callable, limit: float, o: "Outcome", reason: np.ndarray, m
     rank = np.argsort(-np.where(accepted, np.nan_to_num(merit, nan=0.0), -np.inf), axis=1, kind="stable")
     for j in range(M):
         col = rank[:, j]
-        done = np.any(accepted & np.isfinite(shift) & (reason == OK), axis=1)
+        done = np.any(np.isfinite(shift) & (reason == OK), axis=1)  # tried and stayed put
         rows = np.flatnonzero(accepted[np.arange(n), col] & ~done)
         if not rows.size:
             break
