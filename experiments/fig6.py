@@ -4,6 +4,7 @@
     python experiments/fig6.py --quick --out /tmp/fig6                   # small sizes (CPU)
     python experiments/fig6.py --mu 1.0 --cases bunny:r1,cup:r2          # some rows, another μ
     python experiments/fig6.py --table experiments/results/fig6.json     # the README's table
+    python experiments/fig6.py --merge A/fig6.json B/fig6.json --out DIR  # rows of several runs
 
 For every (object, radius, μ) :func:`fsjax.evaluation.run_pipeline` runs C chains of Alg. 1
 with up to ``max_rounds`` restarts, realisation in the final check (so an accepted grasp is a
@@ -38,7 +39,7 @@ from fsjax.fingertip import NoUnitsError
 
 ROOT = Path(__file__).resolve().parents[1]
 CSV_COLUMNS = ("object", "radius", "units", "chains", "accepted", "stable_pct", "dynamic_pct", "rounds",
-               "time_per_round_s", "mu", "dynamic_tested", "replay_agree_pct", "note")
+               "time_per_round_s", "mu", "dynamic_tested", "replay_agree_pct", "note", "device", "commit")
 # Fig. 6 of the paper: (object, radius) -> (units, Stable %, Rounds, Time/Round s).
 PAPER = {("bunny", "r1"): (3276, 98, 1.73, 13.08), ("bunny", "r2"): (293, 100, 1.64, 6.03),
          ("plane", "r1"): (579, 75, 3.16, 8.35), ("plane", "r2"): (96, 89, 3.98, 5.97),
@@ -174,6 +175,39 @@ def table(result: dict, mu: float) -> str:
     return "\n".join(lines)
 
 
+def _key(row: dict) -> tuple:
+    return row["object"], row["radius"], row["mu"]
+
+
+def merge(results: list[dict]) -> dict:
+    """The rows of several fig6 results, a later result's row replacing an earlier one's of the
+    same (object, radius, μ), in the paper's object order; each row keeps its own device, commit
+    and date (a row without them takes its file's), the merged record lists the files' settings."""
+    rows = {}
+    for res in results:
+        for row in res["rows"]:
+            row = dict(row)
+            for k in ("device", "commit", "date"):
+                row.setdefault(k, res.get(k))
+            row.setdefault("settings", res.get("settings"))
+            rows[_key(row)] = row
+    order = {(o, r): i for i, (o, r) in enumerate(PAPER)}
+    ordered = sorted(rows.values(), key=lambda r: (r["mu"], order.get((r["object"], r["radius"]), 99)))
+    return dict(experiment="fig6", merged=True, date=time.strftime("%Y-%m-%d"),
+                commits=sorted({str(r["commit"]) for r in ordered}), devices=sorted({str(r["device"]) for r in ordered}),
+                paper={f"{o}:{r}": v for (o, r), v in PAPER.items()}, rows=ordered)
+
+
+def write(result: dict, json_path: Path, csv_path: Path) -> None:
+    """``result`` as JSON and its rows' CSV_COLUMNS as CSV (floats to 4 significant digits)."""
+    json_path.write_text(json.dumps(result, indent=1, default=float))
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in result["rows"]:
+            w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items() if k in CSV_COLUMNS})
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
@@ -198,9 +232,18 @@ def main(argv=None):
                     help="save each row's batch under this folder (OBJECT_RADIUS_muMU/grasps.npz, scene)")
     ap.add_argument("--table", type=Path, default=None,
                     help="print the markdown table of this fig6 JSON at the first --mu, run nothing")
+    ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="join the rows of these fig6 JSONs (a later file's row replaces an earlier one's of "
+                         "the same object, radius and μ) into --out's fig6.json and fig6.csv, run nothing")
     args = ap.parse_args(argv)
     if args.table:
         print(table(json.loads(args.table.read_text()), float(args.mu[0])))
+        return
+    if args.merge:
+        merged = merge([json.loads(p.read_text()) for p in args.merge])
+        args.out.mkdir(parents=True, exist_ok=True)
+        write(merged, args.out / "fig6.json", args.out / "fig6.csv")
+        print(f"wrote {len(merged['rows'])} rows to {args.out / 'fig6.csv'} and {args.out / 'fig6.json'}")
         return
     fsjax.enable_compilation_cache()
     s = QUICK if args.quick else Fig6Settings()
@@ -240,12 +283,7 @@ def main(argv=None):
             row.update(device=result["device"], commit=result["commit"])
             result["rows"] = [r for r in result["rows"] if (r["object"], r["radius"], r["mu"]) != (obj, radius, mu)]
             result["rows"].append(row)
-            json_path.write_text(json.dumps(result, indent=1, default=float))
-            with open(csv_path, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-                w.writeheader()
-                for r in result["rows"]:
-                    w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items() if k in CSV_COLUMNS})
+            write(result, json_path, csv_path)
             print(json.dumps({k: v for k, v in row.items() if k not in ("times",)}, default=float), flush=True)
     print(f"wrote {csv_path} and {json_path}")
 
