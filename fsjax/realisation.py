@@ -98,12 +98,13 @@ class RealisationSettings:
     # Candidates per hypothesis: the `neighbours` nearest manifold samples for each finger
     # assignment the hand's symmetry allows; the `realised` best of them (collision free
     # first, then by residual) are realised and the one whose verdict is best is kept.
-    neighbours: int = 4
+    neighbours: int = 8
     realised: int = 4
     # A hypothesis none of whose `realised` candidates passes every verdict realises the next
     # `realised` (by the same order), up to `tiers` groups in all: fewer restarts for the
-    # price of closing the failing ones again (experiments/results/settle_check/).
-    tiers: int = 2
+    # price of closing only the failing ones again; 8 x 4 tiers reach every candidate of the
+    # Barrett hand's two assignments (experiments/results/fig6_settled/).
+    tiers: int = 4
     # The contact optimisation (most of realisation's cost) runs only for the
     # hypotheses none of whose candidates the plain align-and-close already accepts; True
     # optimises every candidate.
@@ -120,12 +121,12 @@ class RealisationSettings:
     settle_limit: float = 0.015
 
 
-# What fsjax.synthesize realises with: no contact optimisation and one tier of candidates.  A
-# hypothesis none of whose plain closures passes restarts its chain instead, which costs about
-# an eighth as much per accepted grasp; the share that then holds is the same
-# (experiments/results/throughput.md); a second tier cost 25 % more for no grasp more
-# (experiments/results/settle_check/).
-THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0, tiers=1)
+# What fsjax.synthesize realises with: no contact optimisation and one tier of the 4 nearest
+# candidates per assignment.  A hypothesis none of whose plain closures passes restarts its
+# chain instead, which costs about an eighth as much per accepted grasp; the share that then
+# holds is the same (experiments/results/throughput.md); a second tier cost 25 % more for no
+# grasp more (experiments/results/settle_check/).
+THROUGHPUT_SETTINGS = RealisationSettings(opt_steps=0, neighbours=4, tiers=1)
 
 
 # ----------------------------------------------------------------------------------------

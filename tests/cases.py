@@ -16,8 +16,9 @@ from fsjax.grasps import GraspBatch, Reason
 from fsjax.scene import ObjectSettings, SceneSettings, object_model
 
 MU = 0.5  # friction coefficient of the test objects
-# realisation's small kernel: few closing samples, two optimisation steps
-BALL_SETTINGS = R.RealisationSettings(opt_steps=2, close_steps=8, close_iters=3)
+# realisation's small kernel: few closing samples, two optimisation steps; two tiers of the 4
+# nearest candidates per assignment (the tier tests count on them)
+BALL_SETTINGS = R.RealisationSettings(opt_steps=2, close_steps=8, close_iters=3, neighbours=4, tiers=2)
 
 
 def ball(radius=0.035, centre=(0.0, 0.0, 0.15), n=1500, spheres=24):
