@@ -281,7 +281,7 @@ def main(argv=None):
         for obj, radius in cases:
             row = run_row(obj, radius, float(mu), s, args.save)
             row.update(device=result["device"], commit=result["commit"])
-            result["rows"] = [r for r in result["rows"] if (r["object"], r["radius"], r["mu"]) != (obj, radius, mu)]
+            result["rows"] = [r for r in result["rows"] if _key(r) != (obj, radius, mu)]
             result["rows"].append(row)
             write(result, json_path, csv_path)
             print(json.dumps({k: v for k, v in row.items() if k not in ("times",)}, default=float), flush=True)
