@@ -186,8 +186,9 @@ def _dynamic_batch(m, qpos0, forces, hold_steps, hand_pos, hand_quat, qpos_pre, 
                        body_quat=m0.body_quat.at[hand_body].set(hand_quat))
         d = d0.replace(qpos=qpos0.at[adr].set(qpos_pre), ctrl=ctrl_pre, mocap_pos=hand_pos[None],
                        mocap_quat=hand_quat[None])
-        d = mjx.forward(m, d)
-        start = d.xipos[ob]
+        # kinematics alone places the object (each step runs the full forward pass itself), a
+        # far smaller program than mjx.forward's collision and solver
+        start = mjx.kinematics(m, d).xipos[ob]
         schedule = jnp.concatenate([ctrl_pre + fa * (ctrl_grasp - ctrl_pre),
                                     ctrl_grasp + fs * (ctrl_squeeze - ctrl_grasp)])
 

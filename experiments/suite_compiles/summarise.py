@@ -16,6 +16,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", type=Path)
     ap.add_argument("pytest_log", type=Path)
+    ap.add_argument("--top", type=int, default=25, help="list this many of the longest compiles")
     args = ap.parse_args(argv)
     per_file = collections.defaultdict(lambda: collections.Counter())
     compiles = collections.defaultdict(list)  # (program, shapes) -> [(s, process, test)]
@@ -53,6 +54,11 @@ def main(argv=None):
             print(f"  {sum(r[0] for r in runs[1:]):6.1f} s again: {shapes[:120]}")
             for s, proc, test in runs:
                 print(f"      {s:6.1f} s  process {proc}  {test[:70]}")
+    print(f"\nthe {args.top} longest compiles:")
+    flat = sorted(((s, proc, test, shapes) for shapes, runs in compiles.items() for s, proc, test in runs),
+                  reverse=True)
+    for s, proc, test, shapes in flat[:args.top]:
+        print(f"  {s:6.1f} s  {test[:60]:60s} {shapes[10:110]}")
 
 
 if __name__ == "__main__":
