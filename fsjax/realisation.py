@@ -98,13 +98,13 @@ class RealisationSettings:
     # Candidates per hypothesis: the `neighbours` nearest manifold samples for each finger
     # assignment the hand's symmetry allows; the `realised` best of them (collision free
     # first, then by residual) are realised and the one whose verdict is best is kept.
-    neighbours: int = 8
+    neighbours: int = 16
     realised: int = 4
     # A hypothesis none of whose `realised` candidates passes every verdict realises the next
     # `realised` (by the same order), up to `tiers` groups in all: fewer restarts for the
-    # price of closing only the failing ones again; 8 x 4 tiers reach every candidate of the
+    # price of closing only the failing ones again; 8 tiers of 4 reach every candidate of the
     # Barrett hand's two assignments (experiments/results/fig6_settled/).
-    tiers: int = 4
+    tiers: int = 8
     # The contact optimisation (most of realisation's cost) runs only for the
     # hypotheses none of whose candidates the plain align-and-close already accepts; True
     # optimises every candidate.
