@@ -423,18 +423,30 @@ def l1_quality(
     p, n, c, mu, radius, num_edges = _validate(positions, normals, center, mu, radius, num_edges)
     batch, K = p.shape[:-2], p.shape[-2]
     p, n = p.reshape(-1, K, 3), n.reshape(-1, K, 3)
-    # Pad the batch to a power of two (at least 64) so that calls of many sizes share a few
-    # compiled kernels; the padding repeats the first grasp and is dropped.
     B = p.shape[0]
-    size = max(64, 1 << max(B - 1, 0).bit_length())
-    pad = np.zeros(size - B, np.int64)
+    size, blocks = _quality_blocks(B)
+    # the padding repeats the first grasp and is dropped
+    pad = np.zeros(size * blocks - B, np.int64)
     p, n = np.concatenate([p, p[pad]]), np.concatenate([n, n[pad]])
     f32 = jnp.float32
-    q = _l1_quality_jit(
-        jnp.asarray(p, f32), jnp.asarray(n, f32), center=jnp.asarray(c, f32), mu=f32(mu),
-        radius=f32(radius), num_edges=num_edges, settings=settings,
-    )
-    return q[:B].reshape(batch)
+    args = dict(center=jnp.asarray(c, f32), mu=f32(mu), radius=f32(radius), num_edges=num_edges, settings=settings)
+    q = [_l1_quality_jit(jnp.asarray(p[i:i + size], f32), jnp.asarray(n[i:i + size], f32), **args)
+         for i in range(0, size * blocks, size)]
+    return (q[0] if blocks == 1 else jnp.concatenate(q))[:B].reshape(batch)
+
+
+CPU_QUALITY_BLOCKS = (64, 1024)  # l1_quality's batch sizes on a CPU: a small call, or blocks of the large
+
+
+def _quality_blocks(num_grasps: int) -> tuple[int, int]:
+    """(batch, calls) of :func:`l1_quality`'s compiled kernel for ``num_grasps``.  On a CPU two
+    compiles serve every size: up to 64 grasps one call of 64, else blocks of 1024 (a CPU's
+    time grows with the batch, and per grasp is least there); elsewhere one call padded to a
+    power of two (at least 64), one launch for any size."""
+    if jax.default_backend() == "cpu":
+        small, block = CPU_QUALITY_BLOCKS
+        return (small, 1) if num_grasps <= small else (block, -(-num_grasps // block))
+    return max(64, 1 << max(num_grasps - 1, 0).bit_length()), 1
 
 
 def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
