@@ -362,7 +362,7 @@ def test_bunny_grasps_match_exact(bunny_units):
 
 
 # E = 4 (the pyramid some experiments run), the E of test_reduced_enumeration_equals_direct_6x6 and
-# its batch of 200 (one padded block): one compile serves both; the default 8 is checked throughout
+# its batch of 200 (padded to 256): one compile serves both; the default 8 is checked throughout
 @pytest.mark.parametrize("num_edges", [4])
 def test_other_edge_counts_match_exact(num_edges):
     rng = np.random.default_rng(5)

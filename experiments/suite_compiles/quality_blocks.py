@@ -7,7 +7,7 @@ The suite (29ec6d9, 2026-12-18, logged by ``quality_calls.py``) called ``quality
 K = 3 and K = 4 calls at E = 8 in one process with the persistent compilation cache off, grasps
 of a size inside each bucket (40, 200, 1500, 3000, 6000, 40000): the old rule (one call padded
 to a power of two, at least 64) against :func:`fsjax.quality.l1_quality` as it is (on a CPU,
-one call of 64 or blocks of 1024), the sum of compile and run time of each, each rule in its
+at most 1024, larger batches in blocks of 1024), the sum of compile and run time of each, each rule in its
 own process (a process keeps its compiled programs), then the largest difference of Q.
 
     JAX_PLATFORMS=cpu XLA_FLAGS="--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true" \

@@ -435,18 +435,18 @@ def l1_quality(
     return (q[0] if blocks == 1 else jnp.concatenate(q))[:B].reshape(batch)
 
 
-CPU_QUALITY_BLOCKS = (64, 1024)  # l1_quality's batch sizes on a CPU: a small call, or blocks of the large
+CPU_QUALITY_BLOCK = 1024  # the largest batch of l1_quality's kernel on a CPU
 
 
 def _quality_blocks(num_grasps: int) -> tuple[int, int]:
-    """(batch, calls) of :func:`l1_quality`'s compiled kernel for ``num_grasps``.  On a CPU two
-    compiles serve every size: up to 64 grasps one call of 64, else blocks of 1024 (a CPU's
-    time grows with the batch, and per grasp is least there); elsewhere one call padded to a
-    power of two (at least 64), one launch for any size."""
-    if jax.default_backend() == "cpu":
-        small, block = CPU_QUALITY_BLOCKS
-        return (small, 1) if num_grasps <= small else (block, -(-num_grasps // block))
-    return max(64, 1 << max(num_grasps - 1, 0).bit_length()), 1
+    """(batch, calls) of :func:`l1_quality`'s compiled kernel for ``num_grasps``: one call
+    padded to a power of two (at least 64), so that sizes share a few compiles; on a CPU at
+    most CPU_QUALITY_BLOCK, larger batches in blocks of it (a CPU's time grows with the
+    batch, per grasp it is least there, and the larger sizes need no compiles of their own)."""
+    size = max(64, 1 << max(num_grasps - 1, 0).bit_length())
+    if jax.default_backend() == "cpu" and size > CPU_QUALITY_BLOCK:
+        return CPU_QUALITY_BLOCK, -(-num_grasps // CPU_QUALITY_BLOCK)
+    return size, 1
 
 
 def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
