@@ -350,21 +350,6 @@ def test_sphere_grasps_match_exact():
     assert np.all(np.asarray(qa) >= qe - 1e-6)
 
 
-def test_large_batches_run_in_blocks():
-    """More grasps than a CPU call takes: blocks of CPU_QUALITY_BLOCK, the last padded, and every
-    grasp's Q that of the exact reference (elsewhere one call padded to a power of two)."""
-    rng = np.random.default_rng(31)
-    n_grasps = Q.CPU_QUALITY_BLOCK + 76
-    p, n = sphere_grasps(rng, n_grasps)
-    cpu = jax.default_backend() == "cpu"
-    assert Q._quality_blocks(n_grasps) == ((Q.CPU_QUALITY_BLOCK, 2) if cpu else (2 * Q.CPU_QUALITY_BLOCK, 1))
-    assert Q._quality_blocks(100) == (128, 1) and Q._quality_blocks(3) == (64, 1)
-    args = dict(center=np.zeros(3), mu=0.5, radius=1.0)
-    qa = Q.l1_quality(p, n, **args)
-    assert qa.shape == (n_grasps,)
-    assert_close_to_exact(qa, Q.l1_quality_exact(p, n, **args))
-
-
 def test_bunny_grasps_match_exact(bunny_units):
     pos, nrm, c, rho = bunny_units
     rng = np.random.default_rng(4)

@@ -423,30 +423,18 @@ def l1_quality(
     p, n, c, mu, radius, num_edges = _validate(positions, normals, center, mu, radius, num_edges)
     batch, K = p.shape[:-2], p.shape[-2]
     p, n = p.reshape(-1, K, 3), n.reshape(-1, K, 3)
+    # Pad the batch to a power of two (at least 64) so that calls of many sizes share a few
+    # compiled kernels; the padding repeats the first grasp and is dropped.
     B = p.shape[0]
-    size, blocks = _quality_blocks(B)
-    # the padding repeats the first grasp and is dropped
-    pad = np.zeros(size * blocks - B, np.int64)
+    size = max(64, 1 << max(B - 1, 0).bit_length())
+    pad = np.zeros(size - B, np.int64)
     p, n = np.concatenate([p, p[pad]]), np.concatenate([n, n[pad]])
     f32 = jnp.float32
-    args = dict(center=jnp.asarray(c, f32), mu=f32(mu), radius=f32(radius), num_edges=num_edges, settings=settings)
-    q = [_l1_quality_jit(jnp.asarray(p[i:i + size], f32), jnp.asarray(n[i:i + size], f32), **args)
-         for i in range(0, size * blocks, size)]
-    return (q[0] if blocks == 1 else jnp.concatenate(q))[:B].reshape(batch)
-
-
-CPU_QUALITY_BLOCK = 1024  # the largest batch of l1_quality's kernel on a CPU
-
-
-def _quality_blocks(num_grasps: int) -> tuple[int, int]:
-    """(batch, calls) of :func:`l1_quality`'s compiled kernel for ``num_grasps``: one call
-    padded to a power of two (at least 64), so that sizes share a few compiles; on a CPU at
-    most CPU_QUALITY_BLOCK, larger batches in blocks of it (a CPU's time grows with the
-    batch, per grasp it is least there, and the larger sizes need no compiles of their own)."""
-    size = max(64, 1 << max(num_grasps - 1, 0).bit_length())
-    if jax.default_backend() == "cpu" and size > CPU_QUALITY_BLOCK:
-        return CPU_QUALITY_BLOCK, -(-num_grasps // CPU_QUALITY_BLOCK)
-    return size, 1
+    q = _l1_quality_jit(
+        jnp.asarray(p, f32), jnp.asarray(n, f32), center=jnp.asarray(c, f32), mu=f32(mu),
+        radius=f32(radius), num_edges=num_edges, settings=settings,
+    )
+    return q[:B].reshape(batch)
 
 
 def force_closed(q, margin: float = FORCE_CLOSURE_MARGIN):
