@@ -436,9 +436,9 @@ def _run_bench(args) -> int:
 
 # The scripts of the repository's experiments/ that ``fsjax experiment`` runs: those with CPU
 # sizes behind --quick; each also takes --out and --seed.
-EXPERIMENTS = ("fig6", "fig9", "fig11", "fig12", "fig13", "search_experiments", "numpy_pipeline", "scaling",
-               "quality_accuracy", "manifold_size", "collision_models", "bench_hierarchy", "bench_quality",
-               "bench_reachability", "bench_realisation", "bench_search")
+EXPERIMENTS = ("fig6", "fig9", "fig11", "fig12", "fig13", "search_experiments", "sweeps", "numpy_pipeline",
+               "scaling", "quality_accuracy", "manifold_size", "collision_models", "bench_hierarchy",
+               "bench_quality", "bench_reachability", "bench_realisation", "bench_search")
 
 
 def _add_experiment(subparsers):
