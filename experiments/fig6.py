@@ -67,6 +67,7 @@ class Fig6Settings:
     neighbours: int | None = None
     realised: int | None = None
     beta: float | None = None  # β of θ's penetration term (None: Params.default's)
+    alpha: float | None = None  # α of θ's reachability term (None: Params.default's)
     settle_limit: float | None = None  # m, realisation's settle check (0: off; None: RealisationSettings')
     tiers: int | None = None  # realisation's candidate tiers (None: RealisationSettings')
 
@@ -88,7 +89,8 @@ def run_row(obj: str, radius: str, mu: float, s: Fig6Settings, save: Path | None
     width = {k: v for k, v in dict(neighbours=s.neighbours, realised=s.realised,
                                    settle_limit=s.settle_limit, tiers=s.tiers).items() if v is not None}
     rsettings = dataclasses.replace(realisation.RealisationSettings(), **width)
-    params = None if s.beta is None else search.Params.default(beta=s.beta)
+    terms = {k: v for k, v in dict(alpha=s.alpha, beta=s.beta).items() if v is not None}
+    params = search.Params.default(**terms) if terms else None
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, params=params, settings=settings,
                                   max_rounds=s.max_rounds, progress=True, dynamic_sample=s.dynamic_sample,
                                   realisation_settings=rsettings)
@@ -223,6 +225,8 @@ def main(argv=None):
                          "(written to fig6_candNBxM.*)")
     ap.add_argument("--beta", type=float, default=None,
                     help="β of θ's penetration term (0: the paper's θ; written to fig6_betaB.*)")
+    ap.add_argument("--alpha", type=float, default=None,
+                    help="α of θ's reachability term, per metre (written to fig6_alphaA.*)")
     ap.add_argument("--settle-limit", type=float, default=None,
                     help="m the free object may move while the hand closes (0: no settle check; "
                          "written to fig6_settleL.*)")
@@ -260,6 +264,8 @@ def main(argv=None):
         s = dataclasses.replace(s, neighbours=nb, realised=m)
     if args.beta is not None:
         s = dataclasses.replace(s, beta=args.beta)
+    if args.alpha is not None:
+        s = dataclasses.replace(s, alpha=args.alpha)
     if args.settle_limit is not None:
         s = dataclasses.replace(s, settle_limit=args.settle_limit)
     if args.tiers is not None:
@@ -270,6 +276,7 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     stem = ("fig6" + ("_quick" if args.quick else "") + (f"_cand{s.neighbours}x{s.realised}" if args.candidates else "")
             + (f"_beta{s.beta:g}" if args.beta is not None else "")
+            + (f"_alpha{s.alpha:g}" if args.alpha is not None else "")
             + (f"_settle{s.settle_limit:g}" if args.settle_limit is not None else "")
             + (f"_tiers{s.tiers}" if args.tiers is not None else ""))
     json_path, csv_path = args.out / f"{stem}.json", args.out / f"{stem}.csv"
