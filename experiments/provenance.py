@@ -19,3 +19,14 @@ def write_json(folder: Path, name: str, result: dict) -> Path:
     path.write_text(json.dumps(result, indent=1))
     print(f"wrote {path}")
     return path
+
+
+def save_figure(fig, path: Path, dpi: int = 120) -> Path:
+    """Lay out, save and close a matplotlib figure, and say where."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    print(f"wrote {path}")
+    return path

@@ -205,10 +205,7 @@ def plot_ablation(rows: dict, path: Path) -> None:
         ax.set_xticks(np.arange(len(objects)), objects, rotation=20)
         ax.set_title(title, fontsize=10)
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    print(f"wrote {path}")
+    provenance.save_figure(fig, path)
 
 
 def main(argv=None):

@@ -126,10 +126,7 @@ def plot(rows: list[dict], s: SweepSettings, path: Path) -> None:
             ax.set_xlabel({"eta": "η", "zeta": "ζ", "alpha": "α (per m)", "max_iter": "maxIter"}[name])
             ax.set_ylabel(label)
     fig.suptitle(f"{s.object} {s.radius}, {s.chains} chains, up to {s.max_rounds} rounds (red: the defaults)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    print(f"wrote {path}")
+    provenance.save_figure(fig, path, dpi=110)
 
 
 def main(argv=None):
