@@ -3,7 +3,8 @@
 Runs the Fig. 6 pipeline of one row (``fig6.py``'s problem and settings, no dynamic test) and
 logs every hypothesis handed to realisation: its planned contacts' exact Q, their force
 resistance through the centre of mass (``quality.force_resistance_exact``, what the load check
-reads on the realised contacts), the search's penetration term, and realisation's verdict.
+reads on the realised contacts), their centroid's distance from the centre of mass, and
+realisation's verdict with the realised contacts' force resistance.
 Prints, per verdict, the quantiles of the planned values, and how many of the hypotheses a
 planned-contact threshold would have kept of those accepted and of those rejected for load.
 
@@ -29,7 +30,7 @@ def main():
     ap.add_argument("--case", default="waschmittel:r2")
     ap.add_argument("--chains", type=int, default=256)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--mu", type=float, default=0.5)
+    ap.add_argument("--mu", type=float, default=search.DEFAULT_MU)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
@@ -44,7 +45,7 @@ def main():
     def realise(positions, normals):
         r = realisation.realise(rz, problem.manifold, positions, normals, kernels=kernels, settle=settle)
         log.append(dict(positions=np.asarray(positions), normals=np.asarray(normals), reason=r["reason"].copy(),
-                        fr_realised=r["force_resistance"].copy(), any_free=r["any_free"].copy()))
+                        fr_realised=r["force_resistance"].copy()))
         return r
 
     batch = search.synthesize(problem, jax.random.PRNGKey(a.seed), a.chains, search.Params.default(),

@@ -87,9 +87,7 @@ def run_row(s: SweepSettings, name: str, value: float, problems: dict) -> dict:
         problems[eta] = search.prepare(s.object, radius=s.radius, mu=s.mu, eta=eta, memo_tuples=s.memo_tuples,
                                        pad_units=s.pad_units)
     problem = problems[eta]
-    d = search.Params.default()
-    params = search.Params.default(zeta=value if name == "zeta" else float(d.zeta),
-                                   alpha=value if name == "alpha" else float(d.alpha))
+    params = search.Params.default(**({name: value} if name in ("zeta", "alpha") else {}))
     settings = search.SearchSettings(max_iter=int(value) if name == "max_iter" else s.max_iter)
     _warm(problem, settings, params, s.chains)
     res = evaluation.run_pipeline(problem, jax.random.PRNGKey(s.seed), s.chains, params=params, settings=settings,
