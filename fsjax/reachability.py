@@ -61,6 +61,7 @@ __all__ = [
 
 NORMAL_WEIGHT = 0.05  # w: metres per unit of normal difference |n_i - n_j| (see module doc)
 MANIFOLD_VERSION = 3  # bump when the sampler or the file layout changes (cache key)
+FORCE_CLOSURE_CHUNK = 8192  # grasps per quality call of the sampler's force-closure rule
 DEFAULT_BLOCK_BYTES = 256 * 2**20  # exact query: largest temporary array held (see _plan)
 SUB_BLOCK = 128  # brute-force exact query: samples per recheck group (see _nearest_kernel)
 PRUNE_MAX_DIM = 8  # exact query: the k-d branch and bound serves codes of at most this D ("auto")
@@ -328,8 +329,15 @@ def _pads_force_closed(pos: np.ndarray, nrm: np.ndarray, mu: float) -> np.ndarra
         return cos > 1.0 / np.sqrt(1.0 + mu * mu)
     centroid = pos.mean(axis=1, keepdims=True)
     size = np.linalg.norm(pos - centroid, axis=-1).max(axis=1)[:, None, None]
-    q = np.asarray(quality.l1_quality((pos - centroid) / np.maximum(size, 1e-9), nrm, center=np.zeros(3),
-                                      mu=mu, radius=1.0))
+    unit = (pos - centroid) / np.maximum(size, 1e-9)
+    # in chunks of one size (the last padded with its first row): whatever the batch and the
+    # share that passed the rules before, every call runs one compiled program
+    q = np.empty(len(pos), np.float32)
+    for start in range(0, len(pos), FORCE_CLOSURE_CHUNK):
+        rows = np.arange(start, start + FORCE_CLOSURE_CHUNK)
+        rows = np.where(rows < len(pos), rows, start)
+        got = np.asarray(quality.l1_quality(unit[rows], nrm[rows], center=np.zeros(3), mu=mu, radius=1.0))
+        q[start:start + FORCE_CLOSURE_CHUNK] = got[:len(pos) - start]
     return quality.force_closed(q)
 
 

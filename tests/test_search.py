@@ -53,11 +53,13 @@ def _parts_oracle(problem, params):
     key = (id(problem), id(params))
     if key not in _ORACLES:
         computed = dataclasses.replace(SETTINGS, memo=False)
-        # the level traced, as in the kernel's scan over levels: one compile for every level
-        obj = jax.jit(lambda level, u: search.objective_units(problem.data, params, level, u, computed))
+        # the level traced, as in the kernel's scan over levels: one compile for every level;
+        # the data an argument, not a closure (its manifold and field would be constants to compile)
+        obj = jax.jit(lambda data, p, level, u: search.objective_units(data, p, level, u, computed))
         _ORACLES[key] = (problem, params, obj)  # holding them keeps the ids unique
     obj = _ORACLES[key][2]
-    return lambda level, units: tuple(float(v) for v in obj(int(level), jnp.asarray(list(units), jnp.int32)))
+    return lambda level, units: tuple(float(v) for v in obj(problem.data, params, int(level),
+                                                            jnp.asarray(list(units), jnp.int32)))
 
 
 def _theta_oracle(problem, params):
