@@ -132,8 +132,10 @@ def header(s: ScanSettings, experiment: str, paper) -> dict:
 
 
 def sized(s: ScanSettings, default: ScanSettings) -> str:
-    """The file stem's mark of a chain count other than the default one (``_chains256``)."""
-    return "" if s.chains == default.chains else f"_chains{s.chains}"
+    """The file stem's marks of a chain count and a radius other than the default ones
+    (``_chains256``, ``_r1``)."""
+    return (("" if s.chains == default.chains else f"_chains{s.chains}")
+            + ("" if s.radius == default.radius else f"_{s.radius}"))
 
 
 def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
@@ -148,6 +150,7 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
     ap.add_argument("--objects", default=None, help="comma-separated (default: bunny,plane,waschmittel)")
     ap.add_argument("--seed", type=int, default=None, help=f"seed of the scan's noise and the search (default {full.seed})")
     ap.add_argument("--chains", type=int, default=None, help=f"chains per row (default {full.chains}; the paper ran 100)")
+    ap.add_argument("--radius", choices=("r1", "r2"), default=None, help=f"fingertip unit radius (default {full.radius})")
     args = ap.parse_args(argv)
     fsjax.enable_compilation_cache()
     s = quick if args.quick else full
@@ -161,6 +164,8 @@ def parse(argv, doc: str, full: ScanSettings, quick: ScanSettings, extra=None):
         s = dataclasses.replace(s, chains=args.chains)
     if args.objects:
         s = dataclasses.replace(s, objects=tuple(args.objects.split(",")))
+    if args.radius is not None:
+        s = dataclasses.replace(s, radius=args.radius)
     args.out.mkdir(parents=True, exist_ok=True)
     return args, s
 
