@@ -2,7 +2,7 @@
 # The plane r1 at 1,024 chains, α = 2 then α = 5 per metre, same keys, one after the other (2-core CPU).
 set -u
 cd "$(dirname "$0")/../../.."
-out=experiments/results/alpha_plane_1024
+out=experiments/results/alpha
 for a in 2 5; do
   echo "=== alpha $a $(date -u +%T) commit $(git rev-parse --short HEAD)"
   PYTHONPATH=$PWD:$PWD/experiments FSJAX_CACHE_DIR=$PWD/.cache/fig6 JAX_PLATFORMS=cpu .venv/bin/python -u \
