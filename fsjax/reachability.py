@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from fsjax._batch import chunked_calls
 from fsjax._cache import atomic_savez, cache_dir, cache_key, code_digest
 from fsjax.hand import Hand
 
@@ -330,14 +331,10 @@ def _pads_force_closed(pos: np.ndarray, nrm: np.ndarray, mu: float) -> np.ndarra
     centroid = pos.mean(axis=1, keepdims=True)
     size = np.linalg.norm(pos - centroid, axis=-1).max(axis=1)[:, None, None]
     unit = (pos - centroid) / np.maximum(size, 1e-9)
-    # in chunks of one size (the last padded with its first row): whatever the batch and the
-    # share that passed the rules before, every call runs one compiled program
-    q = np.empty(len(pos), np.float32)
-    for start in range(0, len(pos), FORCE_CLOSURE_CHUNK):
-        rows = np.arange(start, start + FORCE_CLOSURE_CHUNK)
-        rows = np.where(rows < len(pos), rows, start)
-        got = np.asarray(quality.l1_quality(unit[rows], nrm[rows], center=np.zeros(3), mu=mu, radius=1.0))
-        q[start:start + FORCE_CLOSURE_CHUNK] = got[:len(pos) - start]
+    # chunks of one size: whatever the batch and the share that passed the rules before, every
+    # call runs one compiled program
+    q = chunked_calls(lambda p, n: quality.l1_quality(p, n, center=np.zeros(3), mu=mu, radius=1.0),
+                      (unit, nrm), FORCE_CLOSURE_CHUNK)
     return quality.force_closed(q)
 
 
